@@ -1,0 +1,357 @@
+"""Parameter objects: the one source of truth for every tunable value.
+
+Each group is a frozen dataclass whose fields carry their own description,
+unit and valid range (``field(metadata=...)``).  The same metadata is used
+
+* by the core, which validates a whole group at construction and raises
+  :class:`ParameterError` naming the parameter, its value and the rule;
+* by the ROS nodes, which declare one ROS parameter per field with a
+  ``ParameterDescriptor`` built from it (see ``carry_follower.ros.params``);
+* by :func:`load_config`, which reads ``config/*.yaml`` in the
+  ``ros__parameters`` layout that ``--ros-args --params-file`` takes.
+
+The ROS parameter name of a field is ``<group>.<field>``, e.g.
+``robot.mass`` or ``controller.d_min``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+CONSTRAINT_MODES = ("paper", "none")
+REFERENCE_MODES = ("paper",)
+
+
+class ParameterError(ValueError):
+    """A parameter value breaks its rule; the message names both."""
+
+
+def _p(description: str, unit: str = "", lo: float | None = None,
+       hi: float | None = None, lo_open: bool = False, choices=None,
+       runtime: bool = False, length: int | None = None):
+    return {
+        "description": description,
+        "unit": unit,
+        "lo": lo,
+        "hi": hi,
+        "lo_open": lo_open,
+        "choices": choices,
+        "runtime": runtime,
+        "length": length,
+    }
+
+
+def _check_field(group: str, f: dataclasses.Field, value: Any) -> None:
+    meta = f.metadata
+    name = f"{group}.{f.name}"
+    if meta.get("choices") is not None:
+        if value not in meta["choices"]:
+            raise ParameterError(
+                f"{name} = {value!r}: must be one of {list(meta['choices'])}")
+        return
+    if isinstance(value, bool):
+        return
+    values = value if isinstance(value, tuple) else (value,)
+    if meta.get("length") is not None and len(values) != meta["length"]:
+        raise ParameterError(
+            f"{name} = {list(values)!r}: must have exactly {meta['length']} "
+            f"values")
+    for v in values:
+        if isinstance(v, str):
+            continue
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ParameterError(f"{name} = {value!r}: must be a finite number")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None:
+            if meta.get("lo_open") and not v > lo:
+                raise ParameterError(f"{name} = {value!r}: must be > {lo}")
+            if not meta.get("lo_open") and not v >= lo:
+                raise ParameterError(f"{name} = {value!r}: must be >= {lo}")
+        if hi is not None and not v <= hi:
+            raise ParameterError(f"{name} = {value!r}: must be <= {hi}")
+
+
+class _Group:
+    """Mixin: per-field validation, flat-dict conversion."""
+
+    GROUP = ""
+
+    def _validate_fields(self) -> None:
+        for f in fields(self):
+            _check_field(self.GROUP, f, getattr(self, f.name))
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]):
+        """Build from ``{field: value}``; unknown keys are an error."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ParameterError(
+                f"unknown parameter(s) in group '{cls.GROUP}': "
+                + ", ".join(f"{cls.GROUP}.{k}" for k in unknown))
+        kwargs = {}
+        for k, v in values.items():
+            default = known[k].default
+            if isinstance(default, float) and isinstance(v, int) \
+                    and not isinstance(v, bool):
+                v = float(v)
+            if isinstance(default, tuple):
+                v = tuple(float(x) if isinstance(x, int) else x for x in v)
+            kwargs[k] = v
+        return cls(**kwargs)
+
+    def to_mapping(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class RobotParams(_Group):
+    """Torque-driven differential-drive robot (paper eq. 5, Table I)."""
+
+    GROUP = "robot"
+
+    mass: float = field(default=4.0, metadata=_p(
+        "robot mass M (not given in the paper; see README)", "kg", 0.0,
+        lo_open=True))
+    wheel_inertia: float = field(default=0.005, metadata=_p(
+        "wheel inertia I_w (Table I)", "N m s^2/rad", 0.0, lo_open=True))
+    yaw_inertia: float = field(default=0.05, metadata=_p(
+        "inertia about the rotation centre I_v (Table I)", "N m s^2/rad",
+        0.0, lo_open=True))
+    half_track: float = field(default=0.1, metadata=_p(
+        "distance between a wheel and the rotation centre l (Table I)", "m",
+        0.0, lo_open=True))
+    viscous_friction: float = field(default=0.05, metadata=_p(
+        "viscous friction coefficient c (Table I)", "N m s/rad", 0.0))
+    wheel_radius: float = field(default=0.05, metadata=_p(
+        "wheel radius r (Table I)", "m", 0.0, lo_open=True))
+    torque_min: float = field(default=-1.5, metadata=_p(
+        "lowest wheel torque the motor gives (eq. 4 u_min)", "N m"))
+    torque_max: float = field(default=1.5, metadata=_p(
+        "highest wheel torque the motor gives (eq. 4 u_max)", "N m"))
+    v_max: float = field(default=1.0, metadata=_p(
+        "largest |v| the robot may reach (motor performance, eq. 15)", "m/s",
+        0.0, lo_open=True))
+    omega_max: float = field(default=3.0, metadata=_p(
+        "largest |omega| the robot may reach (motor performance, eq. 20)",
+        "rad/s", 0.0, lo_open=True))
+
+    def __post_init__(self):
+        self._validate_fields()
+        if not self.torque_min < self.torque_max:
+            raise ParameterError(
+                f"robot.torque_min = {self.torque_min} and robot.torque_max = "
+                f"{self.torque_max}: torque_min must be < torque_max")
+        if not self.torque_min <= 0.0 <= self.torque_max:
+            raise ParameterError(
+                f"robot.torque_min = {self.torque_min}, robot.torque_max = "
+                f"{self.torque_max}: zero torque must be within the limits")
+
+
+@dataclass(frozen=True)
+class ControllerParams(_Group):
+    """The RHC follower: reference law, band, QP (paper eqs. 12-24)."""
+
+    GROUP = "controller"
+
+    ts: float = field(default=0.05, metadata=_p(
+        "sample time T_s (not given in the paper; see README)", "s", 0.0,
+        lo_open=True))
+    horizon: int = field(default=10, metadata=_p(
+        "prediction horizon H_p (not given in the paper)", "steps", 1, 200))
+    d_des: float = field(default=0.5, metadata=_p(
+        "desired leader-follower distance D^d", "m", 0.0, lo_open=True,
+        runtime=True))
+    d_min: float = field(default=0.4, metadata=_p(
+        "smallest allowed distance D_min", "m", 0.0, lo_open=True,
+        runtime=True))
+    d_max: float = field(default=0.6, metadata=_p(
+        "largest allowed distance D_max", "m", 0.0, lo_open=True,
+        runtime=True))
+    k_rho: float = field(default=1.5, metadata=_p(
+        "distance gain K_rho of eq. 12", "1/s"))
+    k_alpha: float = field(default=1.5, metadata=_p(
+        "bearing gain K_alpha of eq. 13", "1/s"))
+    k_phi: float = field(default=-0.3, metadata=_p(
+        "heading gain K_phi of eq. 13", "1/s"))
+    q_v: float = field(default=100.0, metadata=_p(
+        "weight of the v tracking error, Q[0,0]", "", 0.0))
+    q_omega: float = field(default=10.0, metadata=_p(
+        "weight of the omega tracking error, Q[1,1]", "", 0.0))
+    r_right: float = field(default=0.1, metadata=_p(
+        "weight of the right wheel torque, R[0,0]", "", 0.0, lo_open=True))
+    r_left: float = field(default=0.1, metadata=_p(
+        "weight of the left wheel torque, R[1,1]", "", 0.0, lo_open=True))
+    constraint_mode: str = field(default="paper", metadata=_p(
+        "distance-band constraints: 'paper' (eqs. 14-21) or 'none' "
+        "(unconstrained baseline: motor limits only)",
+        choices=CONSTRAINT_MODES))
+    reference_mode: str = field(default="paper", metadata=_p(
+        "reference law: 'paper' (eqs. 12-13)", choices=REFERENCE_MODES))
+    slack_weight_l1: float = field(default=1.0e4, metadata=_p(
+        "linear (exact-penalty) weight on bound slack", "", 0.0,
+        lo_open=True))
+    slack_weight_l2: float = field(default=1.0e2, metadata=_p(
+        "quadratic weight on bound slack", "", 0.0, lo_open=True))
+    eps_abs: float = field(default=1.0e-6, metadata=_p(
+        "OSQP absolute tolerance", "", 0.0, lo_open=True))
+    eps_rel: float = field(default=1.0e-6, metadata=_p(
+        "OSQP relative tolerance", "", 0.0))
+    max_iter: int = field(default=4000, metadata=_p(
+        "OSQP iteration limit", "", 1))
+    polish: bool = field(default=True, metadata=_p(
+        "OSQP solution polishing"))
+
+    def __post_init__(self):
+        self._validate_fields()
+        check_band(self.d_min, self.d_des, self.d_max)
+
+
+def check_band(d_min: float, d_des: float, d_max: float) -> None:
+    """The distance band rule, shared by start-up and run-time changes."""
+    if not d_min < d_max:
+        raise ParameterError(
+            f"controller.d_min = {d_min}, controller.d_max = {d_max}: "
+            f"d_min must be < d_max")
+    if not d_min <= d_des <= d_max:
+        raise ParameterError(
+            f"controller.d_des = {d_des}: must lie in [d_min, d_max] = "
+            f"[{d_min}, {d_max}]")
+
+
+@dataclass(frozen=True)
+class LeaderParams(_Group):
+    """The simulated leader: limits applied to its Twist commands."""
+
+    GROUP = "leader"
+
+    v_max: float = field(default=1.0, metadata=_p(
+        "largest |v| the leader executes", "m/s", 0.0, lo_open=True))
+    omega_max: float = field(default=2.0, metadata=_p(
+        "largest |omega| the leader executes", "rad/s", 0.0, lo_open=True))
+    accel_max: float = field(default=10.0, metadata=_p(
+        "largest |dv/dt| the leader executes", "m/s^2", 0.0, lo_open=True))
+    alpha_max: float = field(default=20.0, metadata=_p(
+        "largest |domega/dt| the leader executes", "rad/s^2", 0.0,
+        lo_open=True))
+
+
+@dataclass(frozen=True)
+class SimParams(_Group):
+    """Closed-loop simulation (plant integration)."""
+
+    GROUP = "sim"
+
+    substeps: int = field(default=10, metadata=_p(
+        "integration sub-steps per control period (D is measured at each)",
+        "", 1, 10000))
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every group together, as one file of ``config/`` holds them."""
+
+    robot: RobotParams = RobotParams()
+    controller: ControllerParams = ControllerParams()
+    leader: LeaderParams = LeaderParams()
+    sim: SimParams = SimParams()
+
+    GROUPS = {"robot": RobotParams, "controller": ControllerParams,
+              "leader": LeaderParams, "sim": SimParams}
+
+    def flat(self) -> dict[str, Any]:
+        """``{'robot.mass': 4.0, ...}``: the ROS parameter names and values."""
+        out = {}
+        for g in self.GROUPS:
+            for k, v in getattr(self, g).to_mapping().items():
+                out[f"{g}.{k}"] = v
+        return out
+
+    def with_overrides(self, flat: Mapping[str, Any]) -> "Config":
+        """A copy with ``{'controller.d_min': 0.45, ...}`` applied."""
+        per_group: dict[str, dict[str, Any]] = {}
+        for key, value in flat.items():
+            group, _, name = key.partition(".")
+            if group not in self.GROUPS or not name:
+                raise ParameterError(f"unknown parameter '{key}'")
+            per_group.setdefault(group, {})[name] = value
+        changes = {}
+        for group, values in per_group.items():
+            current = getattr(self, group).to_mapping()
+            current.update(values)
+            changes[group] = self.GROUPS[group].from_mapping(current)
+        return dataclasses.replace(self, **changes)
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def read_params_file(path: str | Path) -> dict[str, Any]:
+    """Flat ``{name: value}`` of a ``ros__parameters`` YAML file.
+
+    Entries for every node (``/**``) come first; entries for named nodes
+    are merged on top in file order.  Keys outside the core's groups (node
+    options such as ``stale_timeout``) are kept: callers pick what they use.
+    """
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, Mapping):
+        raise ParameterError(f"{path}: not a ros__parameters YAML mapping")
+    flat: dict[str, Any] = {}
+    ordered = sorted(data.items(), key=lambda kv: kv[0] != "/**")
+    for node, body in ordered:
+        if not isinstance(body, Mapping) or "ros__parameters" not in body:
+            raise ParameterError(
+                f"{path}: entry '{node}' has no 'ros__parameters' mapping")
+        flat.update(_flatten(body["ros__parameters"] or {}))
+    return flat
+
+
+def load_config(path: str | Path | None = None,
+                overrides: Mapping[str, Any] | None = None) -> Config:
+    """The core :class:`Config` from a params file (default: the paper's)."""
+    path = Path(path) if path is not None else default_config_path()
+    flat = {k: v for k, v in read_params_file(path).items()
+            if k.partition(".")[0] in Config.GROUPS}
+    cfg = Config().with_overrides(flat)
+    if overrides:
+        cfg = cfg.with_overrides(overrides)
+    return cfg
+
+
+def config_dir() -> Path:
+    """``config/`` of the source tree, or ``share/carry_follower/config``."""
+    here = Path(__file__).resolve().parent
+    candidates = [here.parent / "config"]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(
+            Path(get_package_share_directory("carry_follower")) / "config")
+    except Exception:  # not installed in an ament prefix: source tree only
+        pass
+    for c in candidates:
+        if (c / "carry_follower.yaml").is_file():
+            return c
+    raise FileNotFoundError(
+        "carry_follower config directory not found (looked in "
+        + ", ".join(str(c) for c in candidates) + ")")
+
+
+def default_config_path() -> Path:
+    return config_dir() / "carry_follower.yaml"

@@ -1,0 +1,255 @@
+"""Closed-loop simulation of leader, follower plant and RHC controller.
+
+The leader executes a Twist profile (sampled every control period, as a
+Twist source publishing at the control rate would), the follower plant
+integrates eq. 5-6 with sub-steps, and the controller runs every ``T_s``
+with zero-order hold.  D is measured at every sub-step.
+
+Run headless::
+
+    python -m carry_follower.sim --scenario straight --dmin 0.4 --dmax 0.6 \\
+        --summary-json out.json --plots out/
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .controller import FollowerController, StepResult
+from .geometry import odometry_roundtrip
+from .leader import LeaderModel
+from .metrics import summarize
+from .model import DiffDriveModel, integrate_plant
+from .params import Config, RobotParams, load_config
+from .scenarios import Scenario, csv_scenario, load_scenario
+
+
+@dataclass
+class Trace:
+    """Everything a run produced, at control rate and at sub-step rate."""
+
+    ts: float
+    d_min: float
+    d_max: float
+    d_des: float
+    scenario: str
+    constraint_mode: str
+    # control rate (N)
+    t: list = field(default_factory=list)
+    leader_pose: list = field(default_factory=list)
+    leader_twist: list = field(default_factory=list)
+    follower_pose: list = field(default_factory=list)
+    follower_twist: list = field(default_factory=list)
+    torque: list = field(default_factory=list)
+    distance: list = field(default_factory=list)
+    v_ref: list = field(default_factory=list)
+    omega_ref: list = field(default_factory=list)
+    v_min: list = field(default_factory=list)
+    v_max: list = field(default_factory=list)
+    omega_min: list = field(default_factory=list)
+    omega_max: list = field(default_factory=list)
+    slack_max: list = field(default_factory=list)
+    success: list = field(default_factory=list)
+    source: list = field(default_factory=list)
+    status: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    solve_time_s: list = field(default_factory=list)
+    step_time_s: list = field(default_factory=list)
+    # sub-step rate (M)
+    t_sub: list = field(default_factory=list)
+    leader_xy_sub: list = field(default_factory=list)
+    follower_xy_sub: list = field(default_factory=list)
+    d_sub: list = field(default_factory=list)
+
+    def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
+        b = res.bounds
+        self.t.append(t)
+        self.leader_pose.append(np.array(lp))
+        self.leader_twist.append(np.array(lt))
+        self.follower_pose.append(np.array(fp))
+        self.follower_twist.append(np.array(ft))
+        self.torque.append(res.torque.copy())
+        self.distance.append(res.distance)
+        self.v_ref.append(res.reference.v)
+        self.omega_ref.append(res.reference.omega)
+        self.v_min.append(b.v_min)
+        self.v_max.append(b.v_max)
+        self.omega_min.append(b.omega_min)
+        self.omega_max.append(b.omega_max)
+        self.slack_max.append(res.slack_max)
+        self.success.append(res.success)
+        self.source.append(res.source)
+        self.status.append(res.status)
+        self.iterations.append(res.iterations)
+        self.solve_time_s.append(res.solve_time_s)
+        self.step_time_s.append(res.step_time_s)
+
+    def record_sub(self, t, lxy, fxy) -> None:
+        self.t_sub.append(t)
+        self.leader_xy_sub.append((float(lxy[0]), float(lxy[1])))
+        self.follower_xy_sub.append((float(fxy[0]), float(fxy[1])))
+        self.d_sub.append(math.hypot(lxy[0] - fxy[0], lxy[1] - fxy[1]))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.__dict__.items()
+                if isinstance(v, list)}
+
+    def summary(self) -> dict:
+        s = summarize(
+            self.t_sub, self.d_sub, self.d_min, self.d_max, self.d_des,
+            steps=len(self.t),
+            solver_failures=int(sum(not ok for ok in self.success)),
+            step_times_s=self.step_time_s, slack_max=self.slack_max,
+            fallbacks=int(sum(src != "qp" for src in self.source)))
+        s["scenario"] = self.scenario
+        s["constraint_mode"] = self.constraint_mode
+        return s
+
+
+def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
+             plant: RobotParams | None = None, progress=None) -> Trace:
+    """Run ``scenario`` closed loop.
+
+    ``plant`` lets the simulated robot differ from the controller's model
+    (model mismatch); by default both use ``cfg.robot``.
+    """
+    ctrl = FollowerController.from_config(cfg)
+    c = cfg.controller
+    plant_model = DiffDriveModel.from_params(plant or cfg.robot)
+    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
+    follower = np.array([*scenario.follower_start, 0.0, 0.0])
+    duration = scenario.duration if duration is None else float(duration)
+    n_steps = int(round(duration / c.ts))
+    n_sub = cfg.sim.substeps
+    trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
+                  scenario=scenario.name, constraint_mode=c.constraint_mode)
+    trace.record_sub(0.0, leader.pose, follower)
+    sub_leader = [None] * n_sub
+    for k in range(n_steps):
+        t = k * c.ts
+        cmd = scenario.profile.at(t)
+        lp = odometry_roundtrip(leader.pose)
+        fp = odometry_roundtrip(follower[:3])
+        lt, ft = leader.twist.copy(), follower[3:].copy()
+        res = ctrl.step(lp, lt, fp, ft)
+        trace.record_step(t, lp, lt, fp, ft, res)
+
+        def on_leader(i, _dt, pose):
+            sub_leader[i] = pose.copy()
+
+        def on_follower(i, _dt, state):
+            trace.record_sub(t + (i + 1) * c.ts / n_sub, sub_leader[i],
+                             state)
+
+        leader.advance(cmd, c.ts, n_sub, on_substep=on_leader)
+        follower = integrate_plant(plant_model, follower, res.torque, c.ts,
+                                   n_sub, on_substep=on_follower)
+        if progress is not None:
+            progress(k, n_steps, t, res)
+    return trace
+
+
+def _progress_printer(stream=sys.stderr, every_s: float = 2.0):
+    state = {"next": 0.0}
+
+    def cb(k, n, t, res):
+        if t + 1e-9 >= state["next"] or k == n - 1:
+            state["next"] += every_s
+            print(f"  t={t:6.2f}s  step {k + 1}/{n}  D={res.distance:.3f} m"
+                  f"  solver={res.status}", file=stream)
+    return cb
+
+
+def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
+    """Options shared by the simulator and the orchestrator."""
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--scenario", default="straight",
+                     help="scenario name from config/scenarios.yaml "
+                          "(straight, circle)")
+    src.add_argument("--leader-twist", metavar="FILE.csv",
+                     help="leader drive as CSV with header t,v,omega")
+    ap.add_argument("--dmin", type=float, help="D_min [m]")
+    ap.add_argument("--dmax", type=float, help="D_max [m]")
+    ap.add_argument("--ddes", type=float, help="D^d [m]")
+    ap.add_argument("--duration", type=float, help="run length [s]")
+    ap.add_argument("--params-file", metavar="YAML",
+                    help="ros__parameters file (default: "
+                         "config/carry_follower.yaml)")
+    ap.add_argument("--constraint-mode", choices=["paper", "none"],
+                    help="'none' is the unconstrained baseline")
+    ap.add_argument("--baseline", action="store_true",
+                    help="shorthand for --constraint-mode none")
+    ap.add_argument("--summary-json", metavar="PATH",
+                    help="write the run summary as JSON")
+    ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
+    ap.add_argument("--quiet", action="store_true", help="no progress")
+    return ap
+
+
+def config_from_args(args) -> Config:
+    over = {}
+    if args.dmin is not None:
+        over["controller.d_min"] = args.dmin
+    if args.dmax is not None:
+        over["controller.d_max"] = args.dmax
+    if args.ddes is not None:
+        over["controller.d_des"] = args.ddes
+    mode = "none" if args.baseline else args.constraint_mode
+    if mode is not None:
+        over["controller.constraint_mode"] = mode
+    return load_config(args.params_file, over)
+
+
+def scenario_from_args(args) -> Scenario:
+    if args.leader_twist:
+        return csv_scenario(args.leader_twist)
+    return load_scenario(args.scenario)
+
+
+def print_summary(summary: dict, stream=sys.stdout) -> None:
+    width = max(len(k) for k in summary)
+    for k, v in summary.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        print(f"  {k:<{width}}  {v}", file=stream)
+
+
+def main(argv=None) -> int:
+    args = build_arg_parser(
+        "python -m carry_follower.sim",
+        "Closed-loop simulation of the RHC follower (no ROS).").parse_args(
+        argv)
+    try:
+        cfg = config_from_args(args)
+        scenario = scenario_from_args(args)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    trace = simulate(cfg, scenario, args.duration,
+                     progress=None if args.quiet else _progress_printer())
+    summary = trace.summary()
+    print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "
+          f"{cfg.controller.d_max}], constraints "
+          f"{cfg.controller.constraint_mode}:")
+    print_summary(summary)
+    if args.summary_json:
+        Path(args.summary_json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.summary_json).write_text(json.dumps(summary, indent=2))
+    if args.plots:
+        from .plotting import plot_trace
+        for p in plot_trace(trace.arrays(), trace.summary(), args.plots,
+                            prefix=f"{scenario.name}_"):
+            print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

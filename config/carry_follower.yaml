@@ -1,0 +1,46 @@
+# carry_follower parameters, in the ros__parameters layout that
+# `--ros-args --params-file` takes.  The core reads the same file
+# (carry_follower.params.load_config): one source of truth.  The paper's
+# values are the defaults; values the paper leaves out are marked (*) and
+# explained in the README.
+/**:
+  ros__parameters:
+    robot:
+      mass: 4.0               # (*) kg
+      wheel_inertia: 0.005    # I_w, Table I
+      yaw_inertia: 0.05       # I_v, Table I
+      half_track: 0.1         # l [m], Table I
+      viscous_friction: 0.05  # c, Table I
+      wheel_radius: 0.05      # r [m], Table I
+      torque_min: -1.5        # (*) N m per wheel
+      torque_max: 1.5         # (*) N m per wheel
+      v_max: 1.0              # (*) m/s
+      omega_max: 3.0          # (*) rad/s
+    controller:
+      ts: 0.05                # (*) s
+      horizon: 10             # (*) steps
+      d_des: 0.5              # D^d [m]
+      d_min: 0.4              # D_min [m]
+      d_max: 0.6              # D_max [m]
+      k_rho: 1.5
+      k_alpha: 1.5
+      k_phi: -0.3
+      q_v: 100.0
+      q_omega: 10.0
+      r_right: 0.1
+      r_left: 0.1
+      constraint_mode: paper
+      reference_mode: paper
+      slack_weight_l1: 10000.0
+      slack_weight_l2: 100.0
+      eps_abs: 1.0e-6
+      eps_rel: 1.0e-6
+      max_iter: 4000
+      polish: true
+    leader:
+      v_max: 1.0
+      omega_max: 2.0
+      accel_max: 10.0
+      alpha_max: 20.0
+    sim:
+      substeps: 10

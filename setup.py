@@ -1,0 +1,38 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "carry_follower"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages",
+         ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="carry_follower maintainers",
+    maintainer_email="maintainers@carry-follower.dev",
+    description="Receding-horizon follower for cooperative carrying",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    entry_points={
+        "console_scripts": [
+            "leader_sim = carry_follower.nodes.leader_sim:main",
+            "follower_sim = carry_follower.nodes.follower_sim:main",
+            "follower_controller = carry_follower.nodes.follower_controller:main",
+            "twist_player = carry_follower.nodes.twist_player:main",
+            "recorder = carry_follower.nodes.recorder:main",
+            "run_scenario = carry_follower.tools.run_scenario:main",
+            "analyze_bag = carry_follower.tools.analyze_bag:main",
+            "replay_bag = carry_follower.tools.replay_bag:main",
+            "teleop_keyboard = carry_follower.tools.teleop_keyboard:main",
+            "reproduce = carry_follower.reproduce:main",
+        ],
+    },
+)
