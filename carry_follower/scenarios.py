@@ -49,9 +49,10 @@ class TwistProfile:
             raise ValueError("twist profile: times must be >= 0")
 
     def at(self, t: float) -> tuple[float, float]:
-        """The command in force at time ``t`` (zero before the first row)."""
+        """The command in force at time ``t``: zero before the first row and
+        from ``end`` on (the drive is over: the leader is told to stop)."""
         i = int(np.searchsorted(self.t, t + TIME_TOL, side="right")) - 1
-        if i < 0:
+        if i < 0 or t + TIME_TOL >= self.end:
             return 0.0, 0.0
         return float(self.v[i]), float(self.omega[i])
 

@@ -131,7 +131,9 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
                   scenario=scenario.name, constraint_mode=c.constraint_mode)
     trace.record_sub(0.0, leader.pose, follower)
-    sub_leader = [None] * n_sub
+    # Sub-steps on an integer-nanosecond grid, exactly as the simulator
+    # nodes advance in lockstep, so both produce the same numbers.
+    ts_ns = int(round(c.ts * 1e9))
     for k in range(n_steps):
         t = k * c.ts
         cmd = scenario.profile.at(t)
@@ -140,17 +142,15 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         lt, ft = leader.twist.copy(), follower[3:].copy()
         res = ctrl.step(lp, lt, fp, ft)
         trace.record_step(t, lp, lt, fp, ft, res)
-
-        def on_leader(i, _dt, pose):
-            sub_leader[i] = pose.copy()
-
-        def on_follower(i, _dt, state):
-            trace.record_sub(t + (i + 1) * c.ts / n_sub, sub_leader[i],
-                             state)
-
-        leader.advance(cmd, c.ts, n_sub, on_substep=on_leader)
-        follower = integrate_plant(plant_model, follower, res.torque, c.ts,
-                                   n_sub, on_substep=on_follower)
+        start = k * ts_ns
+        for i in range(n_sub):
+            t0 = start + (i * ts_ns) // n_sub
+            t1 = start + ((i + 1) * ts_ns) // n_sub
+            h = (t1 - t0) * 1e-9
+            leader.advance(cmd, h, 1)
+            follower = integrate_plant(plant_model, follower, res.torque, h,
+                                       1)
+            trace.record_sub(t1 * 1e-9, leader.pose, follower)
         if progress is not None:
             progress(k, n_steps, t, res)
     return trace

@@ -1,0 +1,281 @@
+"""``follower_controller``: the RHC follower (paper section IV).
+
+Subscribes to ``leader/odom`` and ``follower/odom``, runs the core's
+:class:`~carry_follower.controller.FollowerController` every ``T_s`` and
+publishes ``follower/wheel_torques`` (``std_msgs/Float64MultiArray`` in
+``wheel_joints`` order), a per-step status record on ``~/status`` (see
+:mod:`carry_follower.status`) and ``/diagnostics``.
+
+Safety: messages with NaN/Inf, a bad quaternion or the wrong frame are
+rejected (throttled warning, counted); states older than ``stale_timeout``
+make it brake (deadbeat brake on the follower's measured twist when only the
+leader is stale; zero torque when the follower's own state is stale) and
+report ERROR until fresh data returns; states stamped further than
+``future_tolerance`` ahead of the clock are rejected.  On shutdown it
+publishes zero torque.
+
+``lockstep: true`` replaces the timer by a data trigger: a step runs when
+the leader and follower states of the same sample instant ``k T_s`` are both
+in, which makes a simulation deterministic.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from .. import status as st
+from ..controller import FollowerController
+from ..params import (ControllerParams, ParameterError, RobotParams,
+                      check_band)
+from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
+                           torques_to_msg)
+from ..ros.params import declare_group, declare_plain
+from .follower_sim import declare_wheels
+
+BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
+
+
+class FollowerControllerNode(Node):
+
+    def __init__(self, **kwargs):
+        super().__init__("follower_controller", **kwargs)
+        robot = declare_group(self, RobotParams)
+        ctrl = declare_group(self, ControllerParams)
+        self.core = FollowerController(robot, ctrl)
+        self.joints, self.order = declare_wheels(self)
+        self.frame_id = declare_plain(
+            self, "frame_id", "odom", "fixed frame both odometries must use")
+        self.stale_timeout = declare_plain(
+            self, "stale_timeout", 0.5,
+            "brake when a state is older than this [s]", lo=0.0)
+        self.future_tolerance = declare_plain(
+            self, "future_tolerance", 0.1,
+            "reject states stamped further ahead of the clock [s]", lo=0.0)
+        self.lockstep = declare_plain(
+            self, "lockstep", False,
+            "step on synchronized inputs instead of a timer (simulation)")
+        diag_period = declare_plain(
+            self, "diagnostics_period", 0.5,
+            "period of /diagnostics [s] (also sent on a level change)",
+            lo=0.01)
+        self.ts_ns = int(round(ctrl.ts * 1e9))
+        self.diag_period_ns = int(diag_period * 1e9)
+        self.states: dict[str, tuple | None] = {"leader": None,
+                                                "follower": None}
+        self.rejected: dict[str, int] = {}
+        self.steps = 0
+        self.last_step_ns: int | None = None
+        self.last_result = None
+        self.level = st.OK
+        self.level_msg = "waiting for data"
+        self._last_diag_ns: int | None = None
+        self._last_level_sent = None
+        self.torque_pub = self.create_publisher(
+            Float64MultiArray, "follower/wheel_torques", 100)
+        self.status_pub = self.create_publisher(Float64MultiArray,
+                                                "~/status", 100)
+        self.diag_pub = self.create_publisher(DiagnosticArray,
+                                              "/diagnostics", 10)
+        self.create_subscription(Odometry, "leader/odom",
+                                 lambda m: self._on_odom("leader", m), 100)
+        self.create_subscription(Odometry, "follower/odom",
+                                 lambda m: self._on_odom("follower", m), 100)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        if not self.lockstep:
+            self.create_timer(ctrl.ts, self._on_timer)
+
+    # -- inputs -------------------------------------------------------------
+    def _reject(self, which: str, exc: Rejected) -> None:
+        key = f"{which}_{exc.reason}"
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        self.get_logger().warn(f"{which}/odom rejected: {exc}",
+                               throttle_duration_sec=1.0)
+
+    def _on_odom(self, which: str, msg: Odometry) -> None:
+        try:
+            stamp, pose, twist = odometry_to_state(msg, self.frame_id)
+        except Rejected as exc:
+            self._reject(which, exc)
+            return
+        if not self.lockstep:
+            now = self.get_clock().now().nanoseconds
+            if stamp - now > self.future_tolerance * 1e9:
+                self._reject(which, Rejected(
+                    "future_stamp", f"{(stamp - now) * 1e-9:.3f} s ahead"))
+                return
+        self.states[which] = (stamp, pose, twist)
+        if self.lockstep:
+            self._maybe_lockstep_step()
+
+    def _maybe_lockstep_step(self) -> None:
+        lead, foll = self.states["leader"], self.states["follower"]
+        if lead is None or foll is None or lead[0] != foll[0]:
+            return
+        stamp = lead[0]
+        if stamp % self.ts_ns != 0:
+            return
+        if self.last_step_ns is not None and stamp <= self.last_step_ns:
+            return
+        self.control_step(stamp)
+
+    def _on_timer(self) -> None:
+        self.control_step(self.get_clock().now().nanoseconds)
+
+    # -- the step -----------------------------------------------------------
+    def _fresh(self, which: str, now_ns: int) -> bool:
+        s = self.states[which]
+        return s is not None and now_ns - s[0] <= self.stale_timeout * 1e9
+
+    def control_step(self, now_ns: int) -> None:
+        self.last_step_ns = now_ns
+        self.steps += 1
+        c = self.core.ctrl
+        rec = {"stamp_s": now_ns * 1e-9, "d_min": c.d_min, "d_des": c.d_des,
+               "d_max": c.d_max}
+        foll_ok = self._fresh("follower", now_ns)
+        lead_ok = self._fresh("leader", now_ns)
+        if not foll_ok:
+            torque = np.zeros(2)
+            source, level = "stale_zero", st.ERROR
+            msg = "follower state stale or missing: zero torque"
+            self.core.brake(np.zeros(2))
+        elif not lead_ok:
+            _, _, ft = self.states["follower"]
+            torque = self.core.brake(ft)
+            source, level = "stale_brake", st.ERROR
+            msg = "leader state stale or missing: braking"
+            rec.update(v=ft[0], omega=ft[1])
+        else:
+            _, lp, lt = self.states["leader"]
+            _, fp, ft = self.states["follower"]
+            res = self.core.step(lp, lt, fp, ft)
+            self.last_result = res
+            torque, source = res.torque, res.source
+            rec.update(
+                distance=res.distance, v_ref=res.reference.v,
+                omega_ref=res.reference.omega, v_min=res.bounds.v_min,
+                v_max=res.bounds.v_max, omega_min=res.bounds.omega_min,
+                omega_max=res.bounds.omega_max, v=ft[0], omega=ft[1],
+                slack_max=res.slack_max if res.success else 0.0,
+                qp_success=float(res.success), qp_status_val=res.status_val,
+                iterations=res.iterations, solve_time_s=res.solve_time_s,
+                step_time_s=res.step_time_s)
+            level, msg = self._assess(res)
+        rec.update(torque_right=torque[0], torque_left=torque[1],
+                   source=st.SOURCE_CODE[source], level=level)
+        self.level, self.level_msg = level, msg
+        self.torque_pub.publish(torques_to_msg(torque, self.order))
+        self.status_pub.publish(_status_msg(st.encode(rec)))
+        self._maybe_diagnostics(now_ns)
+
+    def _assess(self, res) -> tuple[int, str]:
+        c = self.core.ctrl
+        if res.source == "brake":
+            return st.ERROR, f"QP failed ({res.status}): braking"
+        if res.source == "previous_plan":
+            return st.WARN, f"QP failed ({res.status}): previous plan"
+        if not c.d_min <= res.distance <= c.d_max:
+            return st.WARN, f"D = {res.distance:.3f} m outside band"
+        if res.slack_max > 1e-6:
+            return st.WARN, f"bounds softened (slack {res.slack_max:.3g})"
+        return st.OK, "following"
+
+    def _maybe_diagnostics(self, now_ns: int) -> None:
+        due = (self._last_diag_ns is None
+               or now_ns - self._last_diag_ns >= self.diag_period_ns
+               or self.level != self._last_level_sent)
+        if due:
+            self.publish_diagnostics(now_ns)
+
+    def publish_diagnostics(self, now_ns: int) -> None:
+        self._last_diag_ns = now_ns
+        self._last_level_sent = self.level
+        s = DiagnosticStatus(level=bytes([self.level]),
+                             name=f"{self.get_name()}: rhc follower",
+                             message=self.level_msg,
+                             hardware_id=self.get_fully_qualified_name())
+        c = self.core.ctrl
+        kv = {"band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
+              "steps": str(self.steps),
+              "constraint_mode": c.constraint_mode}
+        r = self.last_result
+        if r is not None:
+            kv.update(distance=f"{r.distance:.4f}", solver_status=r.status,
+                      iterations=str(r.iterations),
+                      slack_max=f"{r.slack_max:.3g}" if r.success else "-",
+                      step_time_us=f"{r.step_time_s * 1e6:.0f}",
+                      source=r.source)
+        for k, v in sorted(self.rejected.items()):
+            kv[f"rejected_{k}"] = str(v)
+        kv["rejected_total"] = str(sum(self.rejected.values()))
+        s.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+        arr = DiagnosticArray(status=[s])
+        arr.header.stamp = ns_to_stamp(now_ns)
+        self.diag_pub.publish(arr)
+
+    # -- parameters -----------------------------------------------------------
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        c = self.core.ctrl
+        band = {"controller.d_min": c.d_min, "controller.d_des": c.d_des,
+                "controller.d_max": c.d_max}
+        for p in params:
+            if p.name in band:
+                band[p.name] = float(p.value)
+        try:
+            check_band(band["controller.d_min"], band["controller.d_des"],
+                       band["controller.d_max"])
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if any(p.name in band for p in params):
+            self.core.set_band(band["controller.d_min"],
+                               band["controller.d_des"],
+                               band["controller.d_max"])
+        return SetParametersResult(successful=True)
+
+    def publish_zero(self) -> None:
+        self.torque_pub.publish(torques_to_msg(np.zeros(2), self.order))
+
+    def destroy_node(self):
+        try:
+            if rclpy.ok(context=self.context):
+                self.publish_zero()
+        finally:
+            return super().destroy_node()
+
+
+def _status_msg(values) -> Float64MultiArray:
+    m = Float64MultiArray(data=values)
+    m.layout.dim = [MultiArrayDimension(label=st.STATUS_LABEL,
+                                        size=len(values), stride=len(values))]
+    return m
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = FollowerControllerNode()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"follower_controller: bad parameter: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""``follower_sim``: the follower plant (paper eqs. 5-6).
+
+Takes wheel torques on ``follower/wheel_torques``
+(``std_msgs/Float64MultiArray``, one value per joint in the order of
+``wheel_joints``: the message ros2_control's effort command controllers
+take), saturates them to the motor limits, integrates the core's plant model
+and publishes ``follower/odom`` (``nav_msgs/Odometry``) and
+``follower/joint_states`` (``sensor_msgs/JointState``: wheel angles,
+velocities, applied efforts).  Zero torque when torques stop arriving for
+``torque_timeout``.
+
+The plant's ``robot.*`` parameters default to the controller's; set them
+differently (e.g. another params file for this node) to study model
+mismatch.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ..model import DiffDriveModel, integrate_plant, wheel_speeds
+from ..params import ParameterError, RobotParams
+from ..ros.convert import (Rejected, msg_to_torques, ns_to_stamp,
+                           state_to_odometry, wheel_order)
+from ..ros.params import declare_group, declare_plain
+from ..ros.simbase import SimNodeBase
+from ..scenarios import PAPER_FOLLOWER_START
+
+DEFAULT_JOINTS = ["left_wheel_joint", "right_wheel_joint"]
+
+
+def declare_wheels(node) -> tuple[list[str], tuple[int, int]]:
+    """The ``wheel_joints`` / ``left_wheel_joint`` / ``right_wheel_joint``
+    parameters shared by the plant and the controller."""
+    joints = list(declare_plain(
+        node, "wheel_joints", list(DEFAULT_JOINTS),
+        "joint names in the order of the torque message's values"))
+    left = declare_plain(node, "left_wheel_joint", DEFAULT_JOINTS[0],
+                         "name of the left wheel joint")
+    right = declare_plain(node, "right_wheel_joint", DEFAULT_JOINTS[1],
+                          "name of the right wheel joint")
+    try:
+        order = wheel_order(joints, left, right)
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
+    return joints, order
+
+
+class FollowerSim(SimNodeBase):
+
+    def __init__(self, **kwargs):
+        super().__init__("follower_sim", **kwargs)
+        self.robot = declare_group(self, RobotParams)
+        self.joints, self.order = declare_wheels(self)
+        self.torque_timeout = declare_plain(
+            self, "torque_timeout", 0.5,
+            "apply zero torque when no command arrived for this long [s]",
+            lo=0.0)
+        self.child_frame_id = declare_plain(
+            self, "child_frame_id", "follower/base_link",
+            "child frame of follower/odom")
+        start = declare_plain(self, "initial_pose",
+                              list(PAPER_FOLLOWER_START),
+                              "initial [x, y, yaw] in frame_id [m, m, rad]")
+        if len(start) != 3:
+            raise ParameterError(
+                f"initial_pose = {list(start)}: must have 3 values")
+        self.model = DiffDriveModel.from_params(self.robot)
+        self.state = np.array([*start, 0.0, 0.0])
+        self.wheel_angle = np.zeros(2)  # right, left [rad]
+        self.torque = np.zeros(2)       # [u_r, u_l] as received
+        self.torque_ns: int | None = None
+        self.torque_count = 0
+        self.rejected: dict[str, int] = {}
+        self.odom_pub = self.create_publisher(Odometry, "follower/odom", 100)
+        self.joint_pub = self.create_publisher(JointState,
+                                               "follower/joint_states", 100)
+        self.create_subscription(Float64MultiArray, "follower/wheel_torques",
+                                 self._on_torque, 100)
+
+    def _on_torque(self, msg: Float64MultiArray) -> None:
+        try:
+            u = msg_to_torques(msg, self.order)
+        except Rejected as exc:
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            self.get_logger().warn(f"wheel_torques rejected: {exc}",
+                                   throttle_duration_sec=1.0)
+            return
+        self.torque = u
+        self.torque_ns = self.now_ns
+        self.torque_count += 1
+
+    def applied_torque(self, at_ns: int) -> np.ndarray:
+        """Motor output: the last command, saturated; zero when stale."""
+        if (self.torque_ns is None
+                or at_ns - self.torque_ns > self.torque_timeout * 1e9):
+            return np.zeros(2)
+        return np.clip(self.torque, self.robot.torque_min,
+                       self.robot.torque_max)
+
+    def before_interval(self, start_ns: int, end_ns: int) -> None:
+        self._u = self.applied_torque(start_ns)
+
+    def integrate(self, duration_s: float) -> None:
+        w0 = np.array(wheel_speeds(self.robot, *self.state[3:]))
+        self.state = integrate_plant(self.model, self.state, self._u,
+                                     duration_s, 1)
+        w1 = np.array(wheel_speeds(self.robot, *self.state[3:]))
+        self.wheel_angle += 0.5 * duration_s * (w0 + w1)
+
+    def publish_state(self, stamp_ns: int) -> None:
+        self.odom_pub.publish(state_to_odometry(
+            stamp_ns, self.frame_id, self.child_frame_id, self.state[:3],
+            self.state[3:]))
+        js = JointState()
+        js.header.stamp = ns_to_stamp(stamp_ns)
+        js.name = list(self.joints)
+        rates = wheel_speeds(self.robot, *self.state[3:])
+        u = getattr(self, "_u", np.zeros(2))
+        pos, vel, eff = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
+        for k, idx in enumerate(self.order):  # k = 0 right, 1 left
+            pos[idx] = float(self.wheel_angle[k])
+            vel[idx] = float(rates[k])
+            eff[idx] = float(u[k])
+        js.position, js.velocity, js.effort = pos, vel, eff
+        self.joint_pub.publish(js)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = FollowerSim()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"follower_sim: bad parameter: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""``leader_sim``: the simulated leader robot.
+
+Takes ``leader/cmd_vel`` (``geometry_msgs/Twist``, or ``TwistStamped`` when
+``stamped`` is true), applies the velocity and acceleration limits of the
+``leader.*`` parameters and a command timeout (brakes to zero, within the
+limits, when commands stop, like diff_drive_controller's
+``cmd_vel_timeout``), integrates its pose, and publishes ``leader/odom``
+(``nav_msgs/Odometry``) and the Twist it is executing on ``leader/twist``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from geometry_msgs.msg import Twist, TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+
+from ..leader import LeaderModel
+from ..params import LeaderParams, ParameterError
+from ..ros.convert import (Rejected, cmd_to_twist, state_to_odometry,
+                           stamp_to_ns, twist_to_cmd)
+from ..ros.params import declare_group, declare_plain
+from ..ros.simbase import SimNodeBase
+from ..scenarios import PAPER_LEADER_START
+
+
+class LeaderSim(SimNodeBase):
+
+    def __init__(self, **kwargs):
+        super().__init__("leader_sim", **kwargs)
+        self.params = declare_group(self, LeaderParams)
+        self.stamped = declare_plain(
+            self, "stamped", False,
+            "take geometry_msgs/TwistStamped instead of Twist on cmd_vel")
+        self.cmd_timeout = declare_plain(
+            self, "cmd_timeout", 0.5,
+            "brake to zero when no command arrived for this long [s]",
+            lo=0.0)
+        self.child_frame_id = declare_plain(
+            self, "child_frame_id", "leader/base_link",
+            "child frame of leader/odom")
+        start = declare_plain(self, "initial_pose", list(PAPER_LEADER_START),
+                              "initial [x, y, yaw] in frame_id [m, m, rad]")
+        if len(start) != 3:
+            raise ParameterError(
+                f"initial_pose = {list(start)}: must have 3 values")
+        self.model = LeaderModel.at(self.params, start)
+        self.cmd = (0.0, 0.0)
+        self.cmd_ns: int | None = None
+        self.cmd_count = 0
+        self.rejected: dict[str, int] = {}
+        self.odom_pub = self.create_publisher(Odometry, "leader/odom", 100)
+        self.twist_pub = self.create_publisher(Twist, "leader/twist", 100)
+        if self.stamped:
+            self.create_subscription(TwistStamped, "leader/cmd_vel",
+                                     self._on_cmd_stamped, 100)
+        else:
+            self.create_subscription(Twist, "leader/cmd_vel", self._on_cmd,
+                                     100)
+
+    def _accept(self, twist: Twist) -> None:
+        try:
+            self.cmd = twist_to_cmd(twist)
+        except Rejected as exc:
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            self.get_logger().warn(f"cmd_vel rejected: {exc}",
+                                   throttle_duration_sec=1.0)
+            return
+        self.cmd_ns = self.now_ns
+        self.cmd_count += 1
+
+    def _on_cmd(self, msg: Twist) -> None:
+        self._accept(msg)
+
+    def _on_cmd_stamped(self, msg: TwistStamped) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if stamp and self.now_ns - stamp > self.cmd_timeout * 1e9:
+            self.rejected["stale"] = self.rejected.get("stale", 0) + 1
+            self.get_logger().warn("cmd_vel rejected: stale stamp",
+                                   throttle_duration_sec=1.0)
+            return
+        self._accept(msg.twist)
+
+    def active_cmd(self, at_ns: int) -> tuple[float, float]:
+        if self.cmd_ns is None or at_ns - self.cmd_ns > self.cmd_timeout * 1e9:
+            return 0.0, 0.0
+        return self.cmd
+
+    def before_interval(self, start_ns: int, end_ns: int) -> None:
+        self._interval_cmd = self.active_cmd(start_ns)
+
+    def integrate(self, duration_s: float) -> None:
+        self.model.advance(self._interval_cmd, duration_s, 1)
+
+    def publish_state(self, stamp_ns: int) -> None:
+        self.odom_pub.publish(state_to_odometry(
+            stamp_ns, self.frame_id, self.child_frame_id, self.model.pose,
+            self.model.twist))
+        self.twist_pub.publish(cmd_to_twist(*self.model.twist))
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = LeaderSim()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"leader_sim: bad parameter: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

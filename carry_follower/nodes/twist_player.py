@@ -1,0 +1,103 @@
+"""``twist_player``: publishes a leader drive on ``leader/cmd_vel``.
+
+The drive is a scenario of ``config/scenarios.yaml`` (``scenario``) or a
+CSV file with header ``t,v,omega`` (``csv``).  It stands in for a human with
+a joystick: ``teleop_twist_keyboard`` or any other Twist source can take its
+place.  Free-running it publishes at ``rate`` on the node clock, from the
+time of its first tick; in a lockstep run the orchestrator calls
+:meth:`TwistPlayer.publish_at` once per control instant.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from geometry_msgs.msg import Twist, TwistStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from ..params import ParameterError
+from ..ros.convert import cmd_to_twist, ns_to_stamp
+from ..ros.params import declare_plain
+from ..scenarios import TwistProfile, csv_scenario, load_scenario
+
+
+class TwistPlayer(Node):
+
+    def __init__(self, profile: TwistProfile | None = None, **kwargs):
+        super().__init__("twist_player", **kwargs)
+        name = declare_plain(self, "scenario", "straight",
+                             "scenario of config/scenarios.yaml to play")
+        csv = declare_plain(self, "csv", "",
+                            "CSV file t,v,omega to play instead")
+        self.stamped = declare_plain(self, "stamped", False,
+                                     "publish TwistStamped instead of Twist")
+        rate = declare_plain(self, "rate", 20.0,
+                             "publish rate when free-running [Hz]", lo=0.1)
+        self.lockstep = declare_plain(
+            self, "lockstep", False, "publish only when the orchestrator "
+            "calls publish_at (deterministic simulation)")
+        if profile is None:
+            try:
+                profile = (csv_scenario(csv) if csv
+                           else load_scenario(name)).profile
+            except (ValueError, OSError) as exc:
+                raise ParameterError(f"scenario/csv: {exc}") from None
+        self.profile = profile
+        self.t0_ns: int | None = None
+        self.published = 0
+        self.pub = self.create_publisher(
+            TwistStamped if self.stamped else Twist, "leader/cmd_vel", 100)
+        if not self.lockstep:
+            self.create_timer(1.0 / rate, self._on_timer)
+
+    @property
+    def finished(self) -> bool:
+        if self.t0_ns is None:
+            return False
+        elapsed = (self.get_clock().now().nanoseconds - self.t0_ns) * 1e-9
+        return elapsed >= self.profile.end
+
+    def publish_at(self, t_s: float, stamp_ns: int | None = None) -> None:
+        v, w = self.profile.at(t_s)
+        tw = cmd_to_twist(v, w)
+        if self.stamped:
+            msg = TwistStamped(twist=tw)
+            msg.header.stamp = ns_to_stamp(
+                stamp_ns if stamp_ns is not None
+                else self.get_clock().now().nanoseconds)
+            self.pub.publish(msg)
+        else:
+            self.pub.publish(tw)
+        self.published += 1
+
+    def _on_timer(self) -> None:
+        now = self.get_clock().now().nanoseconds
+        if self.t0_ns is None:
+            self.t0_ns = now
+        self.publish_at((now - self.t0_ns) * 1e-9, now)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = TwistPlayer()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"twist_player: bad parameter: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if rclpy.ok(context=node.context):
+                node.pub.publish(TwistStamped() if node.stamped else Twist())
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""Messages <-> arrays, with the input checks every node applies.
+
+A message that fails a check raises :class:`Rejected` with a short reason;
+the node logs a throttled warning, counts it by reason, and never passes it
+to the core.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
+from std_msgs.msg import Float64MultiArray
+
+from ..geometry import quaternion_to_yaw, yaw_to_quaternion
+
+#: A quaternion whose norm differs from 1 by more than this is rejected.
+QUAT_NORM_TOL = 1e-3
+
+
+class Rejected(ValueError):
+    """An input message failed a check; ``reason`` is a counter key."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def odometry_to_state(msg: Odometry, frame_id: str | None = None):
+    """``(stamp_ns, pose [x, y, yaw], twist [v, omega])`` of a checked
+    Odometry; the twist is read in the child frame (``linear.x``,
+    ``angular.z``), as diff_drive_controller publishes it."""
+    if frame_id is not None and msg.header.frame_id != frame_id:
+        raise Rejected("wrong_frame", f"frame_id '{msg.header.frame_id}', "
+                                      f"expected '{frame_id}'")
+    p = msg.pose.pose.position
+    q = msg.pose.pose.orientation
+    tw = msg.twist.twist
+    if not _finite(p.x, p.y, p.z, q.x, q.y, q.z, q.w, tw.linear.x,
+                   tw.linear.y, tw.angular.z):
+        raise Rejected("non_finite", "pose or twist has NaN/Inf")
+    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    if abs(norm - 1.0) > QUAT_NORM_TOL:
+        raise Rejected("bad_quaternion", f"|q| = {norm:.6g}")
+    yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
+    return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, yaw]),
+            np.array([tw.linear.x, tw.angular.z]))
+
+
+def state_to_odometry(stamp_ns: int, frame_id: str, child_frame_id: str,
+                      pose, twist) -> Odometry:
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    msg.pose.pose.position.x = float(pose[0])
+    msg.pose.pose.position.y = float(pose[1])
+    qx, qy, qz, qw = yaw_to_quaternion(float(pose[2]))
+    o = msg.pose.pose.orientation
+    o.x, o.y, o.z, o.w = qx, qy, qz, qw
+    msg.twist.twist.linear.x = float(twist[0])
+    msg.twist.twist.angular.z = float(twist[1])
+    return msg
+
+
+def twist_to_cmd(msg: Twist) -> tuple[float, float]:
+    if not _finite(msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x,
+                   msg.angular.y, msg.angular.z):
+        raise Rejected("non_finite", "Twist has NaN/Inf")
+    return float(msg.linear.x), float(msg.angular.z)
+
+
+def cmd_to_twist(v: float, omega: float) -> Twist:
+    t = Twist()
+    t.linear.x = float(v)
+    t.angular.z = float(omega)
+    return t
+
+
+def wheel_order(wheel_joints, left: str, right: str) -> tuple[int, int]:
+    """Indices of the right and left wheel in ``wheel_joints``."""
+    joints = list(wheel_joints)
+    for name in (left, right):
+        if joints.count(name) != 1:
+            raise ValueError(f"wheel_joints = {joints}: must name "
+                             f"'{name}' exactly once")
+    if len(joints) != 2:
+        raise ValueError(f"wheel_joints = {joints}: must have 2 joints")
+    return joints.index(right), joints.index(left)
+
+
+def torques_to_msg(u_rl, order: tuple[int, int]) -> Float64MultiArray:
+    """``[u_r, u_l]`` in the message's joint order."""
+    data = [0.0, 0.0]
+    data[order[0]] = float(u_rl[0])
+    data[order[1]] = float(u_rl[1])
+    return Float64MultiArray(data=data)
+
+
+def msg_to_torques(msg: Float64MultiArray, order: tuple[int, int]):
+    data = list(msg.data)
+    if len(data) != 2:
+        raise Rejected("wrong_length", f"{len(data)} values, expected 2")
+    if not _finite(*data):
+        raise Rejected("non_finite", "torque has NaN/Inf")
+    return np.array([data[order[0]], data[order[1]]])

@@ -1,0 +1,183 @@
+"""Deterministic lockstep simulation of the real nodes in one process.
+
+The nodes are the same classes ``ros2 run`` starts; here they are composed
+in one executor on simulated time.  A small clock node publishes ``/clock``
+and sequences each control period over the real topics:
+
+1. ``/clock`` = ``t_k``: the leader and follower simulators integrate
+   ``[t_{k-1}, t_k]`` in sub-steps and publish their states at every
+   sub-step (stamped with exact simulated times);
+2. the controller, triggered by the two states stamped ``t_k``, runs one
+   step and publishes torques (and its status);
+3. the Twist source publishes the leader command for ``t_k``;
+4. the coordinator waits until the plant holds the torques and the leader
+   holds the command, then moves to ``t_{k+1}``.
+
+Each wait is on the message having been *handled* by its node, so no
+message is lost, reordered or applied a step late, and the same scenario run
+twice gives identical results.  This mirrors the core simulator step for
+step (``carry_follower.sim.simulate``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+
+from ..params import Config
+from ..scenarios import Scenario
+from .convert import ns_to_stamp
+from .simbase import CLOCK_QOS
+
+#: A stage that does not complete within this wall time is an error.
+STAGE_TIMEOUT_S = 10.0
+
+
+class StageTimeout(RuntimeError):
+    pass
+
+
+def node_overrides(cfg: Config, extra: dict | None = None) -> list[Parameter]:
+    """Parameter overrides for every node from one :class:`Config`."""
+    values = dict(cfg.flat())
+    values.update(extra or {})
+    out = []
+    for k, v in values.items():
+        if isinstance(v, tuple):
+            v = list(v)
+        out.append(Parameter(k, value=v))
+    return out
+
+
+@dataclass
+class LockstepNodes:
+    clock: Node
+    leader: Node
+    follower: Node
+    controller: Node
+    twist: Node | None
+    extra: list = field(default_factory=list)
+
+    def all(self) -> list[Node]:
+        nodes = [self.clock, self.leader, self.follower, self.controller]
+        if self.twist is not None:
+            nodes.append(self.twist)
+        return nodes + list(self.extra)
+
+
+class LockstepRunner:
+    """Build the nodes, then :meth:`run` the scenario tick by tick."""
+
+    def __init__(self, cfg: Config, scenario: Scenario, context: Context,
+                 cli_args: list[str] | None = None,
+                 node_params: dict | None = None, extra_nodes=()):
+        from ..nodes.follower_controller import FollowerControllerNode
+        from ..nodes.follower_sim import FollowerSim
+        from ..nodes.leader_sim import LeaderSim
+        from ..nodes.twist_player import TwistPlayer
+
+        self.cfg = cfg
+        self.scenario = scenario
+        self.context = context
+        self.ts_ns = int(round(cfg.controller.ts * 1e9))
+        common = node_overrides(cfg, {"use_sim_time": True,
+                                      "lockstep": True})
+        node_params = node_params or {}
+
+        def params(name, extra):
+            more = dict(extra)
+            more.update(node_params.get(name, {}))
+            return common + [Parameter(k, value=v) for k, v in more.items()]
+
+        kw = {"context": context, "cli_args": cli_args}
+        clock = Node("lockstep_clock", context=context)
+        self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self.nodes = LockstepNodes(
+            clock=clock,
+            leader=LeaderSim(parameter_overrides=params(
+                "leader_sim",
+                {"initial_pose": list(scenario.leader_start)}), **kw),
+            follower=FollowerSim(parameter_overrides=params(
+                "follower_sim",
+                {"initial_pose": list(scenario.follower_start)}), **kw),
+            controller=FollowerControllerNode(
+                parameter_overrides=params("follower_controller", {}), **kw),
+            twist=TwistPlayer(profile=scenario.profile,
+                              parameter_overrides=params("twist_player", {}),
+                              **kw),
+        )
+        for make in extra_nodes:
+            self.nodes.extra.append(make(context))
+        self.executor = SingleThreadedExecutor(context=context)
+        for n in self.nodes.all():
+            self.executor.add_node(n)
+        self.tick = 0
+
+    # -- stepping -------------------------------------------------------------
+    def _wait(self, cond, what: str) -> None:
+        deadline = time.monotonic() + STAGE_TIMEOUT_S
+        while not cond():
+            if time.monotonic() > deadline:
+                raise StageTimeout(f"lockstep tick {self.tick}: timed out "
+                                   f"waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def publish_clock(self, t_ns: int) -> None:
+        self._clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+
+    def step(self) -> None:
+        """One control period: tick ``k`` at ``t_k = k T_s``."""
+        n = self.nodes
+        t_ns = self.tick * self.ts_ns
+        steps = n.controller.steps
+        torques = n.follower.torque_count
+        self.publish_clock(t_ns)
+        self._wait(lambda: n.leader.last_ns == t_ns, "leader_sim state")
+        self._wait(lambda: n.follower.last_ns == t_ns, "follower_sim state")
+        self._wait(lambda: n.controller.steps > steps
+                   and n.controller.last_step_ns == t_ns,
+                   "follower_controller step")
+        self._wait(lambda: n.follower.torque_count > torques,
+                   "follower_sim torque")
+        if n.twist is not None:
+            cmds = n.leader.cmd_count
+            n.twist.publish_at(t_ns * 1e-9)
+            self._wait(lambda: n.leader.cmd_count > cmds,
+                       "leader_sim command")
+        self.tick += 1
+
+    def run(self, duration: float | None = None, progress=None) -> int:
+        """Run ``duration`` seconds (default: the scenario's); returns the
+        number of control steps."""
+        duration = self.scenario.duration if duration is None else duration
+        n_steps = int(round(duration / self.cfg.controller.ts))
+        for k in range(n_steps):
+            self.step()
+            if progress is not None:
+                progress(k, n_steps)
+        # The final instant: the last period is integrated and seen by the
+        # controller; its step there has no period left to act in.
+        self.step()
+        return n_steps
+
+    def spin_until(self, cond, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def shutdown(self) -> None:
+        for n in self.nodes.all():
+            try:
+                self.executor.remove_node(n)
+            finally:
+                n.destroy_node()
+        self.executor.shutdown()

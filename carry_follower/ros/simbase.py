@@ -1,0 +1,111 @@
+"""Timing shared by the two simulator nodes (leader and follower plant).
+
+Two ways to advance simulated physics:
+
+* ``lockstep: false`` (default): a timer every sub-step period on the node's
+  clock (wall time, or ``/clock`` under ``use_sim_time``); each tick
+  integrates the time elapsed since the last one.
+* ``lockstep: true``: the node follows ``/clock`` messages directly; on each
+  new time it integrates the interval since the previous one in sub-steps of
+  ``controller.ts / sim.substeps`` and publishes the state at every
+  sub-step, stamped with its exact simulated time.  Nothing depends on
+  callback order or wall time, so a run is reproducible bit for bit.
+
+The sub-step period comes from the same parameters the core simulator uses
+(``controller.ts``, ``sim.substeps``), read from the shared params file.
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from ..params import ControllerParams, ParameterError, SimParams
+from .convert import stamp_to_ns
+from .params import declare_plain, declare_value
+
+#: QoS of the lockstep /clock: every tick must arrive.
+CLOCK_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+#: In free-running mode a gap longer than this many sub-steps is integrated
+#: with that many sub-steps at most (e.g. after the process was paused).
+MAX_CATCHUP_SUBSTEPS = 100
+
+
+class SimNodeBase(Node):
+    """Subclasses implement :meth:`integrate` and :meth:`publish_state`."""
+
+    def __init__(self, name: str, **kwargs):
+        super().__init__(name, **kwargs)
+        ts = declare_value(self, "controller.ts", ControllerParams().ts,
+                           _ro("control period T_s; with sim.substeps it "
+                               "sets the integration sub-step [s]"))
+        substeps = declare_value(self, "sim.substeps", SimParams().substeps,
+                                 _ro("integration sub-steps per T_s"))
+        if not ts > 0.0:
+            raise ParameterError(f"controller.ts = {ts}: must be > 0")
+        if substeps < 1:
+            raise ParameterError(f"sim.substeps = {substeps}: must be >= 1")
+        self.substep_ns = int(round(ts * 1e9 / substeps))
+        self.lockstep = declare_plain(
+            self, "lockstep", False,
+            "follow /clock messages exactly (deterministic simulation)")
+        self.frame_id = declare_plain(self, "frame_id", "odom",
+                                      "fixed world frame of the odometry")
+        self.last_ns: int | None = None
+        if self.lockstep:
+            self.create_subscription(Clock, "/clock", self._on_clock,
+                                     CLOCK_QOS)
+        else:
+            self.create_timer(self.substep_ns * 1e-9, self._on_timer)
+
+    @property
+    def now_ns(self) -> int:
+        """Simulated time of the current state (clock time if not begun)."""
+        if self.last_ns is not None:
+            return self.last_ns
+        return self.get_clock().now().nanoseconds
+
+    # -- subclass interface -------------------------------------------------
+    def integrate(self, duration_s: float) -> None:
+        raise NotImplementedError
+
+    def publish_state(self, stamp_ns: int) -> None:
+        raise NotImplementedError
+
+    def before_interval(self, start_ns: int, end_ns: int) -> None:
+        """Hook: called before integrating ``[start_ns, end_ns]``."""
+
+    # -- timing ---------------------------------------------------------------
+    def _advance_to(self, t_ns: int, publish_each: bool) -> None:
+        if self.last_ns is None:
+            self.last_ns = t_ns
+            self.publish_state(t_ns)
+            return
+        span = t_ns - self.last_ns
+        if span <= 0:
+            return
+        n = max(1, min(MAX_CATCHUP_SUBSTEPS,
+                       int(round(span / self.substep_ns))))
+        start = self.last_ns
+        self.before_interval(start, t_ns)
+        for i in range(n):
+            t0 = start + (i * span) // n
+            t1 = start + ((i + 1) * span) // n
+            self.integrate((t1 - t0) * 1e-9)
+            self.last_ns = t1
+            if publish_each or i == n - 1:
+                self.publish_state(t1)
+
+    def _on_clock(self, msg: Clock) -> None:
+        self._advance_to(stamp_to_ns(msg.clock), publish_each=True)
+
+    def _on_timer(self) -> None:
+        self._advance_to(self.get_clock().now().nanoseconds,
+                         publish_each=False)
+
+
+def _ro(description: str):
+    from rcl_interfaces.msg import ParameterDescriptor
+    return ParameterDescriptor(description=description, read_only=True)

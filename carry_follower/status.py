@@ -1,0 +1,46 @@
+"""The controller's per-step status record (ROS-free).
+
+``follower_controller`` publishes one record per control step as a
+``std_msgs/Float64MultiArray`` whose single layout dimension is labelled
+with the comma-separated field names below, so a bag is self-describing.
+Every value is finite (NaN is never published; a failed QP reports
+``qp_success = 0`` and zero slack).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+STATUS_FIELDS = (
+    "stamp_s", "distance", "d_min", "d_des", "d_max",
+    "v_ref", "omega_ref", "v_min", "v_max", "omega_min", "omega_max",
+    "v", "omega", "torque_right", "torque_left", "slack_max",
+    "qp_success", "qp_status_val", "iterations", "solve_time_s",
+    "step_time_s", "source", "level",
+)
+STATUS_LABEL = ",".join(STATUS_FIELDS)
+
+#: Where the published torque came from.
+SOURCES = ("qp", "previous_plan", "brake", "stale_brake", "stale_zero")
+SOURCE_CODE = {s: float(i) for i, s in enumerate(SOURCES)}
+
+#: diagnostic_msgs/DiagnosticStatus levels.
+OK, WARN, ERROR = 0, 1, 2
+
+
+def encode(values: dict) -> list[float]:
+    """A record from ``{field: value}``; missing fields are 0, NaN -> 0."""
+    out = []
+    for f in STATUS_FIELDS:
+        v = float(values.get(f, 0.0))
+        out.append(v if math.isfinite(v) else 0.0)
+    return out
+
+
+def decode_many(label: str, rows) -> dict[str, np.ndarray]:
+    """Column arrays from records published under ``label``."""
+    names = label.split(",")
+    a = np.asarray(rows, dtype=float).reshape(-1, len(names))
+    return {n: a[:, i] for i, n in enumerate(names)}
