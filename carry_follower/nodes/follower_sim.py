@@ -105,10 +105,8 @@ class FollowerSim(SimNodeBase):
         return np.clip(self.torque, self.robot.torque_min,
                        self.robot.torque_max)
 
-    def before_interval(self, start_ns: int, end_ns: int) -> None:
+    def integrate(self, start_ns: int, duration_s: float) -> None:
         self._u = self.applied_torque(start_ns)
-
-    def integrate(self, duration_s: float) -> None:
         w0 = np.array(wheel_speeds(self.robot, *self.state[3:]))
         self.state = integrate_plant(self.model, self.state, self._u,
                                      duration_s, 1)

@@ -88,11 +88,8 @@ class LeaderSim(SimNodeBase):
             return 0.0, 0.0
         return self.cmd
 
-    def before_interval(self, start_ns: int, end_ns: int) -> None:
-        self._interval_cmd = self.active_cmd(start_ns)
-
-    def integrate(self, duration_s: float) -> None:
-        self.model.advance(self._interval_cmd, duration_s, 1)
+    def integrate(self, start_ns: int, duration_s: float) -> None:
+        self.model.advance(self.active_cmd(start_ns), duration_s, 1)
 
     def publish_state(self, stamp_ns: int) -> None:
         self.odom_pub.publish(state_to_odometry(

@@ -68,14 +68,12 @@ class SimNodeBase(Node):
         return self.get_clock().now().nanoseconds
 
     # -- subclass interface -------------------------------------------------
-    def integrate(self, duration_s: float) -> None:
+    def integrate(self, start_ns: int, duration_s: float) -> None:
+        """Advance the state by one sub-step starting at ``start_ns``."""
         raise NotImplementedError
 
     def publish_state(self, stamp_ns: int) -> None:
         raise NotImplementedError
-
-    def before_interval(self, start_ns: int, end_ns: int) -> None:
-        """Hook: called before integrating ``[start_ns, end_ns]``."""
 
     # -- timing ---------------------------------------------------------------
     def _advance_to(self, t_ns: int, publish_each: bool) -> None:
@@ -89,11 +87,10 @@ class SimNodeBase(Node):
         n = max(1, min(MAX_CATCHUP_SUBSTEPS,
                        int(round(span / self.substep_ns))))
         start = self.last_ns
-        self.before_interval(start, t_ns)
         for i in range(n):
             t0 = start + (i * span) // n
             t1 = start + ((i + 1) * span) // n
-            self.integrate((t1 - t0) * 1e-9)
+            self.integrate(t0, (t1 - t0) * 1e-9)
             self.last_ns = t1
             if publish_each or i == n - 1:
                 self.publish_state(t1)

@@ -1,0 +1,410 @@
+"""The ROS nodes in-process: lockstep equivalence with the core, parameters,
+bad input, stale data and shutdown behaviour."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import Twist, TwistStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from carry_follower import status as st  # noqa: E402
+from carry_follower.model import deadbeat_brake  # noqa: E402
+from carry_follower.nodes.follower_controller import \
+    FollowerControllerNode  # noqa: E402
+from carry_follower.nodes.follower_sim import FollowerSim  # noqa: E402
+from carry_follower.nodes.leader_sim import LeaderSim  # noqa: E402
+from carry_follower.params import ParameterError, load_config  # noqa: E402
+from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
+                                        state_to_odometry)
+from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
+from carry_follower.ros.simbase import CLOCK_QOS  # noqa: E402
+from carry_follower.scenarios import load_scenario  # noqa: E402
+from carry_follower.sim import simulate  # noqa: E402
+
+from conftest import wait_for  # noqa: E402
+
+
+# -- lockstep against the core ------------------------------------------------
+
+def _lockstep_distances(ctx, cfg, scenario, duration=None):
+    runner = LockstepRunner(cfg, scenario, ctx)
+    ctrl = runner.nodes.controller
+    dist, torque = [], []
+    probe = Node("probe", context=ctx)
+    probe.create_subscription(
+        Float64MultiArray, "follower_controller/status",
+        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
+                                             [m.data])["distance"][0]), 1000)
+    probe.create_subscription(
+        Float64MultiArray, "follower/wheel_torques",
+        lambda m: torque.append(list(m.data)), 1000)
+    runner.executor.add_node(probe)
+    try:
+        n = runner.run(duration)
+        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
+        assert ctrl.rejected == {}
+    finally:
+        runner.executor.remove_node(probe)
+        probe.destroy_node()
+        runner.shutdown()
+    return n, np.array(dist[:n]), np.array(torque[:n])
+
+
+def test_lockstep_nodes_equal_core_simulator(ros_context):
+    cfg = load_config()
+    scenario = load_scenario("straight")
+    n, d_ros, u_ros = _lockstep_distances(ros_context, cfg, scenario)
+    trace = simulate(cfg, scenario)
+    d_core = np.array(trace.distance)
+    assert n == len(d_core) == 320
+    # Both run the same arithmetic on the same inputs: the traces agree to
+    # far better than the 1e-9 m the issue asks for.
+    np.testing.assert_allclose(d_ros, d_core, rtol=0, atol=1e-9)
+    # Torques arrive in wheel_joints order [left, right]; core is [r, l].
+    np.testing.assert_allclose(u_ros[:, ::-1], np.array(trace.torque),
+                               rtol=0, atol=1e-9)
+    assert d_ros.min() >= cfg.controller.d_min
+    assert d_ros.max() <= cfg.controller.d_max
+
+
+def test_lockstep_is_deterministic(ros_context):
+    cfg = load_config(overrides={"controller.d_min": 0.45,
+                                 "controller.d_max": 0.55})
+    scenario = load_scenario("circle")
+    _, d1, u1 = _lockstep_distances(ros_context, cfg, scenario, 3.0)
+    _, d2, u2 = _lockstep_distances(ros_context, cfg, scenario, 3.0)
+    assert np.array_equal(d1, d2) and np.array_equal(u1, u2)
+
+
+# -- parameters ---------------------------------------------------------------
+
+@pytest.mark.parametrize("overrides, needle", [
+    ({"controller.d_min": 0.7}, "controller.d_min"),
+    ({"controller.d_des": 0.9}, "controller.d_des"),
+    ({"controller.ts": 0.0}, "controller.ts"),
+    ({"controller.horizon": 0}, "controller.horizon"),
+    ({"controller.q_v": -1.0}, "controller.q_v"),
+    ({"controller.r_left": math.nan}, "controller.r_left"),
+    ({"robot.torque_min": 2.0}, "robot.torque_"),
+    ({"controller.constraint_mode": "magic"}, "controller.constraint_mode"),
+    ({"controller.d_min": 1}, "controller.d_min"),  # wrong type: integer
+    ({"wheel_joints": ["a", "b", "c"]}, "wheel_joints"),
+])
+def test_bad_parameters_fail_at_start_up(ros_context, overrides, needle):
+    params = [Parameter(k, value=v) for k, v in overrides.items()]
+    with pytest.raises(ParameterError) as err:
+        FollowerControllerNode(context=ros_context,
+                               parameter_overrides=params)
+    assert needle in str(err.value)
+
+
+def test_band_changes_at_run_time_are_validated_as_a_whole(ros_context):
+    node = FollowerControllerNode(context=ros_context)
+    try:
+        res = node.set_parameters([Parameter("controller.d_min", value=0.45),
+                                   Parameter("controller.d_max", value=0.55)])
+        assert all(r.successful for r in res)
+        assert (node.core.ctrl.d_min, node.core.ctrl.d_max) == (0.45, 0.55)
+        # d_max below d_des is refused and nothing changes.
+        res = node.set_parameters_atomically(
+            [Parameter("controller.d_max", value=0.48)])
+        assert not res.successful and "d_des" in res.reason
+        assert node.core.ctrl.d_max == 0.55
+        # Read-only parameters cannot change.
+        res = node.set_parameters([Parameter("controller.horizon", value=5)])
+        assert not res[0].successful
+        assert node.core.ctrl.horizon == 10
+    finally:
+        node.destroy_node()
+
+
+# -- a controller on a hand-driven clock --------------------------------------
+
+class Harness:
+    """The controller in timer mode under use_sim_time, with a test node
+    that owns /clock, publishes both odometries and records the outputs."""
+
+    def __init__(self, ctx, **params):
+        overrides = [Parameter("use_sim_time", value=True)]
+        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        self.ctrl = FollowerControllerNode(context=ctx,
+                                           parameter_overrides=overrides)
+        self.io = Node("harness", context=ctx)
+        self.clock_pub = self.io.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self.lead_pub = self.io.create_publisher(Odometry, "leader/odom", 10)
+        self.foll_pub = self.io.create_publisher(Odometry, "follower/odom",
+                                                 10)
+        self.torques, self.status, self.diags = [], [], []
+        self.io.create_subscription(Float64MultiArray,
+                                    "follower/wheel_torques",
+                                    lambda m: self.torques.append(
+                                        list(m.data)), 100)
+        self.io.create_subscription(
+            Float64MultiArray, "follower_controller/status",
+            lambda m: self.status.append(st.decode_many(
+                m.layout.dim[0].label, [m.data])), 100)
+        self.io.create_subscription(DiagnosticArray, "/diagnostics",
+                                    self.diags.append, 100)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.ctrl)
+        self.ex.add_node(self.io)
+        self.t_ns = 1_000_000_000
+
+    def clock(self, t_ns):
+        self.t_ns = t_ns
+        self.io.get_clock()  # the harness itself is on wall time
+        self.clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+        assert wait_for(lambda: self.ctrl.get_clock().now().nanoseconds
+                        == t_ns, self.ex)
+
+    def odom(self, which, stamp_ns, pose, twist, frame="odom"):
+        msg = state_to_odometry(stamp_ns, frame, f"{which}/base_link", pose,
+                                twist)
+        (self.lead_pub if which == "leader" else self.foll_pub).publish(msg)
+        return msg
+
+    def send(self, which, msg):
+        (self.lead_pub if which == "leader" else self.foll_pub).publish(msg)
+
+    def fresh_pair(self, stamp_ns=None):
+        s = self.t_ns if stamp_ns is None else stamp_ns
+        self.odom("leader", s, [1.0, 1.0, math.pi / 2], [0.5, 0.0])
+        self.odom("follower", s, [1.0, 0.5, math.pi / 2], [0.3, 0.1])
+
+    def run_for(self, seconds, feed=True):
+        """Advance the clock in 10 ms ticks, optionally feeding odometry."""
+        n0 = self.ctrl.steps
+        end = self.t_ns + int(seconds * 1e9)
+        while self.t_ns < end:
+            self.clock(self.t_ns + 10_000_000)
+            if feed:
+                self.fresh_pair()
+            for _ in range(3):
+                self.ex.spin_once(timeout_sec=0.005)
+        return self.ctrl.steps - n0
+
+    def close(self):
+        self.ex.remove_node(self.io)
+        self.io.destroy_node()
+        self.ex.remove_node(self.ctrl)
+        self.ctrl.destroy_node()
+        self.ex.shutdown()
+
+
+@pytest.fixture
+def harness(ros_context):
+    h = Harness(ros_context)
+    h.clock(h.t_ns)
+    yield h
+    h.close()
+
+
+def _all_finite(rows):
+    return all(np.all(np.isfinite(np.asarray(r, float))) for r in rows)
+
+
+def test_controller_follows_fresh_data(harness):
+    assert harness.run_for(0.5) >= 8
+    assert wait_for(lambda: len(harness.status) > 5, harness.ex)
+    last = harness.status[-1]
+    assert last["source"][0] == st.SOURCE_CODE["qp"]
+    assert last["level"][0] == st.OK
+    assert last["distance"][0] == pytest.approx(0.5)
+    assert _all_finite(harness.torques)
+
+
+@pytest.mark.parametrize("mutate, reason", [
+    (lambda m: setattr(m.pose.pose.position, "x", math.nan), "non_finite"),
+    (lambda m: setattr(m.twist.twist.angular, "z", math.inf), "non_finite"),
+    (lambda m: (setattr(m.pose.pose.orientation, "w", 0.0),
+                setattr(m.pose.pose.orientation, "z", 0.0)),
+     "bad_quaternion"),
+    (lambda m: setattr(m.pose.pose.orientation, "w", 2.0), "bad_quaternion"),
+    (lambda m: setattr(m.header, "frame_id", "map"), "wrong_frame"),
+])
+def test_bad_odometry_is_rejected_and_counted(harness, mutate, reason):
+    harness.run_for(0.2)
+    good_steps = harness.ctrl.steps
+    msg = state_to_odometry(harness.t_ns, "odom", "leader/base_link",
+                            [1.0, 1.0, 0.0], [0.5, 0.0])
+    mutate(msg)
+    harness.send("leader", msg)
+    key = f"leader_{reason}"
+    assert wait_for(lambda: harness.ctrl.rejected.get(key, 0) == 1,
+                    harness.ex)
+    harness.run_for(0.6)  # beyond one diagnostics_period
+    assert harness.ctrl.steps > good_steps
+    assert _all_finite(harness.torques)
+    assert _all_finite([list(s.values()) for s in harness.status])
+    # The counter reaches /diagnostics.
+    assert wait_for(lambda: any(
+        kv.key == f"rejected_{key}" and kv.value == "1"
+        for d in harness.diags for s in d.status for kv in s.values),
+        harness.ex)
+
+
+def test_future_stamped_state_is_rejected(harness):
+    harness.run_for(0.1)
+    harness.odom("follower", harness.t_ns + 2_000_000_000,
+                 [1.0, 0.5, 0.0], [0.0, 0.0])
+    assert wait_for(lambda: harness.ctrl.rejected.get(
+        "follower_future_stamp", 0) == 1, harness.ex)
+
+
+def test_stale_leader_brakes_then_recovers(harness):
+    harness.run_for(0.3)
+    # Only the follower keeps reporting: after stale_timeout (0.5 s) the
+    # controller brakes on the follower's measured twist and reports ERROR.
+    end = harness.t_ns + 800_000_000
+    while harness.t_ns < end:
+        harness.clock(harness.t_ns + 10_000_000)
+        harness.odom("follower", harness.t_ns, [1.0, 0.5, math.pi / 2],
+                     [0.3, 0.1])
+        harness.ex.spin_once(timeout_sec=0.005)
+    assert wait_for(lambda: harness.status and
+                    harness.status[-1]["source"][0]
+                    == st.SOURCE_CODE["stale_brake"], harness.ex)
+    s = harness.status[-1]
+    assert s["level"][0] == st.ERROR
+    c = harness.ctrl.core
+    expected = deadbeat_brake(c.ad, c.bd, np.array([0.3, 0.1]),
+                              c.robot.torque_min, c.robot.torque_max)
+    # Message order is wheel_joints = [left, right].
+    np.testing.assert_allclose(harness.torques[-1], expected[::-1],
+                               atol=1e-12)
+    assert np.abs(harness.torques[-1]).max() > 0.0  # a brake, not zero
+    assert wait_for(lambda: any(d.status[0].level == bytes([st.ERROR])
+                                for d in harness.diags), harness.ex)
+    # Fresh data returns: back to the QP.
+    harness.run_for(0.3)
+    assert wait_for(lambda: harness.status[-1]["source"][0]
+                    == st.SOURCE_CODE["qp"], harness.ex)
+
+
+def test_stale_follower_gives_zero_torque(harness):
+    harness.run_for(0.3)
+    end = harness.t_ns + 800_000_000
+    while harness.t_ns < end:
+        harness.clock(harness.t_ns + 10_000_000)
+        harness.odom("leader", harness.t_ns, [1.0, 1.0, 0.0], [0.5, 0.0])
+        harness.ex.spin_once(timeout_sec=0.005)
+    assert wait_for(lambda: harness.status[-1]["source"][0]
+                    == st.SOURCE_CODE["stale_zero"], harness.ex)
+    assert harness.torques[-1] == [0.0, 0.0]
+
+
+def test_shutdown_publishes_zero_torque(ros_context):
+    h = Harness(ros_context)
+    h.clock(h.t_ns)
+    h.run_for(0.3)
+    assert any(abs(x) > 0 for x in h.torques[-1])
+    h.ex.remove_node(h.ctrl)
+    sent = h.ctrl.steps
+    h.ctrl.destroy_node()
+    # Every step's torque and then one zero torque arrive, in order.
+    assert wait_for(lambda: len(h.torques) >= sent + 1, h.ex)
+    assert len(h.torques) == sent + 1
+    assert h.torques[-1] == [0.0, 0.0]
+    h.ex.remove_node(h.io)
+    h.io.destroy_node()
+    h.ex.shutdown()
+
+
+# -- the simulators -----------------------------------------------------------
+
+def _sim_harness(ctx, node):
+    io = Node("sim_io", context=ctx)
+    clock = io.create_publisher(Clock, "/clock", CLOCK_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(io)
+    return io, clock, ex
+
+
+def test_follower_sim_rejects_bad_torques_and_times_out(ros_context):
+    sim = FollowerSim(context=ros_context, parameter_overrides=[
+        Parameter("use_sim_time", value=True),
+        Parameter("lockstep", value=True)])
+    io, clock, ex = _sim_harness(ros_context, sim)
+    pub = io.create_publisher(Float64MultiArray, "follower/wheel_torques",
+                              10)
+    odoms = []
+    io.create_subscription(Odometry, "follower/odom", odoms.append, 1000)
+    try:
+        clock.publish(Clock(clock=ns_to_stamp(0)))
+        assert wait_for(lambda: sim.last_ns == 0, ex)
+        for bad, reason in (([1.0], "wrong_length"),
+                            ([1.0, 2.0, 3.0], "wrong_length"),
+                            ([math.nan, 0.0], "non_finite")):
+            pub.publish(Float64MultiArray(data=bad))
+            assert wait_for(lambda: sim.rejected.get(reason, 0) >= 1, ex)
+        assert sim.torque_count == 0
+        pub.publish(Float64MultiArray(data=[1.0, 1.0]))
+        assert wait_for(lambda: sim.torque_count == 1, ex)
+        # Held torque accelerates the robot ...
+        clock.publish(Clock(clock=ns_to_stamp(100_000_000)))
+        assert wait_for(lambda: sim.last_ns == 100_000_000, ex)
+        assert sim.state[3] > 0.1
+        # ... and is dropped after torque_timeout (0.5 s): friction only.
+        clock.publish(Clock(clock=ns_to_stamp(2_000_000_000)))
+        assert wait_for(lambda: sim.last_ns == 2_000_000_000, ex)
+        assert np.all(sim.applied_torque(sim.now_ns) == 0.0)
+        assert all(np.isfinite(o.pose.pose.position.x) for o in odoms)
+    finally:
+        ex.remove_node(io)
+        io.destroy_node()
+        ex.remove_node(sim)
+        sim.destroy_node()
+        ex.shutdown()
+
+
+@pytest.mark.parametrize("stamped", [False, True])
+def test_leader_sim_limits_and_command_timeout(ros_context, stamped):
+    sim = LeaderSim(context=ros_context, parameter_overrides=[
+        Parameter("use_sim_time", value=True),
+        Parameter("lockstep", value=True),
+        Parameter("stamped", value=stamped),
+        Parameter("leader.accel_max", value=1.0)])
+    io, clock, ex = _sim_harness(ros_context, sim)
+    pub = io.create_publisher(TwistStamped if stamped else Twist,
+                              "leader/cmd_vel", 10)
+    try:
+        clock.publish(Clock(clock=ns_to_stamp(0)))
+        assert wait_for(lambda: sim.last_ns == 0, ex)
+        tw = Twist()
+        tw.linear.x = 5.0  # above leader.v_max = 1.0
+        msg = TwistStamped(twist=tw) if stamped else tw
+        if stamped:
+            msg.header.stamp = ns_to_stamp(0)
+        pub.publish(msg)
+        assert wait_for(lambda: sim.cmd_count == 1, ex)
+        clock.publish(Clock(clock=ns_to_stamp(200_000_000)))
+        assert wait_for(lambda: sim.last_ns == 200_000_000, ex)
+        # Acceleration limit: 1 m/s^2 for 0.2 s.
+        assert sim.model.twist[0] == pytest.approx(0.2, abs=1e-9)
+        clock.publish(Clock(clock=ns_to_stamp(400_000_000)))
+        assert wait_for(lambda: sim.last_ns == 400_000_000, ex)
+        assert sim.model.twist[0] == pytest.approx(0.4, abs=1e-9)
+        # No command for more than cmd_timeout: brakes back to zero.
+        clock.publish(Clock(clock=ns_to_stamp(2_000_000_000)))
+        assert wait_for(lambda: sim.last_ns == 2_000_000_000, ex)
+        assert sim.model.twist[0] == 0.0
+    finally:
+        ex.remove_node(io)
+        io.destroy_node()
+        ex.remove_node(sim)
+        sim.destroy_node()
+        ex.shutdown()
