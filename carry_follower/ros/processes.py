@@ -1,0 +1,174 @@
+"""Nodes as processes: resolved through the ament index as ``ros2 run`` and
+launch_ros resolve them, started with their own ``--ros-args``, stopped
+cleanly, their output kept for error reports."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections import deque
+from contextlib import contextmanager
+from pathlib import Path
+
+PACKAGE = "carry_follower"
+SOURCE_ROOT = Path(__file__).resolve().parents[2]
+
+
+class NodeFailed(RuntimeError):
+    pass
+
+
+@contextmanager
+def _env_as(env: dict):
+    saved = os.environ.copy()
+    os.environ.clear()
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def _prepend(env: dict, var: str, value: str) -> None:
+    parts = [p for p in env.get(var, "").split(os.pathsep) if p]
+    if value not in parts:
+        parts.insert(0, value)
+    env[var] = os.pathsep.join(parts)
+
+
+def workspace_env(prefix: str | Path, base: dict | None = None) -> dict:
+    """The environment ``source <prefix>/../setup.sh`` gives for this
+    package: ``AMENT_PREFIX_PATH`` and ``PYTHONPATH`` from colcon's
+    ``package.dsv`` hooks."""
+    prefix = Path(prefix).resolve()
+    env = dict(os.environ if base is None else base)
+    _prepend(env, "AMENT_PREFIX_PATH", str(prefix))
+    share = prefix / "share" / PACKAGE
+    dsv = share / "package.dsv"
+    if dsv.is_file():
+        for line in dsv.read_text().splitlines():
+            kind, _, rest = line.partition(";")
+            if kind != "source" or not rest.endswith(".dsv"):
+                continue
+            hook = (prefix / rest).resolve() if not os.path.isabs(rest) \
+                else Path(rest)
+            if not hook.is_file():
+                continue
+            for h in hook.read_text().splitlines():
+                fields = h.split(";")
+                if len(fields) == 3 and fields[0].startswith("prepend"):
+                    path = fields[2]
+                    full = path if os.path.isabs(path) else str(prefix / path)
+                    _prepend(env, fields[1], full)
+    return env
+
+
+def default_prefix() -> Path | None:
+    """An ament prefix holding this package: from ``AMENT_PREFIX_PATH``, or
+    the ``install/`` that ``make setup`` builds."""
+    for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        if p and (Path(p) / "share/ament_index/resource_index/packages"
+                  / PACKAGE).is_file():
+            return Path(p)
+    local = SOURCE_ROOT / "install" / PACKAGE
+    if (local / "lib" / PACKAGE).is_dir():
+        return local
+    return None
+
+
+def resolve_executable(executable: str, env: dict,
+                       package: str = PACKAGE) -> Path:
+    """``<prefix>/lib/<package>/<executable>``, the way ros2run finds it."""
+    from ament_index_python.packages import (PackageNotFoundError,
+                                             get_package_prefix)
+    with _env_as(env):
+        try:
+            prefix = get_package_prefix(package)
+        except (PackageNotFoundError, OSError) as exc:
+            raise NodeFailed(f"package '{package}' not found in the ament "
+                             f"index ({exc}); run 'make setup' or "
+                             f"'colcon build'") from None
+    path = Path(prefix) / "lib" / package / executable
+    if not os.access(path, os.X_OK):
+        raise NodeFailed(f"executable '{executable}' not found at {path}")
+    return path
+
+
+class NodeProcess:
+    """One node in its own process, output to a log file."""
+
+    def __init__(self, name: str, executable: str, ros_args: list[str],
+                 env: dict, log_dir: Path):
+        self.name = name
+        self.path = resolve_executable(executable, env)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        self.cmd = [str(self.path), "--ros-args", "-r", f"__node:={name}",
+                    *ros_args]
+        self.proc = subprocess.Popen(
+            self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
+            stderr=subprocess.STDOUT, start_new_session=True)
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    @property
+    def returncode(self):
+        return self.proc.poll()
+
+    def tail(self, lines: int = 20) -> str:
+        self._log.flush()
+        try:
+            with open(self.log_path, "rb") as fh:
+                text = fh.read().decode(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(deque(text.splitlines(), maxlen=lines))
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGINT (the node's own clean shutdown), then SIGTERM, SIGKILL."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if not self.alive:
+                break
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        self._log.close()
+        return self.proc.poll()
+
+
+def stop_all(procs, timeout: float = 5.0) -> None:
+    """Stop in reverse start order."""
+    for p in reversed(list(procs)):
+        p.stop(timeout)
+
+
+def check_alive(procs) -> None:
+    for p in procs:
+        if not p.alive:
+            raise NodeFailed(
+                f"node '{p.name}' exited with code {p.returncode}; last "
+                f"output:\n{p.tail()}")
+
+
+def wait_until(cond, timeout_s: float, spin=None, procs=()) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        check_alive(procs)
+        if time.monotonic() > deadline:
+            return False
+        if spin is not None:
+            spin()
+        else:
+            time.sleep(0.02)
+    return True

@@ -1,0 +1,164 @@
+"""The ament package: colcon build into a temporary workspace, executables
+resolved as ros2run resolves them, nodes as separate processes."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+
+import pytest
+
+from carry_follower.ros.processes import (NodeProcess, resolve_executable,
+                                          stop_all, wait_until,
+                                          workspace_env)
+from carry_follower.tools.build_workspace import colcon_build
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+EXECUTABLES = ["leader_sim", "follower_sim", "follower_controller",
+               "twist_player", "recorder", "run_scenario", "analyze_bag",
+               "replay_bag", "teleop_keyboard", "reproduce"]
+
+
+@pytest.fixture(scope="session")
+def workspace(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws")
+    res = colcon_build(ws / "install", ws / "build", symlink=False,
+                       log_base=ws / "log")
+    assert res.returncode == 0, res.stdout + res.stderr
+    return ws / "install" / "carry_follower"
+
+
+def test_package_xml_is_valid_format_3():
+    from catkin_pkg.package import parse_package
+    pkg = parse_package("package.xml")
+    assert pkg.name == "carry_follower" and pkg.package_format == 3
+    assert pkg.get_build_type() == "ament_python"
+    deps = {d.name for d in pkg.exec_depends}
+    assert {"rclpy", "nav_msgs", "geometry_msgs", "std_msgs", "sensor_msgs",
+            "diagnostic_msgs", "rosgraph_msgs"} <= deps
+
+
+def test_colcon_installs_the_ament_layout(workspace):
+    assert (workspace / "share/ament_index/resource_index/packages"
+            / "carry_follower").is_file()
+    assert (workspace / "share/carry_follower/package.xml").is_file()
+    for cfg in ("carry_follower.yaml", "scenarios.yaml"):
+        assert (workspace / "share/carry_follower/config" / cfg).is_file()
+    env = workspace_env(workspace)
+    for exe in EXECUTABLES:
+        path = resolve_executable(exe, env)
+        assert path == workspace / "lib/carry_follower" / exe
+
+
+def _probe(ctx):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    node = Node("probe", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    return node, ex
+
+
+def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    env = workspace_env(workspace)
+    params = workspace / "share/carry_follower/config/carry_follower.yaml"
+    procs = [NodeProcess(n, n, ["--params-file", str(params)], env,
+                         tmp_path / "logs")
+             for n in ("leader_sim", "follower_controller")]
+    node, ex = _probe(ros_context)
+    odoms, diags = [], []
+    node.create_subscription(Odometry, "leader/odom", odoms.append, 100)
+    node.create_subscription(DiagnosticArray, "/diagnostics", diags.append,
+                             100)
+    try:
+        assert wait_until(lambda: odoms and diags, 20.0,
+                          spin=lambda: ex.spin_once(timeout_sec=0.05),
+                          procs=procs)
+        # No follower state: the controller reports ERROR (stale data).
+        assert diags[-1].status[0].level == b"\x02"
+        assert odoms[-1].header.frame_id == "odom"
+    finally:
+        stop_all(procs)
+        node.destroy_node()
+        ex.shutdown()
+    # SIGINT is a clean shutdown.
+    assert [p.returncode for p in procs] == [0, 0], [p.tail() for p in procs]
+
+
+def test_bad_parameter_exits_with_message(workspace):
+    env = workspace_env(workspace)
+    exe = resolve_executable("follower_controller", env)
+    res = subprocess.run([str(exe), "--ros-args", "-p",
+                          "controller.d_min:=0.7"], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "controller.d_min" in res.stderr and "0.7" in res.stderr
+
+
+def test_three_node_processes_on_wall_time_keep_the_band(workspace,
+                                                         ros_context,
+                                                         tmp_path):
+    """leader, plant and controller as separate processes on wall time; the
+    leader is driven over leader/cmd_vel by a separate Twist publisher
+    process once the follower loop is up."""
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Float64MultiArray
+
+    from carry_follower import status as st
+    env = workspace_env(workspace)
+    logs = tmp_path / "logs"
+    procs = [NodeProcess(n, n, [], env, logs)
+             for n in ("leader_sim", "follower_sim", "follower_controller")]
+    node, ex = _probe(ros_context)
+    lead, foll, status = {}, {}, []
+
+    def keep(store):
+        def cb(m):
+            store[m.header.stamp.sec * 10**9 + m.header.stamp.nanosec] = (
+                m.pose.pose.position.x, m.pose.pose.position.y)
+        return cb
+    node.create_subscription(Odometry, "leader/odom", keep(lead), 1000)
+    node.create_subscription(Odometry, "follower/odom", keep(foll), 1000)
+    node.create_subscription(
+        Float64MultiArray, "follower_controller/status",
+        lambda m: status.append(st.decode_many(m.layout.dim[0].label,
+                                               [m.data])), 1000)
+    spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
+    try:
+        # Up and connected: the controller steps on fresh data from both.
+        assert wait_until(lambda: status and status[-1]["source"][0]
+                          == st.SOURCE_CODE["qp"], 30.0, spin=spin,
+                          procs=procs), [p.tail() for p in procs]
+        lead.clear()
+        foll.clear()
+        procs.append(NodeProcess("twist_player", "twist_player",
+                                 ["-p", "scenario:=straight"], env, logs))
+        start = lambda: lead and max(v[1] for v in lead.values()) > 1.2  # noqa
+        assert wait_until(start, 20.0, spin=spin, procs=procs)
+        t_end = max(lead) + 6_000_000_000
+        assert wait_until(lambda: max(lead) >= t_end, 30.0, spin=spin,
+                          procs=procs)
+    finally:
+        stop_all(procs)
+        node.destroy_node()
+        ex.shutdown()
+    # D from the two odometries (each sim stamps with its own clock: pair
+    # each follower sample with the nearest leader sample in time).
+    ls = sorted(lead)
+    import bisect
+    d = []
+    for t, (fx, fy) in sorted(foll.items()):
+        i = bisect.bisect_left(ls, t)
+        cands = [ls[j] for j in (i - 1, i) if 0 <= j < len(ls)]
+        tl = min(cands, key=lambda c: abs(c - t))
+        if abs(tl - t) < 20_000_000:
+            lx, ly = lead[tl]
+            d.append(math.hypot(lx - fx, ly - fy))
+    assert len(d) > 200
+    pts = [lead[t] for t in ls]
+    travelled = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+    assert travelled > 2.0  # the leader really drove (6 s at up to 0.5 m/s)
+    assert 0.4 <= min(d) and max(d) <= 0.6, (min(d), max(d))
