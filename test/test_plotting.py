@@ -1,0 +1,180 @@
+"""carry_follower.plotting: files written, valid PNGs, missing keys skipped."""
+
+import subprocess
+import sys
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from carry_follower.params import load_config
+from carry_follower.plotting import FIGURES, plot_comparison, plot_trace
+from carry_follower.scenarios import load_scenario
+from carry_follower.sim import simulate
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SUB_KEYS = ("t_sub", "leader_xy_sub", "follower_xy_sub", "d_sub")
+
+
+def assert_png(path, min_w=400, min_h=300):
+    data = path.read_bytes()
+    assert data[:8] == PNG_SIGNATURE, f"{path} is not a PNG"
+    img = mpimg.imread(path)
+    h, w = img.shape[:2]
+    assert w >= min_w and h >= min_h, f"{path}: only {w}x{h} px"
+    assert np.ptp(img[..., :3]) > 0.1, f"{path} is blank"
+
+
+def _run(mode, duration):
+    cfg = load_config(overrides={"controller.d_min": 0.45,
+                                 "controller.d_max": 0.55,
+                                 "controller.constraint_mode": mode})
+    trace = simulate(cfg, load_scenario("straight"), duration=duration)
+    return trace.arrays(), trace.summary()
+
+
+@pytest.fixture(scope="module")
+def baseline_run():
+    # The baseline leaves the [0.45, 0.55] band after the first corner
+    # (about 6.8 s): the plots then have violations to highlight.
+    arrays, summary = _run("none", 8.0)
+    assert summary["violations"] > 0
+    return arrays, summary
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    return _run("paper", 8.0)
+
+
+def test_plot_trace_writes_every_figure(tmp_path, baseline_run):
+    arrays, summary = baseline_run
+    out = tmp_path / "new" / "dir"
+    paths = plot_trace(arrays, summary, out, prefix="straight_")
+    assert paths == [out / f"straight_{n}.png" for n in FIGURES]
+    for p in paths:
+        assert_png(p)
+
+
+def test_plot_trace_with_torque_limits_and_paper_mode(tmp_path, paper_run):
+    arrays, summary = paper_run
+    summary = dict(summary, torque_limits=[-1.5, 1.5])
+    paths = plot_trace(arrays, summary, tmp_path)
+    assert [p.name for p in paths] == [f"{n}.png" for n in FIGURES]
+    for p in paths:
+        assert_png(p)
+
+
+@pytest.mark.parametrize("drop, expected", [
+    (("step_time_s",), FIGURES),
+    (("step_time_s", "solve_time_s", "iterations"),
+     ("path", "distance", "velocity", "torque")),
+    (("torque",), ("path", "distance", "velocity", "solver")),
+    (("follower_twist",), ("path", "distance", "torque", "solver")),
+    (("v_ref", "omega_ref", "v_min", "v_max", "omega_min", "omega_max",
+      "leader_twist", "success", "source"), FIGURES),
+    # No sub-step arrays: path from the poses, D from 'distance'.
+    (SUB_KEYS, FIGURES),
+    (SUB_KEYS + ("leader_pose",), ("distance", "velocity", "torque",
+                                   "solver")),
+    (SUB_KEYS + ("distance",), ("path", "velocity", "torque", "solver")),
+])
+def test_plot_trace_skips_figures_whose_keys_are_missing(
+        tmp_path, baseline_run, drop, expected):
+    arrays, summary = baseline_run
+    arrays = {k: v for k, v in arrays.items() if k not in drop}
+    paths = plot_trace(arrays, summary, tmp_path, prefix="p_")
+    assert [p.name for p in paths] == [f"p_{n}.png" for n in expected]
+    for p in paths:
+        assert_png(p)
+
+
+def test_bag_like_dict(tmp_path, baseline_run):
+    """What a bag gives: poses, twists and torques at control rate only,
+    plain lists, no solver data, a summary without mode or scenario."""
+    arrays, summary = baseline_run
+    bag = {k: arrays[k].tolist() for k in
+           ("t", "leader_pose", "leader_twist", "follower_pose",
+            "follower_twist", "torque", "distance")}
+    summ = {"band": summary["band"], "d_des": summary["d_des"]}
+    paths = plot_trace(bag, summ, tmp_path)
+    assert [p.stem for p in paths] == ["path", "distance", "velocity",
+                                       "torque"]
+    for p in paths:
+        assert_png(p)
+
+
+def test_summary_without_band(tmp_path, baseline_run):
+    arrays, _ = baseline_run
+    paths = plot_trace(arrays, {}, tmp_path)
+    assert [p.stem for p in paths] == list(FIGURES)
+
+
+def test_nothing_to_plot(tmp_path):
+    assert plot_trace({}, {}, tmp_path) == []
+    empty = {"t": np.zeros(0), "distance": np.zeros(0),
+             "leader_pose": np.zeros((0, 3))}
+    assert plot_trace(empty, {"band": [0.4, 0.6]}, tmp_path) == []
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mismatched_lengths_skip_rather_than_crash(tmp_path, baseline_run):
+    arrays, summary = baseline_run
+    arrays = dict(arrays, torque=arrays["torque"][:-3],
+                  d_sub=arrays["d_sub"][:-1])
+    names = [p.stem for p in plot_trace(arrays, summary, tmp_path)]
+    assert "torque" not in names
+    assert "distance" in names  # falls back to the control-rate distance
+
+
+def test_plot_comparison(tmp_path, baseline_run, paper_run):
+    runs = [("paper", *paper_run), ("baseline", *baseline_run)]
+    p = plot_comparison(runs, tmp_path, "cmp")
+    assert p == tmp_path / "cmp.png"
+    assert_png(p)
+
+
+def test_plot_comparison_different_bands_and_unusable_runs(
+        tmp_path, baseline_run):
+    arrays, summary = baseline_run
+    wide = dict(summary, band=[0.4, 0.6])
+    runs = [("tight", arrays, summary), ("wide", arrays, wide),
+            ("no distance", {"t": arrays["t"]}, summary)]
+    p = plot_comparison(runs, tmp_path, "bands", title="two bands")
+    assert_png(p)
+    assert plot_comparison([("x", {}, {})], tmp_path, "none") is None
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_import_pulls_in_neither_ros_nor_pyplot():
+    code = ("import sys, carry_follower.plotting; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in "
+            "('rclpy', 'std_msgs', 'geometry_msgs') "
+            "or m == 'matplotlib.pyplot']; "
+            "assert not bad, bad; "
+            "import matplotlib; assert matplotlib.get_backend().lower() == "
+            "'agg', matplotlib.get_backend()")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_one_sample_and_nan_values(tmp_path, baseline_run):
+    """A bag cut to one message, and one with gaps (NaN): no warning (the
+    suite turns warnings into errors), no crash."""
+    arrays, summary = baseline_run
+    one = {k: v[:1] for k, v in arrays.items()}
+    assert [p.stem for p in plot_trace(one, summary, tmp_path / "one")] \
+        == list(FIGURES)
+    gaps = {k: (v.astype(float) if v.dtype.kind == "f" else v)
+            for k, v in arrays.items()}
+    for k in ("d_sub", "distance", "v_min", "omega_max", "solve_time_s"):
+        gaps[k] = gaps[k].copy()
+        gaps[k][5:40] = np.nan
+    gaps["leader_xy_sub"] = gaps["leader_xy_sub"].copy()
+    gaps["leader_xy_sub"][:50] = np.nan  # the first band mark has no centre
+    paths = plot_trace(gaps, summary, tmp_path / "gaps")
+    assert [p.stem for p in paths] == list(FIGURES)
+    for p in paths:
+        assert_png(p)
+    all_nan = dict(gaps, d_sub=np.full_like(gaps["d_sub"], np.nan))
+    assert "distance" in [p.stem for p in
+                          plot_trace(all_nan, summary, tmp_path / "nan")]
