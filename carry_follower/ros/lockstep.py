@@ -76,7 +76,11 @@ class LockstepRunner:
 
     def __init__(self, cfg: Config, scenario: Scenario, context: Context,
                  cli_args: list[str] | None = None,
-                 node_params: dict | None = None, extra_nodes=()):
+                 node_params: dict | None = None, extra_nodes=(),
+                 leader_records=None):
+        """``leader_records`` (from ``bag_leader.recorded_leader``) replace
+        the simulated leader and its Twist source by a recorded leader."""
+        from ..nodes.bag_leader import BagLeader
         from ..nodes.follower_controller import FollowerControllerNode
         from ..nodes.follower_sim import FollowerSim
         from ..nodes.leader_sim import LeaderSim
@@ -98,19 +102,23 @@ class LockstepRunner:
         kw = {"context": context, "cli_args": cli_args}
         clock = Node("lockstep_clock", context=context)
         self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
+        if leader_records is not None:
+            leader = BagLeader(leader_records, context=context)
+        else:
+            leader = LeaderSim(parameter_overrides=params(
+                "leader_sim", {"initial_pose": list(scenario.leader_start)}),
+                **kw)
         self.nodes = LockstepNodes(
             clock=clock,
-            leader=LeaderSim(parameter_overrides=params(
-                "leader_sim",
-                {"initial_pose": list(scenario.leader_start)}), **kw),
+            leader=leader,
             follower=FollowerSim(parameter_overrides=params(
                 "follower_sim",
                 {"initial_pose": list(scenario.follower_start)}), **kw),
             controller=FollowerControllerNode(
                 parameter_overrides=params("follower_controller", {}), **kw),
-            twist=TwistPlayer(profile=scenario.profile,
-                              parameter_overrides=params("twist_player", {}),
-                              **kw),
+            twist=None if leader_records is not None else TwistPlayer(
+                profile=scenario.profile,
+                parameter_overrides=params("twist_player", {}), **kw),
         )
         for make in extra_nodes:
             self.nodes.extra.append(make(context))

@@ -1,0 +1,144 @@
+"""Run data from message streams: the same arrays and summary as the core
+simulator's, from what the nodes published (ROS-free: callers decode).
+
+A live run (``run_scenario``) and a bag (``analyze_bag``) feed the same
+:class:`RunData`, so a bag's analysis equals the run's own summary.
+
+D is computed at every pair of leader/follower odometry samples with the
+same stamp (lockstep, and any run on a shared clock); samples of
+independent clocks are paired with the nearest one within half a sub-step.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+
+from .metrics import summarize
+from .status import SOURCES, decode_many
+
+
+class RunData:
+
+    def __init__(self):
+        self.leader: dict[int, tuple] = {}    # stamp_ns -> (pose, twist)
+        self.follower: dict[int, tuple] = {}
+        self.status_label: str | None = None
+        self.status_rows: list[list[float]] = []
+
+    # -- feeding ------------------------------------------------------------
+    def add_odom(self, which: str, stamp_ns: int, pose, twist) -> None:
+        store = self.leader if which == "leader" else self.follower
+        store[int(stamp_ns)] = (tuple(map(float, pose)),
+                                tuple(map(float, twist)))
+
+    def add_status(self, label: str, data) -> None:
+        if self.status_label is None:
+            self.status_label = label
+        elif label != self.status_label:
+            raise ValueError("status records with different layouts")
+        self.status_rows.append([float(x) for x in data])
+
+    # -- results ------------------------------------------------------------
+    def pairs(self) -> list[tuple[int, int]]:
+        """(leader stamp, follower stamp) pairs at which D is measured."""
+        if not self.leader or not self.follower:
+            return []
+        ls = sorted(self.leader)
+        fs = sorted(self.follower)
+        exact = [(t, t) for t in fs if t in self.leader]
+        if len(exact) >= 0.9 * len(fs):
+            return exact
+        period = float(np.median(np.diff(fs))) if len(fs) > 1 else 0.0
+        tol = 0.5 * period
+        out = []
+        for t in fs:
+            i = bisect.bisect_left(ls, t)
+            best = min((ls[j] for j in (i - 1, i) if 0 <= j < len(ls)),
+                       key=lambda c: abs(c - t))
+            if abs(best - t) <= tol:
+                out.append((best, t))
+        return out
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        pairs = self.pairs()
+        if not pairs:
+            raise ValueError("no leader/follower odometry pairs to analyse")
+        t0 = pairs[0][1]
+        t_sub = np.array([(f - t0) * 1e-9 for _, f in pairs])
+        lxy = np.array([self.leader[lt][0][:2] for lt, _ in pairs])
+        fxy = np.array([self.follower[ft][0][:2] for _, ft in pairs])
+        out = {"t_sub": t_sub, "leader_xy_sub": lxy, "follower_xy_sub": fxy,
+               "d_sub": np.hypot(*(lxy - fxy).T)}
+        if self.status_rows:
+            cols = decode_many(self.status_label, self.status_rows)
+            end_s = pairs[-1][1] * 1e-9
+            # A step at the last recorded instant had no period to act in.
+            keep = cols["stamp_s"] < end_s - 1e-9
+            cols = {k: v[keep] for k, v in cols.items()}
+            stamps = np.round(cols["stamp_s"] * 1e9).astype(np.int64)
+            out["t"] = (stamps - t0) * 1e-9
+            for k in ("distance", "v_ref", "omega_ref", "v_min", "v_max",
+                      "omega_min", "omega_max", "slack_max", "iterations",
+                      "solve_time_s", "step_time_s"):
+                out[k] = cols[k]
+            out["torque"] = np.column_stack([cols["torque_right"],
+                                             cols["torque_left"]])
+            out["follower_twist"] = np.column_stack([cols["v"],
+                                                     cols["omega"]])
+            out["success"] = cols["qp_success"] > 0.5
+            out["source"] = np.array([SOURCES[int(s)] for s in
+                                      cols["source"]])
+            out["level"] = cols["level"]
+            out["band_d_min"] = cols["d_min"]
+            out["band_d_max"] = cols["d_max"]
+            out["band_d_des"] = cols["d_des"]
+            out["leader_pose"] = np.array([self._near(self.leader, s)[0]
+                                           for s in stamps])
+            out["follower_pose"] = np.array([self._near(self.follower, s)[0]
+                                             for s in stamps])
+            out["leader_twist"] = np.array([self._near(self.leader, s)[1]
+                                            for s in stamps])
+        return out
+
+    @staticmethod
+    def _near(store: dict, stamp: int):
+        if stamp in store:
+            return store[stamp]
+        keys = sorted(store)
+        i = bisect.bisect_left(keys, stamp)
+        best = min((keys[j] for j in (i - 1, i) if 0 <= j < len(keys)),
+                   key=lambda c: abs(c - stamp))
+        return store[best]
+
+    def summary(self, d_min=None, d_max=None, d_des=None) -> dict:
+        """The run summary (band from the controller's status records unless
+        given)."""
+        a = self.arrays()
+        if "t" in a and len(a["t"]):
+            d_min = a["band_d_min"][0] if d_min is None else d_min
+            d_max = a["band_d_max"][0] if d_max is None else d_max
+            d_des = a["band_d_des"][0] if d_des is None else d_des
+        if d_min is None or d_max is None or d_des is None:
+            raise ValueError("no controller status: give the band")
+        n = len(a.get("t", []))
+        success = a.get("success", np.zeros(0, bool))
+        source = a.get("source", np.zeros(0, str))
+        ran_qp = np.isin(source, ("qp", "previous_plan", "brake"))
+        return summarize(
+            a["t_sub"], a["d_sub"], float(d_min), float(d_max),
+            float(d_des), steps=n,
+            solver_failures=int(np.sum(ran_qp & ~success)),
+            step_times_s=a.get("step_time_s", np.zeros(0))[ran_qp]
+            if n else [],
+            slack_max=a.get("slack_max"),
+            fallbacks=int(np.sum(source != "qp")))
+
+
+def margin(d: float, d_min: float, d_max: float) -> float:
+    """Distance to the nearer band edge (negative outside the band)."""
+    if not math.isfinite(d):
+        return math.nan
+    return min(d - d_min, d_max - d)

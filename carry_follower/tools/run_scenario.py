@@ -1,0 +1,438 @@
+"""``run_scenario``: the orchestrator (in place of a launch file).
+
+Starts the leader, the follower plant, the controller, a Twist source for
+the leader and the recorder; waits until every node is up and connected;
+runs; shuts everything down cleanly (zero torque, a complete bag); prints
+the summary table; exits non-zero naming the node when one dies.
+
+``--mode lockstep``: the real nodes composed in this process on simulated
+time, deterministic, as fast as the machine allows.
+``--mode realtime``: each node its own process on wall time, resolved
+through the ament index like ``ros2 run`` (build with ``make setup`` or
+``colcon build`` first).  ``--scenario teleop`` (realtime) lets whatever
+publishes on ``leader/cmd_vel`` drive the leader until Ctrl-C or
+``--duration``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from ..analysis import RunData, margin
+from ..params import Config, ParameterError
+from ..scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
+                         TwistProfile)
+from ..sim import (build_arg_parser, config_from_args, print_summary,
+                   scenario_from_args)
+
+#: The run's topics and types: what the recorder writes.
+TOPICS = {
+    "/leader/cmd_vel": "geometry_msgs/msg/Twist",
+    "/leader/odom": "nav_msgs/msg/Odometry",
+    "/leader/twist": "geometry_msgs/msg/Twist",
+    "/follower/odom": "nav_msgs/msg/Odometry",
+    "/follower/wheel_torques": "std_msgs/msg/Float64MultiArray",
+    "/follower/joint_states": "sensor_msgs/msg/JointState",
+    "/follower_controller/status": "std_msgs/msg/Float64MultiArray",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+CLOCK_TOPIC = {"/clock": "rosgraph_msgs/msg/Clock"}
+
+#: How long a realtime system may take to come up and connect.
+STARTUP_TIMEOUT_S = 30.0
+
+
+def topics_for(lockstep: bool, stamped: bool = False) -> dict[str, str]:
+    t = dict(TOPICS)
+    if stamped:
+        t["/leader/cmd_vel"] = "geometry_msgs/msg/TwistStamped"
+    if lockstep:
+        t.update(CLOCK_TOPIC)
+    return t
+
+
+def write_params_file(cfg: Config, path: Path) -> Path:
+    """The run's core parameters for every node, in ros__parameters form."""
+    nested: dict = {}
+    for key, value in cfg.flat().items():
+        group, _, name = key.partition(".")
+        nested.setdefault(group, {})[name] = (list(value)
+                                              if isinstance(value, tuple)
+                                              else value)
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": nested}},
+                                   sort_keys=False))
+    return path
+
+
+class Collector:
+    """Feeds a :class:`RunData` from the live topics and prints progress."""
+
+    def __init__(self, node, cfg: Config, progress_period_s: float,
+                 quiet: bool):
+        from nav_msgs.msg import Odometry
+        from std_msgs.msg import Float64MultiArray
+
+        from ..ros.convert import Rejected, odometry_to_state
+        self.data = RunData()
+        self.cfg = cfg
+        self.quiet = quiet
+        self.period_ns = int(progress_period_s * 1e9)
+        self.t0_ns: int | None = None
+        self.next_ns = 0
+        self.status_count = 0
+        self.last_stamp_ns: int | None = None
+        self.counts = {"/leader/odom": 0, "/follower/odom": 0,
+                       "/follower_controller/status": 0}
+
+        def odom(which):
+            def cb(msg):
+                self.counts[f"/{which}/odom"] += 1
+                try:
+                    stamp, pose, twist = odometry_to_state(msg)
+                except Rejected:
+                    return
+                self.data.add_odom(which, stamp, pose, twist)
+            return cb
+        node.create_subscription(Odometry, "leader/odom", odom("leader"),
+                                 1000)
+        node.create_subscription(Odometry, "follower/odom", odom("follower"),
+                                 1000)
+        node.create_subscription(Float64MultiArray,
+                                 "follower_controller/status",
+                                 self._on_status, 1000)
+
+    def _on_status(self, msg) -> None:
+        from ..status import decode_many
+        self.counts["/follower_controller/status"] += 1
+        label = msg.layout.dim[0].label if msg.layout.dim else ""
+        self.data.add_status(label, msg.data)
+        self.status_count += 1
+        row = decode_many(label, [msg.data])
+        stamp = int(round(row["stamp_s"][0] * 1e9))
+        self.last_stamp_ns = stamp
+        self.last_source = int(row["source"][0])
+        if self.t0_ns is None:
+            self.t0_ns = stamp
+        if not self.quiet and stamp - self.t0_ns >= self.next_ns:
+            self.next_ns += self.period_ns
+            d = row["distance"][0]
+            m = margin(d, row["d_min"][0], row["d_max"][0])
+            print(f"  t={(stamp - self.t0_ns) * 1e-9:7.2f}s  D={d:.3f} m  "
+                  f"band margin={m:+.3f} m  level={int(row['level'][0])}",
+                  file=sys.stderr, flush=True)
+
+
+def _finish(data: RunData, args, scenario_name: str, mode: str,
+            cfg: Config) -> dict:
+    summary = data.summary()
+    summary["scenario"] = scenario_name
+    summary["constraint_mode"] = cfg.controller.constraint_mode
+    summary["mode"] = mode
+    print(f"scenario {scenario_name} ({mode}), band "
+          f"[{summary['band'][0]}, {summary['band'][1]}], constraints "
+          f"{cfg.controller.constraint_mode}:")
+    print_summary(summary)
+    if args.summary_json:
+        p = Path(args.summary_json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(summary, indent=2))
+        print(f"summary written to {p}")
+    if args.plots:
+        from ..plotting import plot_trace
+        for p in plot_trace(data.arrays(), summary, args.plots,
+                            prefix=f"{scenario_name}_"):
+            print(f"wrote {p}")
+    return summary
+
+
+# -- lockstep -------------------------------------------------------------------
+
+def run_lockstep(args, cfg: Config, scenario: Scenario) -> int:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from ..ros.lockstep import LockstepRunner, StageTimeout
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=(
+        rclpy.signals.SignalHandlerOptions.NO))
+    runner = None
+    collector = None
+    recorder = None
+    interrupted = False
+    try:
+        def make_collector(context):
+            node = Node("run_scenario", context=context)
+            nonlocal collector
+            collector = Collector(node, cfg, args.progress_period,
+                                  args.quiet)
+            return node
+
+        extra = [make_collector]
+        if args.record:
+            def make_recorder(context):
+                from ..nodes.recorder import Recorder
+                topics = topics_for(True)
+                nonlocal recorder
+                recorder = Recorder(context=context, parameter_overrides=[
+                    Parameter("output", value=str(args.record)),
+                    Parameter("topics", value=list(topics)),
+                    Parameter("types", value=list(topics.values())),
+                    Parameter("use_sim_time", value=True)])
+                return recorder
+            extra.insert(0, make_recorder)
+        cli = (["--ros-args", "--params-file", args.params_file]
+               if args.params_file else None)
+        leader_records = getattr(args, "_leader_records", None)
+        runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
+                                extra_nodes=extra,
+                                leader_records=leader_records)
+        print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
+              f" s simulated", file=sys.stderr)
+        t0 = time.monotonic()
+        n = runner.run(args.duration)
+        wall = time.monotonic() - t0
+        runner.spin_until(lambda: collector.status_count >= n + 1, 5.0)
+        sim_s = n * cfg.controller.ts
+        print(f"lockstep: {n} steps, {sim_s:.2f} s simulated in "
+              f"{wall:.2f} s wall ({sim_s / wall:.1f}x real time)",
+              file=sys.stderr)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: shutting down", file=sys.stderr)
+    except StageTimeout as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if runner is not None:
+            if recorder is not None:
+                # Let the recorder take every message still in flight.
+                def caught_up():
+                    c = recorder.message_counts
+                    return all(c.get(t, 0) >= collector.counts[t]
+                               for t in collector.counts)
+                runner.spin_until(caught_up, 5.0)
+            runner.shutdown()
+        rclpy.try_shutdown(context=ctx)
+    if args.record:
+        print(f"bag written to {args.record}")
+    if collector is None or not collector.data.follower:
+        return 0 if interrupted else 1
+    _finish(collector.data, args, scenario.name, "lockstep", cfg)
+    return 0
+
+
+# -- realtime -------------------------------------------------------------------
+
+def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
+                                 default_prefix, stop_all, wait_until,
+                                 workspace_env)
+    prefix = default_prefix()
+    if prefix is None:
+        print("error: carry_follower is not built into an ament prefix; run "
+              "'make setup' (or colcon build and source install/setup.sh)",
+              file=sys.stderr)
+        return 2
+    env = workspace_env(prefix)
+    work = Path(tempfile.mkdtemp(prefix="carry_follower_run_"))
+    log_dir = Path(args.log_dir) if args.log_dir else work / "logs"
+    params = write_params_file(cfg, work / "params.yaml")
+    ros_args = []
+    if args.params_file:
+        ros_args += ["--params-file", str(Path(args.params_file).resolve())]
+    ros_args += ["--params-file", str(params)]
+    if scenario is not None:
+        leader_start = scenario.leader_start
+        follower_start = scenario.follower_start
+    else:
+        leader_start, follower_start = PAPER_LEADER_START, \
+            PAPER_FOLLOWER_START
+    procs: list = []
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=(
+        rclpy.signals.SignalHandlerOptions.NO))
+    node = Node("run_scenario", context=ctx)
+    collector = Collector(node, cfg, args.progress_period, args.quiet)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
+    code = 0
+    interrupted = False
+
+    def fmt(pose):
+        return "[" + ",".join(repr(float(x)) for x in pose) + "]"
+    try:
+        if args.record:
+            topics = topics_for(False, args.stamped)
+            procs.append(NodeProcess(
+                "recorder", "recorder",
+                ["-p", f"output:={Path(args.record).resolve()}",
+                 "-p", f"topics:=[{','.join(topics)}]",
+                 "-p", f"types:=[{','.join(topics.values())}]"],
+                env, log_dir))
+        procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
+            "-p", f"initial_pose:={fmt(leader_start)}",
+            "-p", f"stamped:={'true' if args.stamped else 'false'}"],
+            env, log_dir))
+        procs.append(NodeProcess("follower_sim", "follower_sim", ros_args + [
+            "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        procs.append(NodeProcess("follower_controller", "follower_controller",
+                                 ros_args, env, log_dir))
+        print("realtime: waiting for the nodes to come up and connect",
+              file=sys.stderr)
+
+        def connected():
+            names = set(node.get_node_names())
+            want = {p.name for p in procs}
+            return (want <= names and collector.status_count > 0
+                    and collector.last_source == 0)
+        if not wait_until(connected, STARTUP_TIMEOUT_S, spin=spin,
+                          procs=procs):
+            raise NodeFailed("the nodes did not connect within "
+                             f"{STARTUP_TIMEOUT_S:.0f} s; logs in {log_dir}")
+        if scenario is not None:
+            csv = work / "leader_twist.csv"
+            scenario.profile.to_csv(csv)
+            procs.append(NodeProcess("twist_player", "twist_player", [
+                "-p", f"csv:={csv}",
+                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
+                env, log_dir))
+            duration = args.duration or scenario.duration
+            print(f"realtime: driving the leader ({scenario.name}, "
+                  f"{duration:.1f} s)", file=sys.stderr)
+        else:
+            duration = args.duration
+            print("realtime: teleop: the leader obeys leader/cmd_vel"
+                  + (f" for {duration:.0f} s" if duration else
+                     " until Ctrl-C"), file=sys.stderr)
+        end = time.monotonic() + duration if duration else None
+        while end is None or time.monotonic() < end:
+            check_alive(procs)
+            spin()
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: shutting down", file=sys.stderr)
+    except NodeFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        # Twist source and controller first (they publish their stops),
+        # the recorder last so the bag holds them.
+        rec = [p for p in procs if p.name == "recorder"]
+        others = [p for p in procs if p.name != "recorder"]
+        stop_all(others)
+        t_stop = time.monotonic() + 0.5
+        while time.monotonic() < t_stop:
+            spin()
+        stop_all(rec)
+        for p in procs:
+            if p.returncode not in (0, None) and code == 0 \
+                    and not interrupted:
+                print(f"warning: {p.name} exited with {p.returncode}:\n"
+                      f"{p.tail()}", file=sys.stderr)
+        node.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown(context=ctx)
+    if args.record:
+        print(f"bag written to {args.record}")
+    if collector.data.follower and collector.data.status_rows:
+        _finish(collector.data, args,
+                scenario.name if scenario else "teleop", "realtime", cfg)
+    return code
+
+
+def build_parser():
+    ap = build_arg_parser(
+        "run_scenario", "Run the leader, follower plant and RHC controller "
+        "nodes on a scenario, record and summarise.")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"],
+                    default="lockstep")
+    ap.add_argument("--record", metavar="PATH",
+                    help="record every topic: a rosbag2 directory, or a "
+                         "bare .mcap file")
+    ap.add_argument("--leader-from-bag", metavar="BAG",
+                    help="(lockstep) drive a fresh plant and controller from "
+                         "the leader odometry recorded in BAG")
+    ap.add_argument("--stamped", action="store_true",
+                    help="leader/cmd_vel carries TwistStamped")
+    ap.add_argument("--progress-period", type=float, default=2.0,
+                    help="progress line every this many seconds [s]")
+    ap.add_argument("--log-dir", help="(realtime) node logs here")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        if args.scenario == "teleop":
+            if args.mode != "realtime":
+                raise ValueError("--scenario teleop needs --mode realtime")
+            scenario = None
+        elif args.leader_from_bag:
+            if args.mode != "lockstep":
+                raise ValueError("--leader-from-bag needs --mode lockstep")
+            scenario = _scenario_from_bag(args)
+        else:
+            scenario = scenario_from_args(args)
+    except (ValueError, OSError, ParameterError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.record:
+        Path(args.record).parent.mkdir(parents=True, exist_ok=True)
+        if Path(args.record).exists():
+            print(f"error: {args.record} exists; remove it or choose another "
+                  f"--record path", file=sys.stderr)
+            return 2
+    # A polite SIGTERM is a Ctrl-C: finish the bag.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if args.mode == "lockstep":
+        return run_lockstep(args, cfg, scenario)
+    return run_realtime(args, cfg, scenario)
+
+
+def _scenario_from_bag(args) -> Scenario:
+    """The recorded leader, with the follower starting where it did."""
+    from ..bag import BagReader, deserialize
+    from ..nodes.bag_leader import recorded_leader
+    from ..ros.convert import odometry_to_state
+    records = recorded_leader(args.leader_from_bag)
+    if not records:
+        raise ValueError(f"{args.leader_from_bag}: no leader odometry")
+    reader = BagReader(args.leader_from_bag)
+    first = next(iter(reader.messages(["/follower/odom"])), None)
+    lead0 = odometry_to_state(deserialize("nav_msgs/msg/Odometry",
+                                          records[0][2]))
+    follower_start = PAPER_FOLLOWER_START
+    if first is not None:
+        follower_start = tuple(odometry_to_state(
+            deserialize(first[1], first[3]))[1])
+    args._leader_records = records
+    end_s = (records[-1][0] - records[0][0]) * 1e-9
+    return Scenario(name=Path(args.leader_from_bag).stem,
+                    profile=TwistProfile(t=[0.0], v=[0.0], omega=[0.0],
+                                         end=end_s),
+                    leader_start=tuple(lead0[1]),
+                    follower_start=follower_start,
+                    description=f"leader recorded in {args.leader_from_bag}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
