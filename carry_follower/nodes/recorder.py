@@ -1,0 +1,398 @@
+"""``recorder``: write ROS 2 topics to an MCAP bag, as ``ros2 bag record`` would.
+
+ros2cli and rosbag2 are not available from PyPI, so this node does the part
+of ``ros2 bag record`` the project needs, with :class:`carry_follower.bag.BagWriter`:
+
+* ``topics`` empty: record every topic in the graph (hidden ones only with
+  ``include_hidden``), polling ``get_topic_names_and_types`` every
+  ``discovery_period`` seconds and subscribing to new topics;
+* ``topics`` given: record those; a parallel ``types`` array lets them be
+  subscribed before any publisher exists, otherwise each is subscribed once
+  it shows up in the graph.
+
+Messages are taken with ``raw=True`` and written as the CDR bytes that
+arrived (no re-serialization), with log time = this node's clock
+(``use_sim_time`` -> sim time) and publish time = the sender's source
+timestamp.  The requested QoS follows rosbag2's rule: reliable only if every
+publisher offers reliable, transient_local only if every publisher offers
+it, keep-last ``queue_depth``; with no publisher known yet, reliable/volatile
+(best-effort for ``/clock``), revised once publishers appear.
+
+Ctrl-C and SIGTERM shut the context down (rclpy's signal handlers, installed
+for both); ``main`` then destroys the node, which closes the bag, so the
+file gets its summary and ``metadata.yaml``.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+)
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.signals import SignalHandlerOptions
+
+from carry_follower.bag import (
+    BagWriter,
+    get_message_class,
+    msg_definition_text,
+    normalize_type_name,
+    qos_profile_dict,
+    qos_profiles_yaml,
+)
+from carry_follower.params import ParameterError
+
+#: Topics whose publishers are best-effort by convention; subscribed
+#: best-effort until the actual offers are known.
+BEST_EFFORT_BY_DEFAULT = frozenset({"/clock"})
+
+
+@dataclass(frozen=True)
+class RecorderSettings:
+    """The recorder's parameters, validated as a whole."""
+
+    output: str
+    topics: tuple[str, ...] = ()
+    types: tuple[str, ...] = ()
+    discovery_period: float = 0.5
+    queue_depth: int = 1000
+    include_hidden: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.output:
+            raise ParameterError("output = '': must name a .mcap file or a bag directory")
+        if self.types and len(self.types) != len(self.topics):
+            raise ParameterError(
+                f"types = {list(self.types)!r}: must be empty or have one entry per topic "
+                f"({len(self.topics)} topics)")
+        for topic in self.topics:
+            if not isinstance(topic, str) or not topic:
+                raise ParameterError(f"topics = {list(self.topics)!r}: entries must be "
+                                     "non-empty topic names")
+        for type_name in self.types:
+            if type_name:
+                try:
+                    normalize_type_name(type_name)
+                except ValueError as exc:
+                    raise ParameterError(f"types: {exc}") from None
+        if len(set(self.topics)) != len(self.topics):
+            raise ParameterError(f"topics = {list(self.topics)!r}: names must be unique")
+        if not 0.05 <= self.discovery_period <= 10.0:
+            raise ParameterError(
+                f"discovery_period = {self.discovery_period}: must be in [0.05, 10] s")
+        if not 1 <= self.queue_depth <= 100_000:
+            raise ParameterError(f"queue_depth = {self.queue_depth}: must be in [1, 100000]")
+
+    @property
+    def discover_all(self) -> bool:
+        return not self.topics
+
+
+def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
+    """A QoS profile (e.g. a publisher's offer) in rosbag2's YAML form."""
+    return qos_profile_dict(
+        history=qos.history, depth=qos.depth, reliability=qos.reliability,
+        durability=qos.durability, deadline_ns=qos.deadline.nanoseconds,
+        lifespan_ns=qos.lifespan.nanoseconds, liveliness=qos.liveliness,
+        liveliness_lease_duration_ns=qos.liveliness_lease_duration.nanoseconds,
+        avoid_ros_namespace_conventions=qos.avoid_ros_namespace_conventions)
+
+
+def request_qos(topic: str, offers: list[QoSProfile], depth: int) -> QoSProfile:
+    """The subscription QoS that matches every offer (rosbag2's adapt_request_to_offers)."""
+    if offers:
+        reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in offers)
+        latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offers)
+    else:
+        reliable = topic not in BEST_EFFORT_BY_DEFAULT
+        latched = False
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def is_hidden(topic: str) -> bool:
+    return any(part.startswith("_") for part in topic.split("/"))
+
+
+def default_output() -> str:
+    """``rosbag2_YYYY_MM_DD-HH_MM_SS``, the name ``ros2 bag record`` picks."""
+    return time.strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
+
+
+class _Recording:
+    """One recorded topic: its subscription and what is known of it."""
+
+    __slots__ = ("topic", "type_name", "subscription", "qos", "provisional", "in_bag")
+
+    def __init__(self, topic: str, type_name: str) -> None:
+        self.topic = topic
+        self.type_name = type_name
+        self.subscription = None
+        self.qos: QoSProfile | None = None
+        self.provisional = True     # subscribed before any publisher was known
+        self.in_bag = False         # schema/channel written
+
+
+class Recorder(Node):
+    """Record topics to an MCAP bag; see the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("recorder", **kwargs)
+        self.settings = self._read_parameters()
+        self._recordings: dict[str, _Recording] = {}
+        self._counts: dict[str, int] = {}
+        self._wanted: dict[str, str] = {}      # explicit topic -> type ('' = from graph)
+        self._failed: set[str] = set()
+        self._closed = False
+
+        for i, name in enumerate(self.settings.topics):
+            topic = self.resolve_topic_name(name)
+            self._wanted[topic] = self.settings.types[i] if self.settings.types else ""
+
+        self._writer = BagWriter(self.settings.output)
+        self.get_logger().info(
+            f"recording to {self._writer.path} "
+            + ("(all topics)" if self.settings.discover_all
+               else f"topics {sorted(self._wanted)}"))
+
+        for topic, type_name in self._wanted.items():
+            if type_name:
+                self._start(topic, normalize_type_name(type_name))
+        # Discovery runs on the steady clock: under use_sim_time a ROS-clock
+        # timer would not fire before the first /clock message.
+        self._discovery_timer = self.create_timer(
+            self.settings.discovery_period, self._discover,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._discover()
+
+    # -- parameters ------------------------------------------------------------
+
+    def _read_parameters(self) -> RecorderSettings:
+        def ro(description: str, **extra: Any) -> ParameterDescriptor:
+            return ParameterDescriptor(description=description, read_only=True, **extra)
+
+        output = self.declare_parameter(
+            "output", "", ro("Bag to write: a path ending in .mcap is a bare MCAP file, "
+                             "anything else a rosbag2 directory; '' = rosbag2_<date-time>"))
+        # String arrays are declared with dynamic typing only because rclpy
+        # types an empty list ('-p topics:=[]') as BYTE_ARRAY and would reject
+        # it; the value is checked to be a list of strings below.
+        topics = self.declare_parameter(
+            "topics", [], ro("Topics to record; empty = every topic in the graph",
+                             type=ParameterType.PARAMETER_STRING_ARRAY,
+                             dynamic_typing=True))
+        types = self.declare_parameter(
+            "types", [], ro("Message types parallel to 'topics' (pkg/msg/Type, '' = take "
+                            "it from the graph); lets a topic be subscribed before any "
+                            "publisher exists",
+                            type=ParameterType.PARAMETER_STRING_ARRAY,
+                            dynamic_typing=True))
+        period = self.declare_parameter(
+            "discovery_period", 0.5, ro(
+                "Seconds between graph polls for new topics and publishers",
+                floating_point_range=[FloatingPointRange(from_value=0.05, to_value=10.0)]))
+        depth = self.declare_parameter(
+            "queue_depth", 1000, ro(
+                "Subscription queue depth (keep last)",
+                integer_range=[IntegerRange(from_value=1, to_value=100_000, step=1)]))
+        hidden = self.declare_parameter(
+            "include_hidden", False, ro("Also record hidden topics (a name part "
+                                        "starting with '_') when discovering"))
+
+        def strings(param: Any) -> tuple[str, ...]:
+            value = param.value
+            if value is None:
+                return ()
+            if isinstance(value, str) or not all(isinstance(v, str) for v in value):
+                raise ParameterError(
+                    f"{param.name} = {value!r}: must be an array of strings")
+            return tuple(value)
+
+        return RecorderSettings(
+            output=output.value or default_output(), topics=strings(topics),
+            types=strings(types), discovery_period=float(period.value),
+            queue_depth=int(depth.value), include_hidden=bool(hidden.value))
+
+    # -- subscriptions -----------------------------------------------------------
+
+    def _offers(self, topic: str) -> list[QoSProfile]:
+        return [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+
+    def _start(self, topic: str, type_name: str) -> None:
+        """Subscribe to ``topic`` (idempotent)."""
+        if topic in self._recordings or topic in self._failed:
+            return
+        try:
+            msg_class = get_message_class(type_name)
+            msg_definition_text(type_name)   # fail now, not in the first callback
+        except (ImportError, LookupError, ValueError, AttributeError) as exc:
+            self._failed.add(topic)
+            self.get_logger().warning(f"not recording {topic} [{type_name}]: {exc}")
+            return
+        rec = _Recording(topic, type_name)
+        offers = self._offers(topic)
+        rec.provisional = not offers
+        self._recordings[topic] = rec
+        self._counts.setdefault(topic, 0)
+        self._subscribe(rec, msg_class, offers)
+        if offers:
+            self._add_to_bag(rec, offers)
+
+    def _subscribe(self, rec: _Recording, msg_class: type, offers: list[QoSProfile]) -> None:
+        rec.qos = request_qos(rec.topic, offers, self.settings.queue_depth)
+        rec.subscription = self.create_subscription(
+            msg_class, rec.topic, functools.partial(self._on_message, rec.topic),
+            rec.qos, raw=True)
+        self.get_logger().info(
+            f"subscribed to {rec.topic} [{rec.type_name}] "
+            f"{rec.qos.reliability.name.lower()}/{rec.qos.durability.name.lower()}"
+            + (" (no publisher yet)" if not offers else ""))
+
+    def _add_to_bag(self, rec: _Recording, offers: list[QoSProfile]) -> None:
+        if rec.in_bag:
+            return
+        offered = qos_profiles_yaml([qos_to_dict(q) for q in offers]) if offers else ""
+        self._writer.add_topic(rec.topic, rec.type_name, offered)
+        rec.in_bag = True
+
+    def _revise(self, rec: _Recording) -> None:
+        """A topic subscribed before its publishers were known: once they are,
+        re-subscribe if the first guess cannot match them (a best-effort
+        offer) or misses latched data (all offers transient_local, nothing
+        received yet)."""
+        offers = self._offers(rec.topic)
+        if not offers:
+            return
+        rec.provisional = False
+        wanted = request_qos(rec.topic, offers, self.settings.queue_depth)
+        incompatible = (rec.qos.reliability == ReliabilityPolicy.RELIABLE
+                        and wanted.reliability != ReliabilityPolicy.RELIABLE)
+        latched = (wanted.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                   and rec.qos.durability != DurabilityPolicy.TRANSIENT_LOCAL
+                   and self._counts.get(rec.topic, 0) == 0)
+        if incompatible or latched:
+            self.destroy_subscription(rec.subscription)
+            self._subscribe(rec, get_message_class(rec.type_name), offers)
+        if not rec.in_bag:
+            self._add_to_bag(rec, offers)
+
+    def _discover(self) -> None:
+        if self._closed:
+            return
+        for rec in list(self._recordings.values()):
+            if rec.provisional:
+                self._revise(rec)
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recordings or topic in self._failed or not types:
+                continue
+            if self.settings.discover_all:
+                if is_hidden(topic) and not self.settings.include_hidden:
+                    continue
+            elif topic not in self._wanted:
+                continue
+            if len(types) > 1:
+                self.get_logger().warning(
+                    f"{topic} has several types {types}; recording {types[0]}")
+            self._start(topic, normalize_type_name(types[0]))
+
+    # -- messages ----------------------------------------------------------------
+
+    def _on_message(self, topic: str, data: bytes, info: dict) -> None:
+        if self._closed:
+            return
+        rec = self._recordings[topic]
+        if not rec.in_bag:
+            # Subscribed before any publisher was known: the sender exists now.
+            self._add_to_bag(rec, self._offers(topic))
+        now = self.get_clock().now().nanoseconds
+        source = info.get("source_timestamp") if isinstance(info, dict) else None
+        self._writer.write(topic, data, now, publish_time_ns=source if source else now)
+        self._counts[topic] += 1
+
+    # -- state and shutdown ------------------------------------------------------
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        """Messages written so far, per topic (topics subscribed to, even at 0)."""
+        return dict(self._counts)
+
+    @property
+    def bag_path(self):
+        return self._writer.path
+
+    @property
+    def recorded_topics(self) -> dict[str, str]:
+        """Topic -> type of every topic subscribed to."""
+        return {t: r.type_name for t, r in self._recordings.items()}
+
+    def close(self) -> None:
+        """Stop recording and finish the bag (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._discovery_timer.cancel()
+        except Exception:  # noqa: BLE001 - context may already be shut down
+            pass
+        try:
+            # Topics subscribed to but never heard from are listed all the same.
+            for rec in self._recordings.values():
+                if not rec.in_bag:
+                    self._writer.add_topic(rec.topic, rec.type_name, "")
+                    rec.in_bag = True
+        finally:
+            self._writer.close()
+        text = (f"bag {self._writer.path} closed: {sum(self._counts.values())} messages "
+                f"{dict(sorted(self._counts.items()))}")
+        if self.context.ok():
+            self.get_logger().info(text)
+        else:
+            # After a signal the context is shut down and /rosout is gone.
+            print(f"[recorder] {text}", file=sys.stderr)
+
+    def destroy_node(self) -> None:
+        self.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    # SignalHandlerOptions.ALL: SIGINT *and* SIGTERM shut the context down, so
+    # spin() returns and the bag is closed in the finally block below.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    try:
+        node = Recorder()
+    except (ParameterError, OSError) as exc:
+        print(f"recorder: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,339 @@
+"""The recorder node, in-process and as a separate process.
+
+Bags are checked with the independent ``rosbags`` reader: every published
+message must be there with its topic, type and content.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ros_helpers import ros, ros_domain  # noqa: F401  (fixtures)
+
+import rclpy  # noqa: E402  (after ros_helpers, which imports it quietly)
+from rclpy.duration import Duration  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+
+from carry_follower.bag import BagReader, deserialize  # noqa: E402
+from carry_follower.nodes.recorder import Recorder  # noqa: E402
+from carry_follower.params import ParameterError  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+N = 25
+
+
+def odometry(i: int):
+    from nav_msgs.msg import Odometry
+
+    msg = Odometry()
+    msg.header.stamp.sec = 1000 + i
+    msg.header.frame_id = "odom"
+    msg.child_frame_id = "follower/base_link"
+    msg.pose.pose.position.x = 0.1 * i
+    msg.pose.pose.position.y = -0.05 * i
+    msg.pose.pose.orientation.w = 1.0
+    msg.twist.twist.linear.x = 0.3 + i
+    msg.pose.covariance[0] = float(i)
+    return msg
+
+
+def twist(i: int):
+    from geometry_msgs.msg import Twist
+
+    msg = Twist()
+    msg.linear.x = 0.02 * i
+    msg.angular.z = -0.01 * i
+    return msg
+
+
+def diagnostics(i: int):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    msg = DiagnosticArray()
+    msg.header.stamp.sec = i
+    msg.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name="follower_controller",
+                                   message=f"step {i}", hardware_id="sim",
+                                   values=[KeyValue(key="k", value=str(i))])]
+    return msg
+
+
+THREE_TOPICS = {
+    "/follower/odom": ("nav_msgs/msg/Odometry", odometry),
+    "/leader/cmd_vel": ("geometry_msgs/msg/Twist", twist),
+    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", diagnostics),
+}
+
+
+def rosbags_messages(path: Path):
+    """{topic: (type, [decoded messages in log-time order], [log times])} via rosbags."""
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, tuple[str, list, list]] = {}
+    with AnyReader([path]) as reader:
+        for conn in reader.connections:
+            out.setdefault(conn.topic, (conn.msgtype, [], []))
+        for conn, timestamp, raw in reader.messages():
+            out[conn.topic][1].append(reader.deserialize(raw, conn.msgtype))
+            out[conn.topic][2].append(timestamp)
+    return out
+
+
+def check_three_topics(path: Path) -> None:
+    got = rosbags_messages(path)
+    for topic, (type_name, make) in THREE_TOPICS.items():
+        msgtype, decoded, _ = got[topic]
+        assert msgtype == type_name
+        assert len(decoded) == N, f"{topic}: {len(decoded)} of {N} messages"
+        for i, msg in enumerate(decoded):
+            want = make(i)
+            if topic == "/follower/odom":
+                assert msg.header.stamp.sec == want.header.stamp.sec
+                assert msg.child_frame_id == want.child_frame_id
+                assert msg.pose.pose.position.x == want.pose.pose.position.x
+                assert msg.pose.pose.position.y == want.pose.pose.position.y
+                assert msg.twist.twist.linear.x == want.twist.twist.linear.x
+                assert msg.pose.covariance[0] == want.pose.covariance[0]
+            elif topic == "/leader/cmd_vel":
+                assert (msg.linear.x, msg.angular.z) == (want.linear.x, want.angular.z)
+            else:
+                (status,) = msg.status
+                assert status.message == want.status[0].message
+                assert status.values[0].value == want.status[0].values[0].value
+    # Our reader agrees, decoding with rclpy.
+    reader = BagReader(path)
+    assert reader.complete
+    for topic, (type_name, make) in THREE_TOPICS.items():
+        msgs = [deserialize(t, c) for _, t, _, c in reader.messages([topic])]
+        assert msgs == [make(i) for i in range(N)]
+
+
+def publish_three_topics(ros, pubs, *, acked: bool = True) -> None:
+    for i in range(N):
+        for topic, (_, make) in THREE_TOPICS.items():
+            pubs[topic].publish(make(i))
+        ros.spin_for(0.002)
+    if acked:
+        for pub in pubs.values():
+            assert pub.wait_for_all_acked(Duration(seconds=5.0))
+
+
+# --------------------------------------------------------------------------
+# In-process
+# --------------------------------------------------------------------------
+
+def test_records_three_named_topics_subscribed_before_publishers(ros, tmp_path):
+    out = tmp_path / "named"
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=list(THREE_TOPICS)),
+        Parameter("types", value=[t for t, _ in THREE_TOPICS.values()]),
+    ]))
+    # Subscribed at construction, before any publisher exists.
+    assert set(recorder.recorded_topics) == set(THREE_TOPICS)
+
+    talker = ros.add(Node("talker", context=ros.context))
+    pubs = {topic: talker.create_publisher(get_type(type_name), topic, 10)
+            for topic, (type_name, _) in THREE_TOPICS.items()}
+    assert ros.spin_until(lambda: all(p.get_subscription_count() == 1 for p in pubs.values()))
+    publish_three_topics(ros, pubs)
+    assert ros.spin_until(lambda: all(recorder.message_counts[t] == N for t in THREE_TOPICS))
+    ros.remove(recorder)   # destroy_node closes the bag
+
+    check_three_topics(out)
+    # Only the named topics were recorded, each with the publisher's offer.
+    reader = BagReader(out)
+    assert set(reader.topics()) == set(THREE_TOPICS)
+    import yaml
+    offered = yaml.safe_load(reader.qos_profiles("/leader/cmd_vel"))
+    assert [p["reliability"] for p in offered] == ["reliable"]
+    times = [t for _, _, t, _ in reader.messages()]
+    assert times == sorted(times) and times[0] > 0
+
+
+def get_type(type_name: str):
+    from carry_follower.bag import get_message_class
+
+    return get_message_class(type_name)
+
+
+def test_discovers_topics_and_matches_publisher_qos(ros, tmp_path):
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    talker = ros.add(Node("talker", context=ros.context))
+    clock_pub = talker.create_publisher(
+        Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    latched_pub = talker.create_publisher(
+        String, "/scenario/name", QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    joints_pub = talker.create_publisher(JointState, "/follower/joint_states", 10)
+    hidden_pub = talker.create_publisher(String, "/_internal/debug", 10)
+    latched_pub.publish(String(data="straight_line"))   # before the recorder exists
+
+    out = tmp_path / "all.mcap"
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(out)),
+        Parameter("discovery_period", value=0.1),
+    ]))
+    wanted = {"/clock", "/scenario/name", "/follower/joint_states"}
+    assert ros.spin_until(lambda: wanted <= set(recorder.recorded_topics))
+    assert ros.spin_until(lambda: all(p.get_subscription_count() == 1
+                                      for p in (clock_pub, latched_pub, joints_pub)))
+    for i in range(N):
+        clock_pub.publish(Clock(clock=rclpy.time.Time(seconds=i).to_msg()))
+        # Empty effort: the case whose in-process serialization rosbags rejects.
+        joints_pub.publish(JointState(name=["left_wheel_joint", "right_wheel_joint"],
+                                      position=[0.1 * i, 0.2 * i], velocity=[1.0, 2.0]))
+        hidden_pub.publish(String(data="not recorded"))
+        ros.spin_for(0.002)
+    counts = lambda: recorder.message_counts  # noqa: E731
+    assert ros.spin_until(lambda: counts().get("/follower/joint_states") == N
+                          and counts().get("/clock") == N
+                          and counts().get("/scenario/name") == 1)
+    assert "/_internal/debug" not in recorder.recorded_topics
+    ros.remove(recorder)
+
+    got = rosbags_messages(out)
+    assert got["/scenario/name"][0] == "std_msgs/msg/String"
+    assert [m.data for m in got["/scenario/name"][1]] == ["straight_line"]
+    assert [m.clock.sec for m in got["/clock"][1]] == list(range(N))
+    joints = got["/follower/joint_states"][1]
+    assert [list(m.position) for m in joints] == [[0.1 * i, 0.2 * i] for i in range(N)]
+    assert all(list(m.effort) == [] for m in joints)
+    assert "/_internal/debug" not in got
+
+    import yaml
+    reader = BagReader(out)
+    (clock_qos,) = yaml.safe_load(reader.qos_profiles("/clock"))
+    assert clock_qos["reliability"] == "best_effort"
+    (latched_qos,) = yaml.safe_load(reader.qos_profiles("/scenario/name"))
+    assert latched_qos["durability"] == "transient_local"
+
+
+def test_late_best_effort_publisher_is_matched(ros, tmp_path):
+    """A topic named with its type is subscribed reliable before anyone
+    publishes; when a best-effort publisher shows up the recorder switches."""
+    from std_msgs.msg import Float64MultiArray
+
+    out = tmp_path / "late"
+    topic = "/follower/wheel_torque_controller/commands"
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=[topic]),
+        Parameter("types", value=["std_msgs/msg/Float64MultiArray"]),
+        Parameter("discovery_period", value=0.1),
+    ]))
+    talker = ros.add(Node("talker", context=ros.context))
+    pub = talker.create_publisher(Float64MultiArray, topic,
+                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    assert ros.spin_until(lambda: pub.get_subscription_count() == 1)
+    for i in range(N):
+        pub.publish(Float64MultiArray(data=[float(i), -float(i)]))
+        ros.spin_for(0.005)
+    assert ros.spin_until(lambda: recorder.message_counts[topic] == N)
+    ros.remove(recorder)
+    got = rosbags_messages(out)
+    assert [list(m.data) for m in got[topic][1]] == [[float(i), -float(i)] for i in range(N)]
+
+
+def test_log_time_is_sim_time_under_use_sim_time(ros, tmp_path):
+    from geometry_msgs.msg import Twist
+    from rosgraph_msgs.msg import Clock
+
+    out = tmp_path / "sim.mcap"
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("use_sim_time", value=True),
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=["/clock", "/leader/cmd_vel"]),
+        Parameter("types", value=["rosgraph_msgs/msg/Clock", "geometry_msgs/msg/Twist"]),
+    ]))
+    talker = ros.add(Node("talker", context=ros.context))
+    clock_pub = talker.create_publisher(
+        Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    cmd_pub = talker.create_publisher(Twist, "/leader/cmd_vel", 10)
+    sim_ns = 123_456_789_000
+    stamp = rclpy.time.Time(nanoseconds=sim_ns).to_msg()
+    assert ros.spin_until(lambda: clock_pub.get_subscription_count() >= 2
+                          and cmd_pub.get_subscription_count() == 1)
+
+    def clock_reached() -> bool:
+        clock_pub.publish(Clock(clock=stamp))
+        return recorder.get_clock().now().nanoseconds == sim_ns
+
+    assert ros.spin_until(clock_reached)
+    for i in range(5):
+        cmd_pub.publish(twist(i))
+    assert ros.spin_until(lambda: recorder.message_counts["/leader/cmd_vel"] == 5)
+    ros.remove(recorder)
+    times = rosbags_messages(out)["/leader/cmd_vel"][2]
+    assert times == [sim_ns] * 5
+
+
+def test_bad_parameters_fail_at_start_up(ros, tmp_path):
+    with pytest.raises(ParameterError, match="types"):
+        Recorder(context=ros.context, parameter_overrides=[
+            Parameter("output", value=str(tmp_path / "x")),
+            Parameter("topics", value=["/a", "/b"]),
+            Parameter("types", value=["std_msgs/msg/String"]),
+        ])
+    with pytest.raises(ParameterError, match="types"):
+        Recorder(context=ros.context, parameter_overrides=[
+            Parameter("output", value=str(tmp_path / "y")),
+            Parameter("topics", value=["/a"]),
+            Parameter("types", value=["String"]),
+        ])
+    with pytest.raises(ParameterError, match="array of strings"):
+        Recorder(context=ros.context, parameter_overrides=[
+            Parameter("output", value=str(tmp_path / "z")),
+            Parameter("topics", value=[1, 2]),
+        ])
+    assert not (tmp_path / "x").exists()
+
+
+# --------------------------------------------------------------------------
+# As a separate process
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_recorder_process_stopped_by_signal_leaves_a_finished_bag(ros, tmp_path, sig):
+    out = tmp_path / "proc"
+    topics = list(THREE_TOPICS)
+    types = [t for t, _ in THREE_TOPICS.values()]
+    cmd = [sys.executable, "-m", "carry_follower.nodes.recorder", "--ros-args",
+           "-p", f"output:={out}",
+           "-p", f"topics:=[{','.join(topics)}]",
+           "-p", f"types:=[{','.join(types)}]"]
+    log = open(tmp_path / "recorder.log", "w+")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+    try:
+        talker = ros.add(Node("talker", context=ros.context))
+        pubs = {topic: talker.create_publisher(get_type(type_name), topic, 10)
+                for topic, (type_name, _) in THREE_TOPICS.items()}
+        matched = ros.spin_until(
+            lambda: all(p.get_subscription_count() == 1 for p in pubs.values()),
+            timeout_s=30.0)
+        assert matched, "recorder process never subscribed"
+        publish_three_topics(ros, pubs)   # returns once the recorder acked all
+        time.sleep(0.5)
+        proc.send_signal(sig)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.seek(0)
+        output = log.read()
+        log.close()
+    assert "closed: " in output, output
+    assert (out / "metadata.yaml").is_file()
+    check_three_topics(out)
