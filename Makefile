@@ -26,10 +26,12 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 demo: $(STAMP)
+	rm -rf $(OUT)/demo_bag $(OUT)/demo_plots
 	$(PY) -m carry_follower.tools.run_scenario --mode lockstep \
 	    --scenario straight --dmin 0.4 --dmax 0.6 \
 	    --record $(OUT)/demo_bag --summary-json $(OUT)/demo_summary.json \
 	    --plots $(OUT)/demo_plots
+	@echo "demo: bag $(OUT)/demo_bag, summary $(OUT)/demo_summary.json, plots $(OUT)/demo_plots/"
 
 reproduce: $(STAMP)
 	$(PY) -m carry_follower.reproduce --out $(OUT)/reproduction

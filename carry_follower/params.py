@@ -47,15 +47,37 @@ def _p(description: str, unit: str = "", lo: float | None = None,
     }
 
 
+def _type_error(name: str, value: Any, f: dataclasses.Field):
+    want = type(f.default)
+    kind = {bool: "a boolean", int: "an integer", float: "a number",
+            str: "a string", tuple: "a list of numbers"}.get(want, want)
+    return ParameterError(f"{name} = {value!r}: must be {kind}")
+
+
 def _check_field(group: str, f: dataclasses.Field, value: Any) -> None:
     meta = f.metadata
     name = f"{group}.{f.name}"
+    default = f.default
+    # Types first: a YAML '1e-6' is a string, '10.0' a float, 'true' a bool.
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise _type_error(name, value, f)
+        return
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise _type_error(name, value, f)
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _type_error(name, value, f)
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _type_error(name, value, f)
     if meta.get("choices") is not None:
         if value not in meta["choices"]:
             raise ParameterError(
                 f"{name} = {value!r}: must be one of {list(meta['choices'])}")
         return
-    if isinstance(value, bool):
+    if isinstance(value, str):
         return
     values = value if isinstance(value, tuple) else (value,)
     if meta.get("length") is not None and len(values) != meta["length"]:
@@ -63,9 +85,8 @@ def _check_field(group: str, f: dataclasses.Field, value: Any) -> None:
             f"{name} = {list(values)!r}: must have exactly {meta['length']} "
             f"values")
     for v in values:
-        if isinstance(v, str):
-            continue
-        if not isinstance(v, (int, float)) or not math.isfinite(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                or not math.isfinite(v):
             raise ParameterError(f"{name} = {value!r}: must be a finite number")
         lo, hi = meta.get("lo"), meta.get("hi")
         if lo is not None:
@@ -244,6 +265,9 @@ class LeaderParams(_Group):
         "largest |domega/dt| the leader executes", "rad/s^2", 0.0,
         lo_open=True))
 
+    def __post_init__(self):
+        self._validate_fields()
+
 
 @dataclass(frozen=True)
 class SimParams(_Group):
@@ -254,6 +278,9 @@ class SimParams(_Group):
     substeps: int = field(default=10, metadata=_p(
         "integration sub-steps per control period (D is measured at each)",
         "", 1, 10000))
+
+    def __post_init__(self):
+        self._validate_fields()
 
 
 @dataclass(frozen=True)

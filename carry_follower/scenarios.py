@@ -89,7 +89,10 @@ class TwistProfile:
             raise ValueError(f"{path}: no rows")
         a = np.array(rows)
         # The last row holds for one more second, as a final command would.
-        return cls(a[:, 0], a[:, 1], a[:, 2], end=float(a[-1, 0]) + 1.0)
+        try:
+            return cls(a[:, 0], a[:, 1], a[:, 2], end=float(a[-1, 0]) + 1.0)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     def to_csv(self, path: str | Path) -> None:
         with open(path, "w", newline="") as fh:

@@ -50,3 +50,25 @@ def wait_for(cond, executor, timeout_s: float = 5.0) -> bool:
             return False
         executor.spin_once(timeout_sec=0.02)
     return True
+
+
+@pytest.fixture(scope="session")
+def workspace(tmp_path_factory):
+    """This package built with colcon (a plain install, not symlinked) into
+    a temporary workspace; returns the package's install prefix."""
+    from carry_follower.tools.build_workspace import colcon_build
+    ws = tmp_path_factory.mktemp("ws")
+    res = colcon_build(ws / "install", ws / "build", symlink=False,
+                       log_base=ws / "log")
+    assert res.returncode == 0, res.stdout + res.stderr
+    return ws / "install" / "carry_follower"
+
+
+@pytest.fixture
+def ws_env(workspace, domain_id):
+    """Environment of a shell that sourced the workspace, on this test's
+    ROS domain."""
+    from carry_follower.ros.processes import workspace_env
+    env = workspace_env(workspace)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    return env

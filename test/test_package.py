@@ -11,22 +11,12 @@ import pytest
 from carry_follower.ros.processes import (NodeProcess, resolve_executable,
                                           stop_all, wait_until,
                                           workspace_env)
-from carry_follower.tools.build_workspace import colcon_build
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 EXECUTABLES = ["leader_sim", "follower_sim", "follower_controller",
                "twist_player", "recorder", "run_scenario", "analyze_bag",
                "replay_bag", "teleop_keyboard", "reproduce"]
-
-
-@pytest.fixture(scope="session")
-def workspace(tmp_path_factory):
-    ws = tmp_path_factory.mktemp("ws")
-    res = colcon_build(ws / "install", ws / "build", symlink=False,
-                       log_base=ws / "log")
-    assert res.returncode == 0, res.stdout + res.stderr
-    return ws / "install" / "carry_follower"
 
 
 def test_package_xml_is_valid_format_3():

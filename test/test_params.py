@@ -236,12 +236,6 @@ def test_override_validated_as_a_whole():
         Config().with_overrides({"controller.d_min": 0.7})
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "LeaderParams and SimParams have no __post_init__, so their field "
-    "metadata ranges are never checked: sim.substeps = 0 is accepted (the "
-    "simulator then never moves the plant) and leader.v_max = -1 is "
-    "accepted (LeaderModel.limit then drives the leader at +1 m/s whatever "
-    "it is commanded)"))
 @pytest.mark.parametrize("override,name", [
     ({"sim.substeps": 0}, "sim.substeps"),
     ({"leader.v_max": -1.0}, "leader.v_max"),
@@ -252,13 +246,8 @@ def test_leader_and_sim_groups_validated(override, name):
     assert name in msg
 
 
-# ------------------------------------------------------ known bug (xfail)
+# ------------------------------------------------------------- types
 
-@pytest.mark.xfail(strict=True, reason=(
-    "_check_field skips str values and accepts bools and floats for "
-    "numeric/int fields, so wrongly typed values (e.g. PyYAML reads "
-    "'eps_abs: 1e-6' as the string '1e-6') pass validation and fail later "
-    "with an opaque TypeError instead of a ParameterError naming them"))
 @pytest.mark.parametrize("field,value", [
     ("eps_abs", "1e-6"),     # PyYAML (YAML 1.1) parses 1e-6 as a string
     ("ts", "0.05"),

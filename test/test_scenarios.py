@@ -147,11 +147,6 @@ def test_non_increasing_csv_times_rejected(tmp_path):
         TwistProfile.from_csv(path)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "TwistProfile.from_csv checks only header and number syntax itself; "
-    "times that do not increase (and non-finite values such as 'nan') are "
-    "caught by TwistProfile.__post_init__, whose message "
-    "('twist profile: times must strictly increase') does not name the file"))
 @pytest.mark.parametrize("rows", ["0,0.5,0\n2,0.5,0\n1,0.2,0\n",
                                   "0,0.5,0\n1,nan,0\n"])
 def test_csv_value_errors_name_the_file(tmp_path, rows):

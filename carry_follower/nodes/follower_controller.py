@@ -28,7 +28,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -38,6 +37,7 @@ from ..params import (ControllerParams, ParameterError, RobotParams,
                       check_band)
 from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
                            torques_to_msg)
+from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from .follower_sim import declare_wheels
 
@@ -260,21 +260,7 @@ def _status_msg(values) -> Float64MultiArray:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = FollowerControllerNode()
-        rclpy.spin(node)
-    except ParameterError as exc:
-        print(f"follower_controller: bad parameter: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(FollowerControllerNode, "follower_controller", args)
 
 
 if __name__ == "__main__":

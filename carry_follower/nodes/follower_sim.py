@@ -19,9 +19,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -29,6 +27,7 @@ from ..model import DiffDriveModel, integrate_plant, wheel_speeds
 from ..params import ParameterError, RobotParams
 from ..ros.convert import (Rejected, msg_to_torques, ns_to_stamp,
                            state_to_odometry, wheel_order)
+from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
 from ..scenarios import PAPER_FOLLOWER_START
@@ -132,21 +131,7 @@ class FollowerSim(SimNodeBase):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = FollowerSim()
-        rclpy.spin(node)
-    except ParameterError as exc:
-        print(f"follower_sim: bad parameter: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(FollowerSim, "follower_sim", args)
 
 
 if __name__ == "__main__":

@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
 
 from ..leader import LeaderModel
 from ..params import LeaderParams, ParameterError
 from ..ros.convert import (Rejected, cmd_to_twist, state_to_odometry,
                            stamp_to_ns, twist_to_cmd)
+from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
 from ..scenarios import PAPER_LEADER_START
@@ -99,21 +98,7 @@ class LeaderSim(SimNodeBase):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = LeaderSim()
-        rclpy.spin(node)
-    except ParameterError as exc:
-        print(f"leader_sim: bad parameter: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(LeaderSim, "leader_sim", args)
 
 
 if __name__ == "__main__":

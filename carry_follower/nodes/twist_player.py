@@ -14,11 +14,11 @@ import sys
 
 import rclpy
 from geometry_msgs.msg import Twist, TwistStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from ..params import ParameterError
 from ..ros.convert import cmd_to_twist, ns_to_stamp
+from ..ros.spin import run_node
 from ..ros.params import declare_plain
 from ..scenarios import TwistProfile, csv_scenario, load_scenario
 
@@ -72,6 +72,14 @@ class TwistPlayer(Node):
             self.pub.publish(tw)
         self.published += 1
 
+    def destroy_node(self):
+        """Leave the leader with a stop command."""
+        try:
+            if rclpy.ok(context=self.context):
+                self.pub.publish(TwistStamped() if self.stamped else Twist())
+        finally:
+            return super().destroy_node()
+
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
         if self.t0_ns is None:
@@ -80,23 +88,7 @@ class TwistPlayer(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = TwistPlayer()
-        rclpy.spin(node)
-    except ParameterError as exc:
-        print(f"twist_player: bad parameter: {exc}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            if rclpy.ok(context=node.context):
-                node.pub.publish(TwistStamped() if node.stamped else Twist())
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(TwistPlayer, "twist_player", args)
 
 
 if __name__ == "__main__":

@@ -182,8 +182,33 @@ class LockstepRunner:
             self.executor.spin_once(timeout_sec=0.02)
         return True
 
+    def stop_controller(self) -> None:
+        """Destroy the controller first: it publishes its zero torque while
+        the other nodes (a recorder among them) still spin."""
+        c = self.nodes.controller
+        if c in self.executor.get_nodes():
+            self.executor.remove_node(c)
+            c.destroy_node()
+
+    def spin_until_quiet(self, counts, quiet_s: float = 0.5,
+                         timeout_s: float = 10.0) -> bool:
+        """Spin until ``counts()`` has not changed for ``quiet_s``."""
+        deadline = time.monotonic() + timeout_s
+        last, since = counts(), time.monotonic()
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.02)
+            now = counts()
+            if now != last:
+                last, since = now, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return True
+        return False
+
     def shutdown(self) -> None:
+        self.stop_controller()
         for n in self.nodes.all():
+            if n is self.nodes.controller:
+                continue
             try:
                 self.executor.remove_node(n)
             finally:

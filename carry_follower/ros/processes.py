@@ -122,7 +122,8 @@ class NodeProcess:
         return self.proc.poll()
 
     def tail(self, lines: int = 20) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         try:
             with open(self.log_path, "rb") as fh:
                 text = fh.read().decode(errors="replace")

@@ -74,8 +74,13 @@ def main(argv=None) -> int:
     rclpy.init(args=ros_args)
     node = Node("replay_bag")
     try:
+        spin = lambda t: rclpy.spin_once(node, timeout_sec=t)  # noqa: E731
         n = replay(node, reader, args.topics, args.rate, args.loop,
-                   spin=lambda t: rclpy.spin_once(node, timeout_sec=t))
+                   spin=spin)
+        # Let the last messages leave before the publishers go away.
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            spin(0.05)
         print(f"replayed {n} messages from {args.bag}")
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)

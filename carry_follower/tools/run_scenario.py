@@ -216,12 +216,10 @@ def run_lockstep(args, cfg: Config, scenario: Scenario) -> int:
     finally:
         if runner is not None:
             if recorder is not None:
-                # Let the recorder take every message still in flight.
-                def caught_up():
-                    c = recorder.message_counts
-                    return all(c.get(t, 0) >= collector.counts[t]
-                               for t in collector.counts)
-                runner.spin_until(caught_up, 5.0)
+                # Every message still in flight, the controller's final
+                # zero torque among them, reaches the bag.
+                runner.stop_controller()
+                runner.spin_until_quiet(lambda: dict(recorder.message_counts))
             runner.shutdown()
         rclpy.try_shutdown(context=ctx)
     if args.record:

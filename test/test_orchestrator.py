@@ -1,0 +1,347 @@
+"""run_scenario, the bags it records, analyze_bag, replay and teleop, each
+as a user runs them: as processes, with real signals and exit codes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from carry_follower.metrics import TIMING_KEYS
+from carry_follower.params import load_config
+from carry_follower.scenarios import load_scenario
+from carry_follower.sim import simulate
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+PAPER = [("straight", 0.4, 0.6), ("straight", 0.45, 0.55),
+         ("circle", 0.4, 0.6), ("circle", 0.45, 0.55)]
+METRIC_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
+               "d_rms_error", "steps", "solver_failures", "fallbacks",
+               "slack_max")
+
+
+def run_tool(tool, args, env=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", f"carry_follower.tools.{tool}",
+                           *map(str, args)], env=env or os.environ.copy(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def start_tool(tool, args, env):
+    return subprocess.Popen(
+        [sys.executable, "-m", f"carry_follower.tools.{tool}",
+         *map(str, args)], env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+
+
+def reap(proc):
+    """Kill if still running and close the pipes."""
+    if proc.poll() is None:
+        proc.kill()
+    try:
+        proc.communicate(timeout=30)
+    except ValueError:  # already communicated: pipes closed
+        pass
+    if proc.stdout is not None and not proc.stdout.closed:
+        proc.stdout.close()
+
+
+def read_until(proc, needle, timeout=60.0):
+    """Read the process output until a line contains ``needle``."""
+    out = []
+    deadline = time.monotonic() + timeout
+    os.set_blocking(proc.stdout.fileno(), False)
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line:
+            out.append(line)
+            if needle in line:
+                return "".join(out)
+        elif proc.poll() is not None:
+            break
+        else:
+            time.sleep(0.05)
+    raise AssertionError(f"'{needle}' not seen; output:\n{''.join(out)}")
+
+
+def rosbags_messages(bag):
+    """Every message of a bag through the independent ``rosbags`` reader."""
+    from rosbags.highlevel import AnyReader
+    out = []
+    with AnyReader([Path(bag)]) as reader:
+        for conn, t, raw in reader.messages():
+            out.append((conn.topic, conn.msgtype, t,
+                        reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+# -- both modes on the paper's scenarios ---------------------------------------
+
+@pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
+def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id,
+                                                scenario, dmin, dmax):
+    out = tmp_path / "s.json"
+    res = run_tool("run_scenario", ["--mode", "lockstep", "--scenario",
+                                    scenario, "--dmin", dmin, "--dmax", dmax,
+                                    "--summary-json", out, "--quiet"])
+    assert res.returncode == 0, res.stderr
+    s = json.loads(out.read_text())
+    assert s["violations"] == 0 and s["solver_failures"] == 0
+    assert dmin <= s["d_min"] and s["d_max"] <= dmax
+    # Lockstep equals the core simulator on every metric.
+    cfg = load_config(overrides={"controller.d_min": dmin,
+                                 "controller.d_max": dmax})
+    core = simulate(cfg, load_scenario(scenario)).summary()
+    for k in METRIC_KEYS:
+        assert s[k] == pytest.approx(core[k], rel=1e-9, abs=1e-12), k
+
+
+@pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
+def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
+                                                dmin, dmax):
+    out = tmp_path / "s.json"
+    res = run_tool("run_scenario", ["--mode", "realtime", "--scenario",
+                                    scenario, "--dmin", dmin, "--dmax", dmax,
+                                    "--summary-json", out, "--quiet",
+                                    "--log-dir", tmp_path / "logs"],
+                   env=ws_env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    s = json.loads(out.read_text())
+    assert s["mode"] == "realtime"
+    assert s["steps"] > 0.8 * load_scenario(scenario).duration / 0.05
+    assert s["violations"] == 0, s
+    assert s["solver_failures"] == 0
+
+
+# -- the bag ---------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def lockstep_bag(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lockstep")
+    env = os.environ.copy()
+    env["ROS_DOMAIN_ID"] = "151"
+    res = run_tool("run_scenario", ["--scenario", "straight", "--record",
+                                    d / "bag", "--summary-json",
+                                    d / "run.json", "--quiet"], env=env)
+    assert res.returncode == 0, res.stderr
+    return d
+
+
+def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
+    bag = lockstep_bag / "bag"
+    assert (bag / "metadata.yaml").is_file()
+    msgs = rosbags_messages(bag)
+    by_topic = {}
+    for topic, msgtype, t, msg in msgs:
+        by_topic.setdefault(topic, []).append((msgtype, t, msg))
+    ticks = 320 + 1  # 16 s at T_s = 0.05 s, plus the final instant
+    expected = {
+        "/clock": ticks, "/leader/odom": 1 + 320 * 10,
+        "/follower/odom": 1 + 320 * 10, "/leader/twist": 1 + 320 * 10,
+        "/follower/joint_states": 1 + 320 * 10, "/leader/cmd_vel": ticks,
+        "/follower_controller/status": ticks,
+        "/follower/wheel_torques": ticks + 1,  # + the shutdown zero torque
+    }
+    for topic, n in expected.items():
+        assert len(by_topic[topic]) == n, topic
+    assert by_topic["/diagnostics"]
+    assert by_topic["/leader/odom"][0][0] == "nav_msgs/msg/Odometry"
+    # Content: the recorded leader ends where the core simulator's does.
+    cfg = load_config()
+    trace = simulate(cfg, load_scenario("straight"))
+    last = by_topic["/leader/odom"][-1][2]
+    assert last.header.stamp.sec == 16 and last.header.stamp.nanosec == 0
+    np.testing.assert_allclose(
+        [last.pose.pose.position.x, last.pose.pose.position.y],
+        trace.leader_xy_sub[-1], atol=1e-12)
+    # Every follower odometry sample is the core's sub-step state.
+    fx = np.array([[m.pose.pose.position.x, m.pose.pose.position.y]
+                   for _, _, m in by_topic["/follower/odom"]])
+    np.testing.assert_allclose(fx, np.array(trace.follower_xy_sub),
+                               atol=1e-12)
+    # The last torque is the shutdown zero.
+    assert list(by_topic["/follower/wheel_torques"][-1][2].data) == [0, 0]
+    # Log times are simulated time, in order.
+    times = [t for _, _, t, _ in msgs]
+    assert times == sorted(times) and 0 <= times[0] and \
+        times[-1] <= 17 * 10**9
+
+
+def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
+    out = tmp_path / "a.json"
+    res = run_tool("analyze_bag", [lockstep_bag / "bag", "--summary-json",
+                                   out, "--plots", tmp_path / "plots"])
+    assert res.returncode == 0, res.stderr
+    a = json.loads(out.read_text())
+    run = json.loads((lockstep_bag / "run.json").read_text())
+    for k in METRIC_KEYS + TIMING_KEYS + ("band", "d_des"):
+        assert a[k] == run[k], k
+    pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    assert "bag_distance.png" in pngs and "bag_path.png" in pngs
+
+
+def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
+    other = tmp_path / "baseline.mcap"
+    env = os.environ.copy()
+    env["ROS_DOMAIN_ID"] = "152"
+    res = run_tool("run_scenario", ["--scenario", "straight", "--baseline",
+                                    "--dmin", 0.45, "--dmax", 0.55,
+                                    "--record", other, "--quiet"], env=env)
+    assert res.returncode == 0, res.stderr
+    res = run_tool("analyze_bag", [lockstep_bag / "bag", other, "--plots",
+                                   tmp_path / "cmp"])
+    assert res.returncode == 0, res.stderr
+    assert "baseline.mcap" in res.stdout and "violations" in res.stdout
+    assert (tmp_path / "cmp" / "comparison.png").is_file()
+
+
+def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
+    from carry_follower.tools.analyze_bag import load_run
+    env = os.environ.copy()
+    env["ROS_DOMAIN_ID"] = "153"
+    res = run_tool("run_scenario", ["--leader-from-bag", lockstep_bag / "bag",
+                                    "--record", tmp_path / "replayed",
+                                    "--quiet"], env=env)
+    assert res.returncode == 0, res.stderr
+    a = load_run(lockstep_bag / "bag").arrays()
+    b = load_run(tmp_path / "replayed").arrays()
+    assert len(a["distance"]) == len(b["distance"]) == 320
+    np.testing.assert_allclose(b["distance"], a["distance"], atol=1e-9)
+    np.testing.assert_allclose(b["d_sub"], a["d_sub"], atol=1e-9)
+
+
+def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    got = []
+    node = Node("listener", context=ros_context)
+    node.create_subscription(Odometry, "leader/odom", got.append, 5000)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    proc = start_tool("replay_bag", [lockstep_bag / "bag", "--topics",
+                                     "/leader/odom", "--rate", 4.0],
+                      os.environ.copy())
+    try:
+        t0 = time.monotonic()
+        while proc.poll() is None and time.monotonic() - t0 < 60:
+            ex.spin_once(timeout_sec=0.02)
+        for _ in range(50):
+            ex.spin_once(timeout_sec=0.02)
+        wall = time.monotonic() - t0
+    finally:
+        reap(proc)
+        node.destroy_node()
+        ex.shutdown()
+    assert proc.returncode == 0
+    # 16 s of recording at 4x: at least 4 s of wall time.
+    assert wall >= 4.0
+    # Discovery may miss the first messages; the rest arrive, in order.
+    assert len(got) > 2500
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+              for m in got]
+    assert stamps == sorted(stamps) and stamps[-1] == 16 * 10**9
+
+
+# -- teleop, crash and Ctrl-C ---------------------------------------------------
+
+def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
+    bag = tmp_path / "teleop"
+    out = tmp_path / "s.json"
+    proc = start_tool("run_scenario", [
+        "--mode", "realtime", "--scenario", "teleop", "--duration", 14,
+        "--record", bag, "--summary-json", out, "--quiet"], ws_env)
+    try:
+        read_until(proc, "teleop: the leader obeys")
+        # A separate process publishes a Twist sequence on leader/cmd_vel.
+        drive = ("import rclpy, time\n"
+                 "from geometry_msgs.msg import Twist\n"
+                 "rclpy.init(); n = rclpy.create_node('driver')\n"
+                 "p = n.create_publisher(Twist, 'leader/cmd_vel', 10)\n"
+                 "time.sleep(2.0)\n"
+                 "for k in range(100):\n"
+                 "    t = Twist(); t.linear.x = 0.3\n"
+                 "    t.angular.z = 0.4 if k > 50 else 0.0\n"
+                 "    p.publish(t); time.sleep(0.08)\n"
+                 "rclpy.shutdown()\n")
+        drv = subprocess.run([sys.executable, "-c", drive], env=ws_env,
+                             timeout=60, capture_output=True, text=True)
+        assert drv.returncode == 0, drv.stderr
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, rest
+    s = json.loads(out.read_text())
+    assert s["violations"] == 0, s
+    msgs = rosbags_messages(bag)
+    cmds = [m for topic, _, _, m in msgs if topic == "/leader/cmd_vel"]
+    assert len(cmds) > 50 and any(c.angular.z == 0.4 for c in cmds)
+    lead = [(m.pose.pose.position.x, m.pose.pose.position.y)
+            for topic, _, _, m in msgs if topic == "/leader/odom"]
+    travelled = sum(math.dist(a, b) for a, b in zip(lead, lead[1:]))
+    assert travelled > 1.5
+
+
+def _pid_of_node(name: str, parent: int) -> int:
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+            stat = (d / "stat").read_text().split()
+        except OSError:
+            continue
+        if f"__node:={name}".encode() in cmd and int(stat[3]) == parent:
+            return int(d.name)
+    raise AssertionError(f"no process for node {name}")
+
+
+def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
+                                                             ws_env):
+    bag = tmp_path / "crash.mcap"
+    proc = start_tool("run_scenario", ["--mode", "realtime", "--scenario",
+                                       "straight", "--record", bag],
+                      ws_env)
+    try:
+        read_until(proc, "driving the leader")
+        time.sleep(2.0)
+        os.kill(_pid_of_node("follower_sim", proc.pid), signal.SIGKILL)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        reap(proc)
+    assert proc.returncode == 1
+    assert "follower_sim" in rest and "exited" in rest
+    msgs = rosbags_messages(bag)
+    assert any(t == "/follower/odom" for t, _, _, _ in msgs)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
+    bag = tmp_path / "stopped"
+    proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
+                                       "circle", "--record", bag,
+                                       "--progress-period", 0.5], ws_env)
+    try:
+        read_until(proc, "t=   1.")
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, rest
+    assert "interrupted" in rest
+    msgs = rosbags_messages(bag)
+    status = [m for t, _, _, m in msgs if t == "/follower_controller/status"]
+    assert len(status) > 10
+    # The controller's last word, in the finished bag, is zero torque.
+    torques = [list(m.data) for t, _, _, m in msgs
+               if t == "/follower/wheel_torques"]
+    assert len(torques) > 10 and any(abs(x) > 0 for x in torques[-2])
+    assert torques[-1] == [0.0, 0.0]
