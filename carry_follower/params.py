@@ -218,7 +218,7 @@ class ControllerParams(_Group):
         choices=CONSTRAINT_MODES))
     reference_mode: str = field(default="paper", metadata=_p(
         "reference law: 'paper' (eqs. 12-13)", choices=REFERENCE_MODES))
-    slack_weight_l1: float = field(default=1.0e4, metadata=_p(
+    slack_weight_l1: float = field(default=1.0e3, metadata=_p(
         "linear (exact-penalty) weight on bound slack", "", 0.0,
         lo_open=True))
     slack_weight_l2: float = field(default=1.0e2, metadata=_p(

@@ -31,7 +31,7 @@
       r_left: 0.1
       constraint_mode: paper
       reference_mode: paper
-      slack_weight_l1: 10000.0
+      slack_weight_l1: 1000.0    # see README: 1e4 costs OSQP 3x the iterations
       slack_weight_l2: 100.0
       eps_abs: 1.0e-6
       eps_rel: 1.0e-6
