@@ -324,6 +324,13 @@ def test_shutdown_publishes_zero_torque(ros_context):
 
 # -- the simulators -----------------------------------------------------------
 
+def _close(ex, *nodes):
+    for n in nodes:
+        ex.remove_node(n)
+        n.destroy_node()
+    ex.shutdown()
+
+
 def _sim_harness(ctx, node):
     io = Node("sim_io", context=ctx)
     clock = io.create_publisher(Clock, "/clock", CLOCK_QOS)
@@ -363,11 +370,7 @@ def test_follower_sim_rejects_bad_torques_and_times_out(ros_context):
         assert np.all(sim.applied_torque(sim.now_ns) == 0.0)
         assert all(np.isfinite(o.pose.pose.position.x) for o in odoms)
     finally:
-        ex.remove_node(io)
-        io.destroy_node()
-        ex.remove_node(sim)
-        sim.destroy_node()
-        ex.shutdown()
+        _close(ex, io, sim)
 
 
 @pytest.mark.parametrize("stamped", [False, True])
@@ -402,8 +405,4 @@ def test_leader_sim_limits_and_command_timeout(ros_context, stamped):
         assert wait_for(lambda: sim.last_ns == 2_000_000_000, ex)
         assert sim.model.twist[0] == 0.0
     finally:
-        ex.remove_node(io)
-        io.destroy_node()
-        ex.remove_node(sim)
-        sim.destroy_node()
-        ex.shutdown()
+        _close(ex, io, sim)

@@ -62,15 +62,7 @@ class FollowerSim(SimNodeBase):
             self, "torque_timeout", 0.5,
             "apply zero torque when no command arrived for this long [s]",
             lo=0.0)
-        self.child_frame_id = declare_plain(
-            self, "child_frame_id", "follower/base_link",
-            "child frame of follower/odom")
-        start = declare_plain(self, "initial_pose",
-                              list(PAPER_FOLLOWER_START),
-                              "initial [x, y, yaw] in frame_id [m, m, rad]")
-        if len(start) != 3:
-            raise ParameterError(
-                f"initial_pose = {list(start)}: must have 3 values")
+        start = self.declare_body("follower/base_link", PAPER_FOLLOWER_START)
         self.model = DiffDriveModel.from_params(self.robot)
         self.state = np.array([*start, 0.0, 0.0])
         self.wheel_angle = np.zeros(2)  # right, left [rad]

@@ -16,7 +16,7 @@ from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 
 from ..leader import LeaderModel
-from ..params import LeaderParams, ParameterError
+from ..params import LeaderParams
 from ..ros.convert import (Rejected, cmd_to_twist, state_to_odometry,
                            stamp_to_ns, twist_to_cmd)
 from ..ros.spin import run_node
@@ -37,14 +37,7 @@ class LeaderSim(SimNodeBase):
             self, "cmd_timeout", 0.5,
             "brake to zero when no command arrived for this long [s]",
             lo=0.0)
-        self.child_frame_id = declare_plain(
-            self, "child_frame_id", "leader/base_link",
-            "child frame of leader/odom")
-        start = declare_plain(self, "initial_pose", list(PAPER_LEADER_START),
-                              "initial [x, y, yaw] in frame_id [m, m, rad]")
-        if len(start) != 3:
-            raise ParameterError(
-                f"initial_pose = {list(start)}: must have 3 values")
+        start = self.declare_body("leader/base_link", PAPER_LEADER_START)
         self.model = LeaderModel.at(self.params, start)
         self.cmd = (0.0, 0.0)
         self.cmd_ns: int | None = None

@@ -17,6 +17,8 @@ The sub-step period comes from the same parameters the core simulator uses
 
 from __future__ import annotations
 
+import math
+
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -59,6 +61,19 @@ class SimNodeBase(Node):
                                      CLOCK_QOS)
         else:
             self.create_timer(self.substep_ns * 1e-9, self._on_timer)
+
+    def declare_body(self, child_frame_id: str, initial_pose) -> list:
+        """``child_frame_id`` and ``initial_pose`` of the simulated robot;
+        returns the validated initial ``[x, y, yaw]``."""
+        self.child_frame_id = declare_plain(
+            self, "child_frame_id", child_frame_id,
+            "child frame of the published odometry")
+        start = declare_plain(self, "initial_pose", list(initial_pose),
+                              "initial [x, y, yaw] in frame_id [m, m, rad]")
+        if len(start) != 3 or not all(math.isfinite(x) for x in start):
+            raise ParameterError(
+                f"initial_pose = {list(start)}: must be 3 finite values")
+        return list(start)
 
     @property
     def now_ns(self) -> int:
