@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import sys
 
 MOVES = {
@@ -55,11 +56,14 @@ def main(argv=None) -> int:
     from geometry_msgs.msg import Twist, TwistStamped
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
 
     from ..ros.convert import cmd_to_twist
     from ..ros.params import declare_plain
 
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     node = Node("teleop_keyboard")
     stamped = declare_plain(node, "stamped", False, "publish TwistStamped")
     rate = declare_plain(node, "rate", 10.0, "publish rate [Hz]", lo=0.1)
@@ -86,6 +90,11 @@ def main(argv=None) -> int:
         import tty as ttymod
         saved = termios.tcgetattr(fd)
         ttymod.setcbreak(fd)
+        # Ctrl-C arrives as a key (as with teleop_twist_keyboard's raw
+        # mode), so that the stop command is published before quitting.
+        mode = termios.tcgetattr(fd)
+        mode[3] &= ~termios.ISIG
+        termios.tcsetattr(fd, termios.TCSANOW, mode)
     print(__doc__.split("::", 1)[1].split("Publishes")[0], file=sys.stderr)
     try:
         while rclpy.ok():
