@@ -9,8 +9,8 @@ import subprocess
 import pytest
 
 from carry_follower.ros.processes import (NodeProcess, resolve_executable,
-                                          stop_all, wait_until,
-                                          workspace_env)
+                                          set_parameters_of, stop_all,
+                                          wait_until, workspace_env)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -102,15 +102,27 @@ def test_three_node_processes_on_wall_time_keep_the_band(workspace,
     logs = tmp_path / "logs"
     procs = [NodeProcess(n, n, [], env, logs)
              for n in ("leader_sim", "follower_sim", "follower_controller")]
+    # The Twist publisher starts with the others, paused (no process joins
+    # the graph during the drive), and is enabled once all are connected.
+    procs.append(NodeProcess("twist_player", "twist_player",
+                             ["-p", "scenario:=straight",
+                              "-p", "enabled:=false"], env, logs))
     node, ex = _probe(ros_context)
     lead, foll, status = {}, {}, []
+    # O(1) work per message: this process must not starve the nodes.
+    latest = {"y": -math.inf, "stamp": 0}
 
-    def keep(store):
+    def keep(store, track=False):
         def cb(m):
-            store[m.header.stamp.sec * 10**9 + m.header.stamp.nanosec] = (
-                m.pose.pose.position.x, m.pose.pose.position.y)
+            stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+            p = m.pose.pose.position
+            store[stamp] = (p.x, p.y)
+            if track:
+                latest["y"] = max(latest["y"], p.y)
+                latest["stamp"] = max(latest["stamp"], stamp)
         return cb
-    node.create_subscription(Odometry, "leader/odom", keep(lead), 1000)
+    node.create_subscription(Odometry, "leader/odom", keep(lead, True),
+                             1000)
     node.create_subscription(Odometry, "follower/odom", keep(foll), 1000)
     node.create_subscription(
         Float64MultiArray, "follower_controller/status",
@@ -124,13 +136,12 @@ def test_three_node_processes_on_wall_time_keep_the_band(workspace,
                           procs=procs), [p.tail() for p in procs]
         lead.clear()
         foll.clear()
-        procs.append(NodeProcess("twist_player", "twist_player",
-                                 ["-p", "scenario:=straight"], env, logs))
-        start = lambda: lead and max(v[1] for v in lead.values()) > 1.2  # noqa
-        assert wait_until(start, 20.0, spin=spin, procs=procs)
-        t_end = max(lead) + 6_000_000_000
-        assert wait_until(lambda: max(lead) >= t_end, 30.0, spin=spin,
+        set_parameters_of(node, "twist_player", {"enabled": True}, spin)
+        assert wait_until(lambda: latest["y"] > 1.2, 20.0, spin=spin,
                           procs=procs)
+        t_end = latest["stamp"] + 6_000_000_000
+        assert wait_until(lambda: latest["stamp"] >= t_end, 30.0,
+                          spin=spin, procs=procs)
     finally:
         stop_all(procs)
         node.destroy_node()
@@ -151,4 +162,22 @@ def test_three_node_processes_on_wall_time_keep_the_band(workspace,
     pts = [lead[t] for t in ls]
     travelled = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
     assert travelled > 2.0  # the leader really drove (6 s at up to 0.5 m/s)
-    assert 0.4 <= min(d) and max(d) <= 0.6, (min(d), max(d))
+    assert 0.4 <= min(d) and max(d) <= 0.6, _explain(d, lead, foll, status)
+
+
+def _explain(d, lead, foll, status):
+    """What the controller saw around the worst sample (for a failure)."""
+    def gaps(stamps):
+        s = sorted(stamps)
+        return max((b - a) * 1e-9 for a, b in zip(s, s[1:])) if len(s) > 1 \
+            else 0.0
+    rows = [(r["stamp_s"][0], r["distance"][0], int(r["source"][0]),
+             int(r["level"][0]), r["v"][0], r["v_ref"][0], r["v_max"][0])
+            for r in status]
+    worst = min(rows, key=lambda r: r[1]) if rows else None
+    near = [r for r in rows if worst and abs(r[0] - worst[0]) < 0.4]
+    return (f"D in [{min(d):.3f}, {max(d):.3f}]; largest gaps [s]: leader "
+            f"odom {gaps(lead):.3f}, follower odom {gaps(foll):.3f}, "
+            f"controller steps {gaps([r[0] * 1e9 for r in rows]):.3f}; "
+            f"status near the worst (t, D, source, level, v, v_ref, v_max): "
+            + "; ".join("(%.3f %.3f %d %d %.2f %.2f %.2f)" % r for r in near))

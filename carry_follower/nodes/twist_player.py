@@ -3,8 +3,9 @@
 The drive is a scenario of ``config/scenarios.yaml`` (``scenario``) or a
 CSV file with header ``t,v,omega`` (``csv``).  It stands in for a human with
 a joystick: ``teleop_twist_keyboard`` or any other Twist source can take its
-place.  Free-running it publishes at ``rate`` on the node clock, from the
-time of its first tick; in a lockstep run the orchestrator calls
+place.  Free-running it publishes at ``rate`` on the node clock; the drive
+starts at the first tick at which it is ``enabled`` and ``leader/cmd_vel``
+has a subscriber; in a lockstep run the orchestrator calls
 :meth:`TwistPlayer.publish_at` once per control instant.
 """
 
@@ -38,6 +39,10 @@ class TwistPlayer(Node):
         self.lockstep = declare_plain(
             self, "lockstep", False, "publish only when the orchestrator "
             "calls publish_at (deterministic simulation)")
+        self.enabled = declare_plain(
+            self, "enabled", True, "play the drive; when set false->true "
+            "at run time, the drive starts then", read_only=False)
+        self.add_on_set_parameters_callback(self._on_set)
         if profile is None:
             try:
                 profile = (csv_scenario(csv) if csv
@@ -80,9 +85,23 @@ class TwistPlayer(Node):
         finally:
             return super().destroy_node()
 
+    def _on_set(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in params:
+            if p.name == "enabled":
+                if not isinstance(p.value, bool):
+                    return SetParametersResult(
+                        successful=False, reason="enabled: must be a bool")
+                self.enabled = p.value
+        return SetParametersResult(successful=True)
+
     def _on_timer(self) -> None:
+        if not self.enabled:
+            return
         now = self.get_clock().now().nanoseconds
         if self.t0_ns is None:
+            if self.pub.get_subscription_count() == 0:
+                return  # nobody listens yet: the drive would be lost
             self.t0_ns = now
         self.publish_at((now - self.t0_ns) * 1e-9, now)
 

@@ -173,3 +173,29 @@ def wait_until(cond, timeout_s: float, spin=None, procs=()) -> bool:
         else:
             time.sleep(0.02)
     return True
+
+
+def set_parameters_of(node, target: str, params: dict, spin,
+                      timeout_s: float = 10.0) -> None:
+    """Set parameters of the node ``target`` through its parameter
+    services (as ``ros2 param set`` does), spinning ``node`` meanwhile."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(node, target)
+    deadline = time.monotonic() + timeout_s
+    while not client.services_are_ready():
+        if time.monotonic() > deadline:
+            raise NodeFailed(f"parameter services of '{target}' not ready "
+                             f"within {timeout_s:.0f} s")
+        spin()
+    future = client.set_parameters(
+        [Parameter(k, value=v) for k, v in params.items()])
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise NodeFailed(f"setting {sorted(params)} on '{target}' "
+                             f"timed out")
+        spin()
+    results = future.result().results
+    bad = [r.reason for r in results if not r.successful]
+    if bad:
+        raise NodeFailed(f"'{target}' refused {sorted(params)}: {bad}")

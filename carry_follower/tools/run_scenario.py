@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -239,8 +240,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
     from rclpy.node import Node
 
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
-                                 default_prefix, stop_all, wait_until,
-                                 workspace_env)
+                                 default_prefix, set_parameters_of, stop_all,
+                                 wait_until, workspace_env)
     prefix = default_prefix()
     if prefix is None:
         print("error: carry_follower is not built into an ament prefix; run "
@@ -292,6 +293,16 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
         procs.append(NodeProcess("follower_controller", "follower_controller",
                                  ros_args, env, log_dir))
+        if scenario is not None:
+            # The Twist source starts now, paused, and is enabled once all
+            # are connected: no process joins the graph during the drive
+            # (a joining process was seen to stall the controller ~0.3 s).
+            csv = work / "leader_twist.csv"
+            scenario.profile.to_csv(csv)
+            procs.append(NodeProcess("twist_player", "twist_player", [
+                "-p", f"csv:={csv}", "-p", "enabled:=false",
+                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
+                env, log_dir))
         print("realtime: waiting for the nodes to come up and connect",
               file=sys.stderr)
 
@@ -299,18 +310,15 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
             names = set(node.get_node_names())
             want = {p.name for p in procs}
             return (want <= names and collector.status_count > 0
-                    and collector.last_source == 0)
+                    and collector.last_source == 0
+                    and (scenario is None or node.count_publishers(
+                        "/leader/cmd_vel") > 0))
         if not wait_until(connected, STARTUP_TIMEOUT_S, spin=spin,
                           procs=procs):
             raise NodeFailed("the nodes did not connect within "
                              f"{STARTUP_TIMEOUT_S:.0f} s; logs in {log_dir}")
         if scenario is not None:
-            csv = work / "leader_twist.csv"
-            scenario.profile.to_csv(csv)
-            procs.append(NodeProcess("twist_player", "twist_player", [
-                "-p", f"csv:={csv}",
-                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
-                env, log_dir))
+            set_parameters_of(node, "twist_player", {"enabled": True}, spin)
             duration = args.duration or scenario.duration
             print(f"realtime: driving the leader ({scenario.name}, "
                   f"{duration:.1f} s)", file=sys.stderr)
@@ -349,6 +357,10 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
         rclpy.try_shutdown(context=ctx)
     if args.record:
         print(f"bag written to {args.record}")
+    if code == 0 and not args.log_dir:
+        shutil.rmtree(work, ignore_errors=True)
+    elif code != 0:
+        print(f"node logs kept in {log_dir}", file=sys.stderr)
     if collector.data.follower and collector.data.status_rows:
         _finish(collector.data, args,
                 scenario.name if scenario else "teleop", "realtime", cfg)
