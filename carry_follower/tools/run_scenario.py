@@ -156,7 +156,9 @@ def _finish(data: RunData, args, scenario_name: str, mode: str,
 
 # -- lockstep -------------------------------------------------------------------
 
-def run_lockstep(args, cfg: Config, scenario: Scenario) -> int:
+def run_lockstep(args, cfg: Config, scenario: Scenario,
+                 leader_records=None) -> int:
+    """``leader_records`` (from a bag) replace the simulated leader."""
     import rclpy
     from rclpy.context import Context
     from rclpy.node import Node
@@ -194,7 +196,6 @@ def run_lockstep(args, cfg: Config, scenario: Scenario) -> int:
             extra.insert(0, make_recorder)
         cli = (["--ros-args", "--params-file", args.params_file]
                if args.params_file else None)
-        leader_records = getattr(args, "_leader_records", None)
         runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
                                 extra_nodes=extra,
                                 leader_records=leader_records)
@@ -389,6 +390,7 @@ def build_parser():
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    leader_records = None
     try:
         cfg = config_from_args(args)
         if args.scenario == "teleop":
@@ -398,7 +400,8 @@ def main(argv=None) -> int:
         elif args.leader_from_bag:
             if args.mode != "lockstep":
                 raise ValueError("--leader-from-bag needs --mode lockstep")
-            scenario = _scenario_from_bag(args)
+            scenario, leader_records = _scenario_from_bag(
+                args.leader_from_bag)
         else:
             scenario = scenario_from_args(args)
     except (ValueError, OSError, ParameterError) as exc:
@@ -414,34 +417,34 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if args.mode == "lockstep":
-        return run_lockstep(args, cfg, scenario)
+        return run_lockstep(args, cfg, scenario, leader_records)
     return run_realtime(args, cfg, scenario)
 
 
-def _scenario_from_bag(args) -> Scenario:
-    """The recorded leader, with the follower starting where it did."""
+def _scenario_from_bag(bag) -> tuple[Scenario, list]:
+    """The recorded leader of ``bag``, with the follower starting where it
+    did; returns the scenario and the leader records to replay."""
     from ..bag import BagReader, deserialize
     from ..nodes.bag_leader import recorded_leader
     from ..ros.convert import odometry_to_state
-    records = recorded_leader(args.leader_from_bag)
+    records = recorded_leader(bag)
     if not records:
-        raise ValueError(f"{args.leader_from_bag}: no leader odometry")
-    reader = BagReader(args.leader_from_bag)
-    first = next(iter(reader.messages(["/follower/odom"])), None)
+        raise ValueError(f"{bag}: no leader odometry")
+    first = next(iter(BagReader(bag).messages(["/follower/odom"])), None)
     lead0 = odometry_to_state(deserialize("nav_msgs/msg/Odometry",
                                           records[0][2]))
     follower_start = PAPER_FOLLOWER_START
     if first is not None:
         follower_start = tuple(odometry_to_state(
             deserialize(first[1], first[3]))[1])
-    args._leader_records = records
     end_s = (records[-1][0] - records[0][0]) * 1e-9
-    return Scenario(name=Path(args.leader_from_bag).stem,
-                    profile=TwistProfile(t=[0.0], v=[0.0], omega=[0.0],
-                                         end=end_s),
-                    leader_start=tuple(lead0[1]),
-                    follower_start=follower_start,
-                    description=f"leader recorded in {args.leader_from_bag}")
+    scenario = Scenario(name=Path(bag).stem,
+                        profile=TwistProfile(t=[0.0], v=[0.0], omega=[0.0],
+                                             end=end_s),
+                        leader_start=tuple(lead0[1]),
+                        follower_start=follower_start,
+                        description=f"leader recorded in {bag}")
+    return scenario, records
 
 
 if __name__ == "__main__":
