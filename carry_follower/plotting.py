@@ -323,12 +323,17 @@ def _plot_distance(arrays, summary, path: Path) -> Path | None:
         ax.set_ylim(*lim)
     _set_xlim(ax, t[0], t[-1])
     ax.set_xlabel("time t [s]")
-    ax.set_ylabel("leader-follower distance D [m]")
+    _dress(ax, "leader-follower distance D [m]")
+    ax.set_title(f"Distance D(t)\n{_describe(summary)}")
+    return _save(fig, path)
+
+
+def _dress(ax, ylabel: str) -> None:
+    """Y label, grid and the legend outside on the right: every panel."""
+    ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
               borderaxespad=0.0)
-    ax.set_title(f"Distance D(t)\n{_describe(summary)}")
-    return _save(fig, path)
 
 
 def _plot_velocity(arrays, summary, path: Path) -> Path | None:
@@ -384,10 +389,7 @@ def _plot_velocity(arrays, summary, path: Path) -> Path | None:
                              None if lt is None else lt[:, col])
         if lim is not None:
             ax.set_ylim(*lim)
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
-                  borderaxespad=0.0)
+        _dress(ax, ylabel)
     axes[-1].set_xlabel("time t [s]")
     _set_xlim(axes[-1], t[0], t[-1])
     fig.suptitle(f"Follower velocities, references and bounds\n"
@@ -413,10 +415,7 @@ def _plot_torque(arrays, summary, path: Path) -> Path | None:
             label="u_l (left wheel)")
     _set_xlim(ax, t[0], t[-1])
     ax.set_xlabel("time t [s]")
-    ax.set_ylabel("wheel torque [N m]")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
-              borderaxespad=0.0)
+    _dress(ax, "wheel torque [N m]")
     ax.set_title(f"Wheel torques (held for one sample)\n{_describe(summary)}")
     return _save(fig, path)
 
