@@ -18,9 +18,9 @@ publisher offers reliable, transient_local only if every publisher offers
 it, keep-last ``queue_depth``; with no publisher known yet, reliable/volatile
 (best-effort for ``/clock``), revised once publishers appear.
 
-Ctrl-C and SIGTERM shut the context down (rclpy's signal handlers, installed
-for both); ``main`` then destroys the node, which closes the bag, so the
-file gets its summary and ``metadata.yaml``.
+Ctrl-C and SIGTERM end the spin (``carry_follower.ros.spin.run_node``, the
+entry point of every node); the node is then destroyed, which closes the
+bag, so the file gets its summary and ``metadata.yaml``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
@@ -39,7 +38,6 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -47,7 +45,6 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
-from rclpy.signals import SignalHandlerOptions
 
 from carry_follower.bag import (
     BagWriter,
@@ -58,6 +55,7 @@ from carry_follower.bag import (
     qos_profiles_yaml,
 )
 from carry_follower.params import ParameterError
+from carry_follower.ros.spin import run_node
 
 #: Topics whose publishers are best-effort by convention; subscribed
 #: best-effort until the actual offers are known.
@@ -375,23 +373,9 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    # SignalHandlerOptions.ALL: SIGINT *and* SIGTERM shut the context down, so
-    # spin() returns and the bag is closed in the finally block below.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
-    try:
-        node = Recorder()
-    except (ParameterError, OSError) as exc:
-        print(f"recorder: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    # SIGINT and SIGTERM end the spin; destroy_node then closes the bag.
+    return run_node(Recorder, "recorder", args,
+                    startup_errors=(ParameterError, OSError))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,10 @@ from rclpy.signals import SignalHandlerOptions
 from ..params import ParameterError
 
 
-def run_node(factory, name: str, args=None) -> int:
+def run_node(factory, name: str, args=None,
+             startup_errors=(ParameterError,)) -> int:
+    """Build the node with ``factory`` and spin it; ``startup_errors``
+    raised while building it exit with code 2 and their message."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -28,8 +31,9 @@ def run_node(factory, name: str, args=None) -> int:
     try:
         node = factory()
         rclpy.spin(node)
-    except ParameterError as exc:
-        print(f"{name}: bad parameter: {exc}", file=sys.stderr)
+    except startup_errors as exc:
+        what = "bad parameter: " if isinstance(exc, ParameterError) else ""
+        print(f"{name}: {what}{exc}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
