@@ -64,11 +64,16 @@ def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
     node.create_subscription(DiagnosticArray, "/diagnostics", diags.append,
                              100)
     try:
-        assert wait_until(lambda: odoms and diags, 20.0,
+        seen = wait_until(lambda: odoms and diags, 20.0,
                           spin=lambda: ex.spin_once(timeout_sec=0.05),
                           procs=procs)
+        assert seen, (len(odoms), len(diags), [p.tail() for p in procs])
         # No follower state: the controller reports ERROR (stale data).
-        assert diags[-1].status[0].level == b"\x02"
+        last = diags[-1].status[0]
+        assert last.level == b"\x02", (last.level, last.message,
+                                       [(d.status[0].hardware_id,
+                                         d.status[0].message)
+                                        for d in diags])
         assert odoms[-1].header.frame_id == "odom"
     finally:
         stop_all(procs)
