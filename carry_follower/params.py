@@ -362,6 +362,17 @@ def load_config(path: str | Path | None = None,
     return cfg
 
 
+def paper_faithful_overrides() -> dict[str, Any]:
+    """The settings that make the controller the paper's method exactly.
+
+    ``config/carry_follower.yaml`` ships the improved modes; these
+    overrides put back the paper's (``make reproduce`` and the golden
+    regression test use them).
+    """
+    return {"controller.constraint_mode": "paper",
+            "controller.reference_mode": "paper"}
+
+
 def config_dir() -> Path:
     """``config/`` of the source tree, or ``share/carry_follower/config``."""
     here = Path(__file__).resolve().parent
