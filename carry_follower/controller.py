@@ -86,6 +86,9 @@ class FollowerController:
             ctrl.slack_weight_l1, ctrl.slack_weight_l2, ctrl.eps_abs,
             ctrl.eps_rel, ctrl.max_iter, ctrl.polish)
         self._plan: np.ndarray | None = None  # last good torque sequence
+        #: Tightening of the band on both sides [m] (from the configured
+        #: input noise and delay); 0 leaves the band as configured.
+        self.band_margin = 0.0
 
     @classmethod
     def from_config(cls, cfg: Config) -> "FollowerController":
@@ -95,6 +98,22 @@ class FollowerController:
         """Run-time change of the band, validated as a whole."""
         check_band(d_min, d_des, d_max)
         self.ctrl = self.ctrl.replace(d_min=d_min, d_des=d_des, d_max=d_max)
+
+    def set_band_margin(self, margin: float) -> None:
+        """Tighten the band to ``[d_min + margin, d_max - margin]``."""
+        margin = float(margin)
+        c = self.ctrl
+        if not (math.isfinite(margin) and margin >= 0.0
+                and c.d_min + margin < c.d_max - margin):
+            raise ValueError(
+                f"band margin {margin!r}: must be finite, >= 0 and leave a "
+                f"non-empty band [{c.d_min} + m, {c.d_max} - m]")
+        self.band_margin = margin
+
+    def effective_band(self) -> tuple[float, float]:
+        """The band the constraints enforce: configured, tightened."""
+        m = self.band_margin
+        return self.ctrl.d_min + m, self.ctrl.d_max - m
 
     def brake(self, follower_twist) -> np.ndarray:
         """The defined braking torque for the measured follower twist."""
@@ -116,8 +135,10 @@ class FollowerController:
         h = c.horizon
         ref = paper_reference(lp, lt, fp, c.d_des, c.k_rho, c.k_alpha,
                               c.k_phi)
-        bounds = compute_bounds(c.constraint_mode, lp, lt, fp, c.d_min,
-                                c.d_max, c.ts, h, r.v_max, r.omega_max)
+        d_lo, d_hi = (c.d_min, c.d_max) if self.band_margin == 0.0 \
+            else self.effective_band()
+        bounds = compute_bounds(c.constraint_mode, lp, lt, fp, d_lo, d_hi,
+                                c.ts, h, r.v_max, r.omega_max)
         zref = np.tile([ref.v, ref.omega], (h, 1))
         sol: QpSolution = self.qp.solve(ft, zref, bounds.lower, bounds.upper)
         if sol.success:

@@ -19,6 +19,14 @@ STATUS_FIELDS = (
     "v", "omega", "torque_right", "torque_left", "slack_max",
     "qp_success", "qp_status_val", "iterations", "solve_time_s",
     "step_time_s", "source", "level",
+    # predictive band: predicted D over the horizon, disturbance estimate
+    "d_pred_min", "d_pred_max", "dist_v", "dist_omega",
+    # inputs: band tightening from configured noise/delay, discarded states
+    "band_margin", "discarded_states",
+    # readiness (0 waiting for leader, 1 waiting for follower, 2 engaged)
+    # and the realtime latency budget
+    "readiness", "state_age_leader_s", "state_age_follower_s",
+    "cycle_latency_s", "late_cycles", "skipped_cycles",
 )
 STATUS_LABEL = ",".join(STATUS_FIELDS)
 
