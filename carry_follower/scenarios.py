@@ -25,6 +25,19 @@ TIME_TOL = 1e-9
 PAPER_LEADER_START = (1.0, 1.0, math.pi / 2.0)
 PAPER_FOLLOWER_START = (1.0, 0.5, math.pi / 2.0)
 
+#: The paper's two paths (section V).
+PAPER_SCENARIOS = ("straight", "circle")
+#: The public hard set (``config/scenarios.yaml`` says why each is there).
+HARD_SET = ("straight_90", "stop", "u_turn", "reverse", "s_curve", "spin",
+            "start_full_accel")
+
+#: Random leader drives: piecewise-constant commands within the paper's
+#: speeds, each held for a random time.
+RANDOM_V = (-0.5, 0.5)            # m/s
+RANDOM_OMEGA = (-math.pi / 4.0, math.pi / 4.0)   # rad/s
+RANDOM_SEGMENT_S = (0.5, 4.0)     # s
+RANDOM_DURATION_S = 20.0          # s of driving, then 1 s at rest
+
 
 @dataclass(frozen=True)
 class TwistProfile:
@@ -139,3 +152,28 @@ def csv_scenario(path: str | Path) -> Scenario:
     return Scenario(name=Path(path).stem,
                     profile=TwistProfile.from_csv(path),
                     description=f"leader twist from {path}")
+
+
+def random_drive(seed: int, duration: float = RANDOM_DURATION_S) -> Scenario:
+    """A seeded random leader drive: piecewise-constant ``v`` in
+    ``RANDOM_V`` and ``omega`` in ``RANDOM_OMEGA``, each segment held for a
+    time drawn from ``RANDOM_SEGMENT_S``, for ``duration`` seconds, then
+    1 s at rest.  The leader model's own limits (acceleration) apply as for
+    every drive.  The same seed gives the same drive on every machine
+    (numpy's PCG64)."""
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"random drive seed {seed}: must be >= 0")
+    if not duration > 0.0:
+        raise ValueError(f"random drive duration {duration}: must be > 0")
+    rng = np.random.default_rng(seed)
+    segments, now = [], 0.0
+    while now < duration - 1e-9:
+        d = min(float(rng.uniform(*RANDOM_SEGMENT_S)), duration - now)
+        segments.append({"duration": d, "v": float(rng.uniform(*RANDOM_V)),
+                         "omega": float(rng.uniform(*RANDOM_OMEGA))})
+        now += d
+    segments.append({"duration": 1.0, "v": 0.0, "omega": 0.0})
+    return Scenario(
+        name=f"random_{seed}", profile=TwistProfile.from_segments(segments),
+        description=f"random leader drive, seed {seed}")

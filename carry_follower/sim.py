@@ -27,8 +27,9 @@ from .geometry import odometry_roundtrip
 from .leader import LeaderModel
 from .metrics import summarize
 from .model import DiffDriveModel, integrate_plant
-from .params import Config, RobotParams, load_config
-from .scenarios import Scenario, csv_scenario, load_scenario
+from .params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
+                     load_config, read_params_file)
+from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
 
 
 @dataclass
@@ -176,6 +177,10 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
                           "(straight, circle)")
     src.add_argument("--leader-twist", metavar="FILE.csv",
                      help="leader drive as CSV with header t,v,omega")
+    src.add_argument("--random-drive", metavar="SEED", type=int,
+                     help="a seeded random leader drive (piecewise-constant "
+                          "v in [-0.5, 0.5] m/s, omega in [-pi/4, pi/4] "
+                          "rad/s, segments 0.5-4 s)")
     ap.add_argument("--dmin", type=float, help="D_min [m]")
     ap.add_argument("--dmax", type=float, help="D_max [m]")
     ap.add_argument("--ddes", type=float, help="D^d [m]")
@@ -183,7 +188,11 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
     ap.add_argument("--params-file", metavar="YAML",
                     help="ros__parameters file (default: "
                          "config/carry_follower.yaml)")
-    ap.add_argument("--constraint-mode", choices=["paper", "none"],
+    ap.add_argument("--plant-params", metavar="YAML",
+                    help="ros__parameters file whose robot.* keys make the "
+                         "simulated plant differ from the controller's "
+                         "model (model mismatch); other keys are ignored")
+    ap.add_argument("--constraint-mode", choices=list(CONSTRAINT_MODES),
                     help="'none' is the unconstrained baseline")
     ap.add_argument("--baseline", action="store_true",
                     help="shorthand for --constraint-mode none")
@@ -211,7 +220,29 @@ def config_from_args(args) -> Config:
 def scenario_from_args(args) -> Scenario:
     if args.leader_twist:
         return csv_scenario(args.leader_twist)
+    if getattr(args, "random_drive", None) is not None:
+        return random_drive(args.random_drive)
     return load_scenario(args.scenario)
+
+
+def plant_from_args(args, cfg: Config) -> RobotParams | None:
+    """The plant's parameters when ``--plant-params`` differs from the
+    controller's model, else ``None`` (the plant is the model)."""
+    if not getattr(args, "plant_params", None):
+        return None
+    return plant_params_from_file(args.plant_params, cfg.robot)
+
+
+def plant_params_from_file(path, model: RobotParams) -> RobotParams:
+    """``model`` with the ``robot.*`` keys of ``path`` applied."""
+    flat = read_params_file(path)
+    robot = {k.partition(".")[2]: v for k, v in flat.items()
+             if k.startswith("robot.")}
+    if not robot:
+        raise ParameterError(f"{path}: no robot.* parameters for the plant")
+    values = model.to_mapping()
+    values.update(robot)
+    return RobotParams.from_mapping(values)
 
 
 def print_summary(summary: dict, stream=sys.stdout) -> None:
@@ -230,10 +261,11 @@ def main(argv=None) -> int:
     try:
         cfg = config_from_args(args)
         scenario = scenario_from_args(args)
+        plant = plant_from_args(args, cfg)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    trace = simulate(cfg, scenario, args.duration,
+    trace = simulate(cfg, scenario, args.duration, plant=plant,
                      progress=None if args.quiet else _progress_printer())
     summary = trace.summary()
     print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "

@@ -224,3 +224,63 @@ def test_unknown_scenario_lists_known_ones():
     assert "zigzag" in msg
     for n in ("straight", "circle", "straight_90"):
         assert repr(n) in msg
+
+
+# -- the hard set and random drives ------------------------------------------
+
+def test_hard_set_loads_with_reasons():
+    from carry_follower.scenarios import HARD_SET, PAPER_SCENARIOS
+    assert HARD_SET[0] == "straight_90" and len(set(HARD_SET)) == 7
+    for name in PAPER_SCENARIOS + HARD_SET:
+        s = load_scenario(name)
+        assert s.duration > 5.0, name
+        assert len(s.description) > 40, name
+
+
+def test_random_drive_is_seeded_and_within_the_paper_speeds():
+    import math
+    from carry_follower.scenarios import random_drive
+    a, b, c = random_drive(7), random_drive(7), random_drive(8)
+    assert np.array_equal(a.profile.v, b.profile.v)
+    assert np.array_equal(a.profile.t, b.profile.t)
+    assert not np.array_equal(a.profile.v, c.profile.v)
+    for seed in range(50):
+        p = random_drive(seed).profile
+        assert np.all(np.abs(p.v) <= 0.5) and np.all(
+            np.abs(p.omega) <= math.pi / 4)
+        seg = np.diff(np.append(p.t, p.end))
+        # every segment 0.5-4 s except the last drive segment (cut at the
+        # duration) and the final 1 s at rest
+        assert np.all(seg[:-2] >= 0.5) and np.all(seg[:-1] <= 4.0)
+        assert p.v[-1] == 0.0 and p.omega[-1] == 0.0
+        assert p.end == pytest.approx(21.0)
+
+
+def test_random_drive_rejects_a_negative_seed():
+    from carry_follower.scenarios import random_drive
+    with pytest.raises(ValueError, match="seed"):
+        random_drive(-1)
+
+
+def test_sim_cli_random_drive_and_plant_params(tmp_path):
+    import json
+    from carry_follower import sim
+    plant = tmp_path / "plant.yaml"
+    plant.write_text("/**:\n  ros__parameters:\n    robot:\n"
+                     "      viscous_friction: 0.065\n")
+    out = tmp_path / "s.json"
+    assert sim.main(["--random-drive", "3", "--duration", "2", "--quiet",
+                     "--summary-json", str(out)]) == 0
+    assert json.loads(out.read_text())["scenario"] == "random_3"
+    assert sim.main(["--scenario", "circle", "--duration", "2", "--quiet",
+                     "--plant-params", str(plant), "--summary-json",
+                     str(out)]) == 0
+    nominal = tmp_path / "n.json"
+    assert sim.main(["--scenario", "circle", "--duration", "2", "--quiet",
+                     "--summary-json", str(nominal)]) == 0
+    assert json.loads(out.read_text())["d_max"] != json.loads(
+        nominal.read_text())["d_max"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("/**:\n  ros__parameters:\n    robot:\n      mass: -1.0\n")
+    assert sim.main(["--scenario", "circle", "--plant-params", str(bad),
+                     "--quiet"]) == 2

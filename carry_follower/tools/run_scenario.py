@@ -31,8 +31,8 @@ from ..analysis import RunData, margin
 from ..params import Config, ParameterError
 from ..scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
                          TwistProfile)
-from ..sim import (build_arg_parser, config_from_args, print_summary,
-                   scenario_from_args)
+from ..sim import (build_arg_parser, config_from_args, plant_from_args,
+                   print_summary, scenario_from_args)
 
 #: The run's topics and types: what the recorder writes.
 TOPICS = {
@@ -196,8 +196,13 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
             extra.insert(0, make_recorder)
         cli = (["--ros-args", "--params-file", args.params_file]
                if args.params_file else None)
+        plant = plant_from_args(args, cfg)
+        node_params = {}
+        if plant is not None:
+            node_params["follower_sim"] = {
+                f"robot.{k}": v for k, v in plant.to_mapping().items()}
         runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
-                                extra_nodes=extra,
+                                extra_nodes=extra, node_params=node_params,
                                 leader_records=leader_records)
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
               f" s simulated", file=sys.stderr)
@@ -253,6 +258,13 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
     work = Path(tempfile.mkdtemp(prefix="carry_follower_run_"))
     log_dir = Path(args.log_dir) if args.log_dir else work / "logs"
     params = write_params_file(cfg, work / "params.yaml")
+    plant = plant_from_args(args, cfg)
+    plant_args = []
+    if plant is not None:
+        plant_args = ["--params-file", str(write_params_file(
+            cfg.with_overrides({f"robot.{k}": v for k, v in
+                                plant.to_mapping().items()}),
+            work / "plant_params.yaml"))]
     ros_args = []
     if args.params_file:
         ros_args += ["--params-file", str(Path(args.params_file).resolve())]
@@ -290,7 +302,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
             "-p", f"initial_pose:={fmt(leader_start)}",
             "-p", f"stamped:={'true' if args.stamped else 'false'}"],
             env, log_dir))
-        procs.append(NodeProcess("follower_sim", "follower_sim", ros_args + [
+        procs.append(NodeProcess("follower_sim", "follower_sim",
+                                 ros_args + plant_args + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
         procs.append(NodeProcess("follower_controller", "follower_controller",
                                  ros_args, env, log_dir))
@@ -393,6 +406,7 @@ def main(argv=None) -> int:
     leader_records = None
     try:
         cfg = config_from_args(args)
+        plant_from_args(args, cfg)  # a bad --plant-params fails here
         if args.scenario == "teleop":
             if args.mode != "realtime":
                 raise ValueError("--scenario teleop needs --mode realtime")
