@@ -34,6 +34,19 @@ STATUS_LABEL = ",".join(STATUS_FIELDS)
 SOURCES = ("qp", "previous_plan", "brake", "stale_brake", "stale_zero")
 SOURCE_CODE = {s: float(i) for i, s in enumerate(SOURCES)}
 
+#: Readiness of the controller (field ``readiness``), and its words in
+#: ``/diagnostics``: a leader state fresher than ``stale_timeout`` comes
+#: first, then the follower's; with both the controller is engaged.
+WAITING_FOR_LEADER, WAITING_FOR_FOLLOWER, ENGAGED = 0, 1, 2
+READINESS = ("waiting for leader", "waiting for follower", "engaged")
+
+
+def readiness_of(leader_fresh: bool, follower_fresh: bool) -> int:
+    if not leader_fresh:
+        return WAITING_FOR_LEADER
+    return ENGAGED if follower_fresh else WAITING_FOR_FOLLOWER
+
+
 #: diagnostic_msgs/DiagnosticStatus levels.
 OK, WARN, ERROR = 0, 1, 2
 

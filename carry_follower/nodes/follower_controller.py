@@ -14,6 +14,12 @@ report ERROR until fresh data returns; states stamped further than
 ``future_tolerance`` ahead of the clock are rejected.  On shutdown it
 publishes zero torque.
 
+Readiness (status field ``readiness``, key and message prefix in
+``/diagnostics``): ``waiting for leader`` until a fresh leader state is in,
+``waiting for follower`` until a fresh follower state is, then
+``engaged``.  Missing data before the first engagement is a start-up
+warning; losing it afterwards is an error.
+
 ``lockstep: true`` replaces the timer by a data trigger: a step runs when
 the leader and follower states of the same sample instant ``k T_s`` are both
 in, which makes a simulation deterministic.
@@ -76,9 +82,12 @@ class FollowerControllerNode(Node):
         self.last_step_ns: int | None = None
         self.last_result = None
         self.level = st.OK
-        self.level_msg = "waiting for data"
+        self.level_msg = "waiting for leader"
+        self.readiness = st.WAITING_FOR_LEADER
+        self.engaged_once = False
         self._last_diag_ns: int | None = None
         self._last_level_sent = None
+        self._last_readiness_sent = None
         self.torque_pub = self.create_publisher(
             Float64MultiArray, "follower/wheel_torques", 100)
         self.status_pub = self.create_publisher(Float64MultiArray,
@@ -143,16 +152,23 @@ class FollowerControllerNode(Node):
                "d_max": c.d_max}
         foll_ok = self._fresh("follower", now_ns)
         lead_ok = self._fresh("leader", now_ns)
+        readiness = st.readiness_of(lead_ok, foll_ok)
+        self._set_readiness(readiness, now_ns)
+        # Before the first engagement, missing data is start-up (WARN);
+        # losing it afterwards is a fault (ERROR).
+        lost = st.ERROR if self.engaged_once else st.WARN
         if not foll_ok:
             torque = np.zeros(2)
-            source, level = "stale_zero", st.ERROR
-            msg = "follower state stale or missing: zero torque"
+            source, level = "stale_zero", lost
+            msg = (f"{st.READINESS[readiness]}: follower state stale or "
+                   f"missing: zero torque")
             self.core.brake(np.zeros(2))
         elif not lead_ok:
             _, _, ft = self.states["follower"]
             torque = self.core.brake(ft)
-            source, level = "stale_brake", st.ERROR
-            msg = "leader state stale or missing: braking"
+            source, level = "stale_brake", lost
+            msg = (f"{st.READINESS[readiness]}: leader state stale or "
+                   f"missing: braking")
             rec.update(v=ft[0], omega=ft[1])
         else:
             _, lp, lt = self.states["leader"]
@@ -170,12 +186,26 @@ class FollowerControllerNode(Node):
                 iterations=res.iterations, solve_time_s=res.solve_time_s,
                 step_time_s=res.step_time_s)
             level, msg = self._assess(res)
+            msg = f"{st.READINESS[readiness]}: {msg}"
         rec.update(torque_right=torque[0], torque_left=torque[1],
-                   source=st.SOURCE_CODE[source], level=level)
+                   source=st.SOURCE_CODE[source], level=level,
+                   readiness=readiness)
         self.level, self.level_msg = level, msg
         self.torque_pub.publish(torques_to_msg(torque, self.order))
         self.status_pub.publish(_status_msg(st.encode(rec)))
         self._maybe_diagnostics(now_ns)
+
+    def _set_readiness(self, readiness: int, now_ns: int) -> None:
+        if readiness == self.readiness:
+            return
+        self.readiness = readiness
+        if readiness == st.ENGAGED and not self.engaged_once:
+            self.engaged_once = True
+            self.get_logger().info("engaged: leader and follower states "
+                                   "fresh, stepping the QP")
+        elif readiness != st.ENGAGED and self.engaged_once:
+            self.get_logger().warn(f"disengaged: {st.READINESS[readiness]}",
+                                   throttle_duration_sec=1.0)
 
     def _assess(self, res) -> tuple[int, str]:
         c = self.core.ctrl
@@ -192,19 +222,22 @@ class FollowerControllerNode(Node):
     def _maybe_diagnostics(self, now_ns: int) -> None:
         due = (self._last_diag_ns is None
                or now_ns - self._last_diag_ns >= self.diag_period_ns
-               or self.level != self._last_level_sent)
+               or self.level != self._last_level_sent
+               or self.readiness != self._last_readiness_sent)
         if due:
             self.publish_diagnostics(now_ns)
 
     def publish_diagnostics(self, now_ns: int) -> None:
         self._last_diag_ns = now_ns
         self._last_level_sent = self.level
+        self._last_readiness_sent = self.readiness
         s = DiagnosticStatus(level=bytes([self.level]),
                              name=f"{self.get_name()}: rhc follower",
                              message=self.level_msg,
                              hardware_id=self.get_fully_qualified_name())
         c = self.core.ctrl
-        kv = {"band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
+        kv = {"readiness": st.READINESS[self.readiness],
+              "band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
               "steps": str(self.steps),
               "constraint_mode": c.constraint_mode}
         r = self.last_result

@@ -90,6 +90,8 @@ class Collector:
         self.next_ns = 0
         self.status_count = 0
         self.last_stamp_ns: int | None = None
+        self.last_source = -1
+        self.last_readiness = -1
         self.counts = {"/leader/odom": 0, "/follower/odom": 0,
                        "/follower_controller/status": 0}
 
@@ -120,6 +122,8 @@ class Collector:
         stamp = int(round(row["stamp_s"][0] * 1e9))
         self.last_stamp_ns = stamp
         self.last_source = int(row["source"][0])
+        self.last_readiness = int(row["readiness"][0]) \
+            if "readiness" in row else -1
         if self.t0_ns is None:
             self.t0_ns = stamp
         if not self.quiet and stamp - self.t0_ns >= self.next_ns:
@@ -245,6 +249,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
+    from ..status import ENGAGED, READINESS
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  default_prefix, set_parameters_of, stop_all,
                                  wait_until, workspace_env)
@@ -289,6 +294,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
 
     def fmt(pose):
         return "[" + ",".join(repr(float(x)) for x in pose) + "]"
+    t_start = time.monotonic()
     try:
         if args.record:
             topics = topics_for(False, args.stamped)
@@ -321,16 +327,25 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
               file=sys.stderr)
 
         def connected():
+            # The drive starts once the controller reports itself engaged
+            # (fresh leader and follower states) and every node is up.
             names = set(node.get_node_names())
             want = {p.name for p in procs}
-            return (want <= names and collector.status_count > 0
-                    and collector.last_source == 0
+            return (want <= names
+                    and collector.last_readiness == ENGAGED
                     and (scenario is None or node.count_publishers(
                         "/leader/cmd_vel") > 0))
-        if not wait_until(connected, STARTUP_TIMEOUT_S, spin=spin,
+        if not wait_until(connected, args.startup_timeout, spin=spin,
                           procs=procs):
+            seen = (READINESS[collector.last_readiness]
+                    if collector.last_readiness in (0, 1, 2)
+                    else "no status from the controller")
             raise NodeFailed("the nodes did not connect within "
-                             f"{STARTUP_TIMEOUT_S:.0f} s; logs in {log_dir}")
+                             f"{args.startup_timeout:g} s (controller: "
+                             f"{seen}); logs in {log_dir}")
+        print(f"realtime: controller engaged, all nodes up "
+              f"{time.monotonic() - t_start:.2f} s after start",
+              file=sys.stderr)
         if scenario is not None:
             set_parameters_of(node, "twist_player", {"enabled": True}, spin)
             duration = args.duration or scenario.duration
@@ -398,6 +413,10 @@ def build_parser():
     ap.add_argument("--progress-period", type=float, default=2.0,
                     help="progress line every this many seconds [s]")
     ap.add_argument("--log-dir", help="(realtime) node logs here")
+    ap.add_argument("--startup-timeout", type=float,
+                    default=STARTUP_TIMEOUT_S, metavar="S",
+                    help="(realtime) give up when the controller is not "
+                         "engaged and every node up within S seconds")
     return ap
 
 
