@@ -284,6 +284,48 @@ class SimParams(_Group):
 
 
 @dataclass(frozen=True)
+class InputParams(_Group):
+    """Conditioning of the odometry the controller takes (``inputs.py``):
+    forward prediction to the control instant, the noise it is told to
+    expect (for its filter and band margin)."""
+
+    GROUP = "inputs"
+
+    predict: bool = field(default=True, metadata=_p(
+        "predict the newest state of each robot forward to the control "
+        "instant (leader: constant-twist arc; follower: the torque model "
+        "under the torques applied since)"))
+    pose_noise: float = field(default=0.0, metadata=_p(
+        "expected standard deviation of the odometry's x and y noise "
+        "(0: no filter, no noise margin)", "m", 0.0, 1.0))
+    yaw_noise: float = field(default=0.0, metadata=_p(
+        "expected standard deviation of the odometry's yaw noise", "rad",
+        0.0, 1.0))
+    v_noise: float = field(default=0.0, metadata=_p(
+        "expected standard deviation of the odometry's v noise", "m/s",
+        0.0, 1.0))
+    omega_noise: float = field(default=0.0, metadata=_p(
+        "expected standard deviation of the odometry's omega noise",
+        "rad/s", 0.0, 1.0))
+    filter_time: float = field(default=0.05, metadata=_p(
+        "time constant of the filter that blends a noisy measurement with "
+        "the model's prediction to its stamp (used only for the quantities "
+        "with a declared noise)", "s", 0.0))
+    margin_sigmas: float = field(default=2.0, metadata=_p(
+        "band margin: standard deviations of the filtered distance error",
+        "", 0.0))
+    leader_accel: float = field(default=10.0, metadata=_p(
+        "band margin: unknown leader acceleration assumed over the age of "
+        "its newest state (0.5 a age^2)", "m/s^2", 0.0))
+    max_margin_fraction: float = field(default=0.15, metadata=_p(
+        "the band margin is at most this fraction of the band width",
+        "", 0.0, 0.45))
+
+    def __post_init__(self):
+        self._validate_fields()
+
+
+@dataclass(frozen=True)
 class Config:
     """Every group together, as one file of ``config/`` holds them."""
 
@@ -291,9 +333,11 @@ class Config:
     controller: ControllerParams = ControllerParams()
     leader: LeaderParams = LeaderParams()
     sim: SimParams = SimParams()
+    inputs: InputParams = InputParams()
 
     GROUPS = {"robot": RobotParams, "controller": ControllerParams,
-              "leader": LeaderParams, "sim": SimParams}
+              "leader": LeaderParams, "sim": SimParams,
+              "inputs": InputParams}
 
     def flat(self) -> dict[str, Any]:
         """``{'robot.mass': 4.0, ...}``: the ROS parameter names and values."""

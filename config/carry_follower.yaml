@@ -44,3 +44,13 @@
       alpha_max: 20.0
     sim:
       substeps: 10
+    inputs:                   # odometry conditioning (README "Faults")
+      predict: true           # predict states forward to the control instant
+      pose_noise: 0.0         # m, expected x/y noise (0: no filter/margin)
+      yaw_noise: 0.0          # rad
+      v_noise: 0.0            # m/s
+      omega_noise: 0.0        # rad/s
+      filter_time: 0.05       # s, filter time constant for noisy inputs
+      margin_sigmas: 2.0
+      leader_accel: 10.0      # m/s^2 (= leader.accel_max), band margin over a state's age
+      max_margin_fraction: 0.15

@@ -1,0 +1,233 @@
+"""Input conditioning: from stamped odometry to the states a control step
+takes (ROS-free; the ``follower_controller`` node and the core simulator
+both use it).
+
+For each robot the :class:`InputConditioner`
+
+1. ingests stamped states and discards (and counts) any that is not newer
+   than the newest accepted one: a duplicate (same stamp) or out of order
+   (older stamp);
+2. filters noise where noise is declared (``inputs.pose_noise`` ...): the
+   new measurement is blended with the model's prediction of the previous
+   estimate to the measurement's stamp, ``x = x_pred + K (x_meas - x_pred)``
+   with ``K = 1 - exp(-dt / inputs.filter_time)``, per quantity that has a
+   declared noise.  The prediction follows the motion the model knows (the
+   follower under its torques, the leader on a constant-twist arc), so the
+   filter lags only what the model does not know (leader accelerations);
+3. predicts the newest estimate forward to the control instant: leader on a
+   constant-twist arc (:func:`carry_follower.leader.arc_step`), follower
+   with the torque model (:mod:`carry_follower.model`) under the torques
+   the controller applied since;
+4. computes a band margin: ``margin_sigmas`` standard deviations of the
+   filtered position error of both robots (tracked from the declared noise
+   and the filter gains), plus ``0.5 leader_accel age^2`` for the age of the
+   newest leader state (what a constant-twist prediction over that age may
+   miss), capped at ``max_margin_fraction`` of the band width.
+
+A state aged 0 with no declared noise passes through untouched (the same
+arrays), so without faults the controller sees exactly what it saw before.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import wrap_angle
+from .leader import arc_step
+from .model import DiffDriveModel, integrate_plant
+from .params import Config, InputParams, RobotParams
+
+#: The controller node's default ``stale_timeout`` [s]: older states brake.
+STALE_TIMEOUT_S = 0.5
+
+ROBOTS = ("leader", "follower")
+
+
+@dataclass
+class Estimate:
+    stamp_ns: int
+    pose: np.ndarray     # [x, y, yaw]
+    twist: np.ndarray    # [v, omega]
+    pos_var: float = 0.0  # variance of x (and of y) of this estimate [m^2]
+
+
+@dataclass
+class Decision:
+    """What one control instant decided (node and core simulator alike)."""
+
+    torque: np.ndarray
+    source: str
+    result: object | None          # StepResult when the QP step ran
+    leader: tuple | None           # (pose, twist) the step used
+    follower: tuple | None
+    margin: float
+    ages_s: tuple = (math.nan, math.nan)
+
+
+class InputConditioner:
+    """See the module docstring.  ``substep_s`` is the integration step of
+    the follower prediction (the simulator's sub-step by default)."""
+
+    def __init__(self, robot: RobotParams, inputs: InputParams,
+                 substep_s: float):
+        self.inputs = inputs
+        self.model = DiffDriveModel.from_params(robot)
+        self.substep_ns = max(1, int(round(substep_s * 1e9)))
+        self.est: dict[str, Estimate | None] = {r: None for r in ROBOTS}
+        self.discarded: dict[str, int] = {}
+        self.accepted = {r: 0 for r in ROBOTS}
+        #: (t_ns, [u_r, u_l]): torques applied from t_ns on
+        self.torques: list[tuple[int, np.ndarray]] = []
+        p = inputs
+        self._noisy = bool(p.pose_noise or p.yaw_noise or p.v_noise
+                           or p.omega_noise)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "InputConditioner":
+        return cls(cfg.robot, cfg.inputs,
+                   cfg.controller.ts / cfg.sim.substeps)
+
+    # -- ingest ---------------------------------------------------------------
+    @property
+    def discarded_total(self) -> int:
+        return sum(self.discarded.values())
+
+    def _discard(self, which: str, why: str) -> bool:
+        key = f"{which}_{why}"
+        self.discarded[key] = self.discarded.get(key, 0) + 1
+        return False
+
+    def ingest(self, which: str, stamp_ns: int, pose, twist) -> bool:
+        """Take a checked state; False (and counted) when discarded."""
+        old = self.est[which]
+        if old is not None and stamp_ns <= old.stamp_ns:
+            return self._discard(which, "duplicate" if stamp_ns ==
+                                 old.stamp_ns else "out_of_order")
+        self.accepted[which] += 1
+        p = self.inputs
+        if old is None or not self._noisy:
+            self.est[which] = Estimate(stamp_ns, pose, twist,
+                                       p.pose_noise ** 2)
+            return True
+        pred_pose, pred_twist = self._predict(which, old, stamp_ns)
+        dt = (stamp_ns - old.stamp_ns) * 1e-9
+        k = (1.0 - math.exp(-dt / p.filter_time) if p.filter_time > 0.0
+             else 1.0)
+        pose = np.array(pose, dtype=float)
+        twist = np.array(twist, dtype=float)
+        if p.pose_noise:
+            pose[:2] = pred_pose[:2] + k * (pose[:2] - pred_pose[:2])
+            var = (1.0 - k) ** 2 * old.pos_var + k ** 2 * p.pose_noise ** 2
+        else:
+            var = 0.0
+        if p.yaw_noise:
+            pose[2] = pred_pose[2] + k * wrap_angle(pose[2] - pred_pose[2])
+        if p.v_noise:
+            twist[0] = pred_twist[0] + k * (twist[0] - pred_twist[0])
+        if p.omega_noise:
+            twist[1] = pred_twist[1] + k * (twist[1] - pred_twist[1])
+        self.est[which] = Estimate(stamp_ns, pose, twist, var)
+        return True
+
+    def applied(self, t_ns: int, torque) -> None:
+        """The controller applies ``torque`` from ``t_ns`` on."""
+        self.torques.append((t_ns, np.asarray(torque, dtype=float).copy()))
+        f = self.est["follower"]
+        # Keep the torque in force at the follower's newest stamp and later.
+        if f is not None and len(self.torques) > 2:
+            i = 0
+            while i + 1 < len(self.torques) \
+                    and self.torques[i + 1][0] <= f.stamp_ns:
+                i += 1
+            if i:
+                del self.torques[:i]
+
+    # -- prediction -----------------------------------------------------------
+    def newest_stamp(self, which: str) -> int | None:
+        e = self.est[which]
+        return None if e is None else e.stamp_ns
+
+    def _torque_at(self, t_ns: int) -> np.ndarray:
+        u = np.zeros(2)
+        for t, v in self.torques:
+            if t <= t_ns:
+                u = v
+            else:
+                break
+        return u
+
+    def _predict(self, which: str, e: Estimate, t_ns: int):
+        dt_ns = t_ns - e.stamp_ns
+        if dt_ns <= 0:
+            return e.pose, e.twist
+        if which == "leader":
+            return (arc_step(e.pose, e.twist[0], e.twist[1], dt_ns * 1e-9),
+                    e.twist)
+        state = np.array([*e.pose, *e.twist], dtype=float)
+        cuts = [t for t, _ in self.torques if e.stamp_ns < t < t_ns]
+        edges = [e.stamp_ns, *cuts, t_ns]
+        for a, b in zip(edges[:-1], edges[1:]):
+            n = max(1, -(-(b - a) // self.substep_ns))
+            state = integrate_plant(self.model, state, self._torque_at(a),
+                                    (b - a) * 1e-9, n)
+        return state[:3], state[3:]
+
+    def state_at(self, which: str, t_ns: int):
+        """``(pose, twist)`` of ``which`` at ``t_ns`` (predicted forward when
+        ``inputs.predict``), or None before its first state."""
+        e = self.est[which]
+        if e is None:
+            return None
+        if not self.inputs.predict or t_ns <= e.stamp_ns:
+            return e.pose, e.twist
+        return self._predict(which, e, t_ns)
+
+    def age_s(self, which: str, t_ns: int) -> float:
+        e = self.est[which]
+        return math.nan if e is None else (t_ns - e.stamp_ns) * 1e-9
+
+    def band_margin(self, t_ns: int, d_min: float, d_max: float) -> float:
+        """The band tightening [m] for a step at ``t_ns``."""
+        p = self.inputs
+        var = sum(e.pos_var for e in self.est.values() if e is not None)
+        m = p.margin_sigmas * math.sqrt(var) if var > 0.0 else 0.0
+        lead = self.est["leader"]
+        if lead is not None and t_ns > lead.stamp_ns:
+            age = (t_ns - lead.stamp_ns) * 1e-9
+            m += 0.5 * p.leader_accel * age * age
+        return min(m, p.max_margin_fraction * (d_max - d_min))
+
+    # -- one control instant --------------------------------------------------
+    def decide(self, ctrl, t_ns: int,
+               stale_timeout_s: float = STALE_TIMEOUT_S) -> Decision:
+        """The control step at ``t_ns``: the conditioned states through
+        ``ctrl`` (a :class:`~carry_follower.controller.FollowerController`),
+        or the defined brake when a state is stale or missing (stale
+        follower: zero torque; stale leader: deadbeat brake on the
+        follower's twist).  Records the torque as applied."""
+        limit_ns = stale_timeout_s * 1e9
+        ages = (self.age_s("leader", t_ns), self.age_s("follower", t_ns))
+        fresh = {r: self.est[r] is not None
+                 and t_ns - self.est[r].stamp_ns <= limit_ns for r in ROBOTS}
+        foll = self.state_at("follower", t_ns) if fresh["follower"] else None
+        if foll is None:
+            ctrl.brake(np.zeros(2))
+            dec = Decision(np.zeros(2), "stale_zero", None, None, None, 0.0,
+                           ages)
+        elif not fresh["leader"]:
+            dec = Decision(ctrl.brake(foll[1]), "stale_brake", None, None,
+                           foll, 0.0, ages)
+        else:
+            lead = self.state_at("leader", t_ns)
+            c = ctrl.ctrl
+            margin = self.band_margin(t_ns, c.d_min, c.d_max)
+            if margin != ctrl.band_margin:
+                ctrl.set_band_margin(margin)
+            res = ctrl.step(lead[0], lead[1], foll[0], foll[1])
+            dec = Decision(res.torque, res.source, res, lead, foll, margin,
+                           ages)
+        self.applied(t_ns, dec.torque)
+        return dec
