@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.carry_follower-setup
 OUT    ?= out
 
-.PHONY: setup test demo reproduce bench clean
+.PHONY: setup test demo reproduce bench robustness clean
 .DEFAULT_GOAL := demo
 
 $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
@@ -35,6 +35,9 @@ demo: $(STAMP)
 
 reproduce: $(STAMP)
 	$(PY) -m carry_follower.reproduce --out $(OUT)/reproduction
+
+robustness: $(STAMP)
+	$(PY) -m carry_follower.tools.robustness --json $(OUT)/robustness.json
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py

@@ -33,6 +33,7 @@ setup(
             "replay_bag = carry_follower.tools.replay_bag:main",
             "teleop_keyboard = carry_follower.tools.teleop_keyboard:main",
             "reproduce = carry_follower.reproduce:main",
+            "robustness = carry_follower.tools.robustness:main",
         ],
     },
 )

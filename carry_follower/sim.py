@@ -23,13 +23,20 @@ from pathlib import Path
 import numpy as np
 
 from .controller import FollowerController, StepResult
+from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
+                     FaultSpec, State, input_overrides, load_faults)
 from .geometry import odometry_roundtrip
+from .inputs import ROBOTS, InputConditioner
 from .leader import LeaderModel
 from .metrics import summarize
 from .model import DiffDriveModel, integrate_plant
 from .params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
                      load_config, read_params_file)
 from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
+
+
+#: ``follower_sim``'s default ``torque_timeout`` [s]: then zero torque.
+TORQUE_TIMEOUT_S = 0.5
 
 
 @dataclass
@@ -68,6 +75,10 @@ class Trace:
     leader_xy_sub: list = field(default_factory=list)
     follower_xy_sub: list = field(default_factory=list)
     d_sub: list = field(default_factory=list)
+    # input conditioning (runs with faults only)
+    band_margin: list = field(default_factory=list)
+    discarded_states: list = field(default_factory=list)
+    fault_counts: dict = field(default_factory=dict)
 
     def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
         b = res.bounds
@@ -92,6 +103,27 @@ class Trace:
         self.solve_time_s.append(res.solve_time_s)
         self.step_time_s.append(res.step_time_s)
 
+    def record_brake(self, t, lp, lt, fp, ft, torque, source: str,
+                     distance: float) -> None:
+        """A control instant with a stale or missing state: no QP ran."""
+        nan = math.nan
+        self.t.append(t)
+        for name, v, n in (("leader_pose", lp, 3), ("leader_twist", lt, 2),
+                           ("follower_pose", fp, 3),
+                           ("follower_twist", ft, 2)):
+            getattr(self, name).append(np.array(v) if v is not None
+                                       else np.full(n, nan))
+        self.torque.append(np.array(torque, float))
+        self.distance.append(distance)
+        for name in ("v_ref", "omega_ref", "v_min", "v_max", "omega_min",
+                     "omega_max", "slack_max", "solve_time_s",
+                     "step_time_s"):
+            getattr(self, name).append(nan)
+        self.success.append(True)
+        self.source.append(source)
+        self.status.append("not run")
+        self.iterations.append(0)
+
     def record_sub(self, t, lxy, fxy) -> None:
         self.t_sub.append(t)
         self.leader_xy_sub.append((float(lxy[0]), float(lxy[1])))
@@ -107,20 +139,31 @@ class Trace:
             self.t_sub, self.d_sub, self.d_min, self.d_max, self.d_des,
             steps=len(self.t),
             solver_failures=int(sum(not ok for ok in self.success)),
-            step_times_s=self.step_time_s, slack_max=self.slack_max,
+            step_times_s=[x for x in self.step_time_s if math.isfinite(x)],
+            slack_max=self.slack_max,
             fallbacks=int(sum(src != "qp" for src in self.source)))
         s["scenario"] = self.scenario
         s["constraint_mode"] = self.constraint_mode
+        if self.band_margin:
+            s["band_margin_max"] = float(max(self.band_margin))
+            s["discarded_states"] = int(self.discarded_states[-1])
         return s
 
 
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
-             plant: RobotParams | None = None, progress=None) -> Trace:
+             plant: RobotParams | None = None, progress=None,
+             faults: FaultSpec | None = None) -> Trace:
     """Run ``scenario`` closed loop.
 
     ``plant`` lets the simulated robot differ from the controller's model
-    (model mismatch); by default both use ``cfg.robot``.
+    (model mismatch); by default both use ``cfg.robot``.  ``faults`` runs
+    the states and torques through fault channels (:mod:`.faults`) and the
+    controller through the input conditioner (:mod:`.inputs`), as the
+    nodes do with a ``fault_relay`` between them.
     """
+    if faults is not None:
+        return _simulate_faults(cfg, scenario, duration, plant, progress,
+                                faults)
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
     plant_model = DiffDriveModel.from_params(plant or cfg.robot)
@@ -155,6 +198,89 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         if progress is not None:
             progress(k, n_steps, t, res)
     return trace
+
+
+def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
+                     progress, faults: FaultSpec) -> Trace:
+    """:func:`simulate` with faults: what the simulator nodes publish at
+    each sub-step goes through the channels; the controller steps at every
+    control instant on what was delivered by then."""
+    ctrl = FollowerController.from_config(cfg)
+    cond = InputConditioner.from_config(cfg)
+    chans = FaultChannels(faults)
+    queues = {s: DeliveryQueue() for s in STREAMS}
+    c = cfg.controller
+    plant_params = plant or cfg.robot
+    plant_model = DiffDriveModel.from_params(plant_params)
+    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
+    follower = np.array([*scenario.follower_start, 0.0, 0.0])
+    duration = scenario.duration if duration is None else float(duration)
+    n_steps = int(round(duration / c.ts))
+    n_sub = cfg.sim.substeps
+    trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
+                  scenario=scenario.name, constraint_mode=c.constraint_mode)
+    trace.record_sub(0.0, leader.pose, follower)
+    ts_ns = int(round(c.ts * 1e9))
+    timeout_ns = int(round(TORQUE_TIMEOUT_S * 1e9))
+    plant_u = np.zeros(2)
+    plant_u_ns: int | None = None
+
+    def publish_states(t_ns: int) -> None:
+        for which, pose, twist in (("leader", leader.pose, leader.twist),
+                                   ("follower", follower[:3],
+                                    follower[3:])):
+            stream = f"{which}_odom"
+            msg = State(t_ns, odometry_roundtrip(pose),
+                        np.array(twist, dtype=float))
+            queues[stream].push(chans[stream].send(t_ns, msg, t_ns))
+
+    publish_states(0)
+    for k in range(n_steps):
+        t = k * c.ts
+        t_ns = k * ts_ns
+        cmd = scenario.profile.at(t)
+        for which in ROBOTS:
+            for _, m in queues[f"{which}_odom"].pop_due(t_ns):
+                deliver_state(cond, which, m)
+        dec = cond.decide(ctrl, t_ns)
+        if dec.result is not None:
+            trace.record_step(t, dec.leader[0], dec.leader[1],
+                              dec.follower[0], dec.follower[1], dec.result)
+        else:
+            fol = dec.follower or (None, None)
+            trace.record_brake(t, None, None, fol[0], fol[1], dec.torque,
+                               dec.source, trace.d_sub[-1])
+        trace.band_margin.append(dec.margin)
+        trace.discarded_states.append(cond.discarded_total)
+        queues[TORQUE_STREAM].push(
+            chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
+        for _, u in queues[TORQUE_STREAM].pop_due(t_ns):
+            plant_u, plant_u_ns = u, t_ns
+        start = k * ts_ns
+        for i in range(n_sub):
+            t0 = start + (i * ts_ns) // n_sub
+            t1 = start + ((i + 1) * ts_ns) // n_sub
+            h = (t1 - t0) * 1e-9
+            if plant_u_ns is None or t0 - plant_u_ns > timeout_ns:
+                u = np.zeros(2)
+            else:
+                u = np.clip(plant_u, plant_params.torque_min,
+                            plant_params.torque_max)
+            leader.advance(cmd, h, 1)
+            follower = integrate_plant(plant_model, follower, u, h, 1)
+            trace.record_sub(t1 * 1e-9, leader.pose, follower)
+            publish_states(t1)
+        if progress is not None and dec.result is not None:
+            progress(k, n_steps, t, dec.result)
+    trace.fault_counts = chans.counts()
+    return trace
+
+
+def deliver_state(cond: InputConditioner, which: str, msg: State) -> bool:
+    """Hand a delivered state to the conditioner as the controller node
+    receives it: a perturbed pose went through a quaternion once more."""
+    pose = odometry_roundtrip(msg.pose) if msg.perturbed else msg.pose
+    return cond.ingest(which, msg.stamp_ns, pose, msg.twist)
 
 
 def _progress_printer(stream=sys.stderr, every_s: float = 2.0):
@@ -196,6 +322,13 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
                     help="'none' is the unconstrained baseline")
     ap.add_argument("--baseline", action="store_true",
                     help="shorthand for --constraint-mode none")
+    ap.add_argument("--faults", metavar="FILE.yaml",
+                    help="inject faults on the state and torque streams "
+                         "(see carry_follower/faults.py); the spec's noise "
+                         "is declared to the controller (inputs.*)")
+    ap.add_argument("--undeclared-noise", action="store_true",
+                    help="with --faults: do not declare the noise to the "
+                         "controller (no filter, no noise margin)")
     ap.add_argument("--summary-json", metavar="PATH",
                     help="write the run summary as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
@@ -214,7 +347,17 @@ def config_from_args(args) -> Config:
     mode = "none" if args.baseline else args.constraint_mode
     if mode is not None:
         over["controller.constraint_mode"] = mode
+    spec = faults_from_args(args)
+    if spec is not None and not getattr(args, "undeclared_noise", False):
+        declared = {k: v for k, v in input_overrides(spec).items() if v}
+        over = {**declared, **over}
     return load_config(args.params_file, over)
+
+
+def faults_from_args(args) -> FaultSpec | None:
+    """The ``--faults`` spec (validated), or None."""
+    path = getattr(args, "faults", None)
+    return load_faults(path) if path else None
 
 
 def scenario_from_args(args) -> Scenario:
@@ -245,12 +388,21 @@ def plant_params_from_file(path, model: RobotParams) -> RobotParams:
     return RobotParams.from_mapping(values)
 
 
-def print_summary(summary: dict, stream=sys.stdout) -> None:
+def print_summary(summary: dict, stream=None) -> None:
+    stream = stream or sys.stdout
     width = max(len(k) for k in summary)
     for k, v in summary.items():
         if isinstance(v, float):
             v = f"{v:.6g}"
         print(f"  {k:<{width}}  {v}", file=stream)
+
+
+def print_fault_counts(counts: dict, stream=None) -> None:
+    stream = stream or sys.stdout
+    for name, c in counts.items():
+        if c["sent"]:
+            print(f"  faults {name}: " + ", ".join(
+                f"{k} {v}" for k, v in c.items()), file=stream)
 
 
 def main(argv=None) -> int:
@@ -262,16 +414,21 @@ def main(argv=None) -> int:
         cfg = config_from_args(args)
         scenario = scenario_from_args(args)
         plant = plant_from_args(args, cfg)
+        faults = faults_from_args(args)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     trace = simulate(cfg, scenario, args.duration, plant=plant,
-                     progress=None if args.quiet else _progress_printer())
+                     progress=None if args.quiet else _progress_printer(),
+                     faults=faults)
     summary = trace.summary()
     print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "
           f"{cfg.controller.d_max}], constraints "
-          f"{cfg.controller.constraint_mode}:")
+          f"{cfg.controller.constraint_mode}"
+          + (f", faults {args.faults}" if faults else "") + ":")
     print_summary(summary)
+    if faults is not None:
+        print_fault_counts(trace.fault_counts)
     if args.summary_json:
         Path(args.summary_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary_json).write_text(json.dumps(summary, indent=2))
