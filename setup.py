@@ -13,6 +13,7 @@ setup(
          ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/dds", glob("dds/*.xml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

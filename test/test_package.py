@@ -8,7 +8,9 @@ import subprocess
 
 import pytest
 
-from carry_follower.ros.processes import (NodeProcess, resolve_executable,
+from carry_follower.ros.processes import (NodeProcess, dds_profile_path,
+                                          resolve_executable,
+                                          with_dds_profile,
                                           set_parameters_of, stop_all,
                                           wait_until, workspace_env)
 
@@ -103,7 +105,8 @@ def test_three_node_processes_on_wall_time_keep_the_band(workspace,
     from std_msgs.msg import Float64MultiArray
 
     from carry_follower import status as st
-    env = workspace_env(workspace)
+    env = with_dds_profile(workspace_env(workspace),
+                           dds_profile_path(workspace))
     logs = tmp_path / "logs"
     procs = [NodeProcess(n, n, [], env, logs)
              for n in ("leader_sim", "follower_sim", "follower_controller")]

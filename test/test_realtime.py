@@ -139,17 +139,26 @@ def engaged_log_time(log_path) -> float:
 
 
 @pytest.mark.slow
-def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env):
+@pytest.mark.parametrize("profile", [True, False])
+def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
     from carry_follower.bag import BagReader, deserialize
     bag = tmp_path / "rt.mcap"
     out = tmp_path / "s.json"
     logs = tmp_path / "logs"
+    env = dict(ws_env)
+    extra = []
+    if not profile:
+        # Fast DDS and rmw defaults, as without the package's profile.
+        extra = ["--no-dds-profile"]
+        env.pop("FASTRTPS_DEFAULT_PROFILES_FILE")
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     res = run_tool("run_scenario", [
         "--mode", "realtime", "--scenario", "straight", "--duration", 3,
         "--record", bag, "--summary-json", out, "--quiet",
-        "--log-dir", logs], ws_env)
+        "--log-dir", logs, *extra], env)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "controller engaged" in res.stderr
+    assert ("Fast DDS profile" in res.stderr) == profile
     engaged_at = engaged_log_time(logs / "follower_controller.log")
     drive = [t_ns * 1e-9 for _, type_name, t_ns, cdr in
              BagReader(bag).messages(["/leader/cmd_vel"])
@@ -158,3 +167,98 @@ def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env):
     assert min(drive) > engaged_at
     s = json.loads(out.read_text())
     assert s["steps"] > 0
+
+
+# -- the Fast DDS profile ---------------------------------------------------------
+
+def _process_dds(pid: int) -> tuple[list[str], list[str]]:
+    """Fast DDS shared-memory segments mapped by ``pid`` and the local
+    addresses (hex ``ADDR:PORT`` of /proc/net/udp) of its UDP sockets."""
+    with open(f"/proc/{pid}/maps") as fh:
+        shm = sorted({line.split()[-1] for line in fh
+                      if "/dev/shm/fastrtps" in line})
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    with open("/proc/net/udp") as fh:
+        rows = [line.split() for line in fh.read().splitlines()[1:]]
+    return shm, [r[1] for r in rows if r[9] in inodes]
+
+
+def test_profile_is_installed_and_names_what_it_sets(workspace):
+    import xml.etree.ElementTree as ET
+
+    from carry_follower.ros.processes import DDS_PROFILE, dds_profile_path
+    path = dds_profile_path(workspace)
+    assert path == (workspace / "share" / "carry_follower"
+                    / DDS_PROFILE).resolve()
+    ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(path).getroot()
+    part = root.find(".//f:participant", ns)
+    assert part.get("is_default_profile") == "true"
+    assert part.findtext(".//f:useBuiltinTransports", namespaces=ns) \
+        == "false"
+    assert root.findtext(".//f:transport_descriptor/f:type",
+                         namespaces=ns) == "UDPv4"
+    peers = part.findall(".//f:initialPeersList//f:address", ns)
+    assert [p.text for p in peers] == ["127.0.0.1"]
+    # No port is fixed: ROS_DOMAIN_ID keeps separating domains.
+    assert root.find(".//f:port", ns) is None
+
+
+def test_with_dds_profile_sets_what_rmw_needs(tmp_path):
+    from carry_follower.ros.processes import with_dds_profile
+    env = with_dds_profile({"ROS_DOMAIN_ID": "7", "ROS_STATIC_PEERS": "x",
+                            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
+                           tmp_path / "p.xml")
+    assert env == {"ROS_DOMAIN_ID": "7",
+                   "FASTRTPS_DEFAULT_PROFILES_FILE": str(tmp_path / "p.xml"),
+                   "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}
+
+
+@pytest.mark.slow
+def test_profile_drops_shared_memory_and_stays_on_loopback(
+        workspace, ros_context, tmp_path):
+    """A node started with the profile maps no Fast DDS shared memory,
+    binds UDP on 127.0.0.1 only, and is still discovered by a participant
+    on default settings (this test process) on the same domain; without
+    the profile the same node maps shared-memory ports."""
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from carry_follower.ros.processes import (NodeProcess, dds_profile_path,
+                                              with_dds_profile,
+                                              workspace_env)
+    base = workspace_env(workspace)
+    envs = {"profile": with_dds_profile(base, dds_profile_path(workspace)),
+            "default": base}
+    node = Node("probe", context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    got = []
+    node.create_subscription(Odometry, "leader/odom", got.append, 10)
+    seen = {}
+    try:
+        for name, env in envs.items():
+            proc = NodeProcess("leader_sim", "leader_sim", [], env,
+                               tmp_path / name)
+            try:
+                got.clear()
+                assert wait_for(lambda: len(got) > 5, ex, 30.0), proc.tail()
+                seen[name] = _process_dds(proc.proc.pid)
+            finally:
+                proc.stop()
+    finally:
+        node.destroy_node()
+        ex.shutdown()
+    shm, socks = seen["profile"]
+    assert shm == [] and socks
+    assert all(s.startswith("0100007F:") for s in socks), socks  # 127.0.0.1
+    shm, socks = seen["default"]
+    assert any("fastrtps_port" in s for s in shm), shm

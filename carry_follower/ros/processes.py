@@ -79,6 +79,37 @@ def default_prefix() -> Path | None:
     return None
 
 
+#: The package's Fast DDS profile, relative to its share directory
+#: (``dds/fastdds_loopback_udp.xml`` in the source tree explains it).
+DDS_PROFILE = "dds/fastdds_loopback_udp.xml"
+
+
+def dds_profile_path(prefix: str | Path | None = None) -> Path:
+    """The installed Fast DDS profile of the package under ``prefix``
+    (default: :func:`default_prefix`), or the source tree's."""
+    prefix = default_prefix() if prefix is None else Path(prefix)
+    if prefix is not None:
+        installed = Path(prefix) / "share" / PACKAGE / DDS_PROFILE
+        if installed.is_file():
+            return installed.resolve()
+    return SOURCE_ROOT / DDS_PROFILE
+
+
+def with_dds_profile(env: dict, profile: str | Path) -> dict:
+    """``env`` set up to use the Fast DDS XML ``profile``: Fast DDS 2.14
+    reads ``FASTRTPS_DEFAULT_PROFILES_FILE``, and rmw_fastrtps keeps the
+    profile's transports and peers only with
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT``.  ``ROS_DOMAIN_ID`` is
+    left as it is."""
+    env = dict(env)
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+    for var in ("ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY",
+                "FASTDDS_BUILTIN_TRANSPORTS"):
+        env.pop(var, None)
+    return env
+
+
 def resolve_executable(executable: str, env: dict,
                        package: str = PACKAGE) -> Path:
     """``<prefix>/lib/<package>/<executable>``, the way ros2run finds it."""

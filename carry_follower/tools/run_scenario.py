@@ -251,8 +251,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
 
     from ..status import ENGAGED, READINESS
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
-                                 default_prefix, set_parameters_of, stop_all,
-                                 wait_until, workspace_env)
+                                 dds_profile_path, default_prefix,
+                                 set_parameters_of, stop_all, wait_until,
+                                 with_dds_profile, workspace_env)
     prefix = default_prefix()
     if prefix is None:
         print("error: carry_follower is not built into an ament prefix; run "
@@ -260,6 +261,22 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
               file=sys.stderr)
         return 2
     env = workspace_env(prefix)
+    if not args.no_dds_profile:
+        profile = (Path(args.dds_profile).resolve() if args.dds_profile
+                   else dds_profile_path(prefix))
+        if not profile.is_file():
+            print(f"error: --dds-profile {profile}: no such file",
+                  file=sys.stderr)
+            return 2
+        # This process's own participant (the collector) uses it too: set
+        # before the first node is created.
+        env = with_dds_profile(env, profile)
+        for var in ("FASTRTPS_DEFAULT_PROFILES_FILE",
+                    "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+            os.environ[var] = env[var]
+        for var in set(os.environ) - set(env):
+            del os.environ[var]
+        print(f"realtime: Fast DDS profile {profile}", file=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix="carry_follower_run_"))
     log_dir = Path(args.log_dir) if args.log_dir else work / "logs"
     params = write_params_file(cfg, work / "params.yaml")
@@ -413,6 +430,15 @@ def build_parser():
     ap.add_argument("--progress-period", type=float, default=2.0,
                     help="progress line every this many seconds [s]")
     ap.add_argument("--log-dir", help="(realtime) node logs here")
+    ap.add_argument("--dds-profile", metavar="FILE.xml",
+                    help="(realtime) Fast DDS XML profile for every process "
+                         "(default: the package's "
+                         "share/carry_follower/dds/fastdds_loopback_udp.xml:"
+                         " UDP on 127.0.0.1, no shared memory, fast "
+                         "discovery)")
+    ap.add_argument("--no-dds-profile", action="store_true",
+                    help="(realtime) no profile: Fast DDS and rmw defaults "
+                         "from the environment")
     ap.add_argument("--startup-timeout", type=float,
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
