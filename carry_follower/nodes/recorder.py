@@ -151,10 +151,18 @@ class _Recording:
 
 
 class Recorder(Node):
-    """Record topics to an MCAP bag; see the module docstring."""
+    """Record topics to an MCAP bag; see the module docstring.
 
-    def __init__(self, **kwargs: Any) -> None:
+    ``message_info=False`` takes the messages without their info, so the
+    publish time written is the log time: for an in-process lockstep run on
+    rclpy's ``EventsExecutor``, which fails on raw subscriptions that ask
+    for the message info (``SystemError``), and where the sender's
+    wall-clock source timestamp would not match sim-time log times anyway.
+    """
+
+    def __init__(self, message_info: bool = True, **kwargs: Any) -> None:
         super().__init__("recorder", **kwargs)
+        self._message_info = bool(message_info)
         self.settings = self._read_parameters()
         self._recordings: dict[str, _Recording] = {}
         self._counts: dict[str, int] = {}
@@ -167,6 +175,7 @@ class Recorder(Node):
             self._wanted[topic] = self.settings.types[i] if self.settings.types else ""
 
         self._writer = BagWriter(self.settings.output)
+        self._log_clock = self.get_clock()
         self.get_logger().info(
             f"recording to {self._writer.path} "
             + ("(all topics)" if self.settings.discover_all
@@ -257,9 +266,11 @@ class Recorder(Node):
 
     def _subscribe(self, rec: _Recording, msg_class: type, offers: list[QoSProfile]) -> None:
         rec.qos = request_qos(rec.topic, offers, self.settings.queue_depth)
+        callback = (functools.partial(self._on_message, rec.topic)
+                    if self._message_info
+                    else functools.partial(self._on_message_only, rec.topic))
         rec.subscription = self.create_subscription(
-            msg_class, rec.topic, functools.partial(self._on_message, rec.topic),
-            rec.qos, raw=True)
+            msg_class, rec.topic, callback, rec.qos, raw=True)
         self.get_logger().info(
             f"subscribed to {rec.topic} [{rec.type_name}] "
             f"{rec.qos.reliability.name.lower()}/{rec.qos.durability.name.lower()}"
@@ -315,14 +326,20 @@ class Recorder(Node):
     # -- messages ----------------------------------------------------------------
 
     def _on_message(self, topic: str, data: bytes, info: dict) -> None:
+        source = info.get("source_timestamp") if isinstance(info, dict) else None
+        self._record(topic, data, source)
+
+    def _on_message_only(self, topic: str, data: bytes) -> None:
+        self._record(topic, data, None)
+
+    def _record(self, topic: str, data: bytes, source: int | None) -> None:
         if self._closed:
             return
         rec = self._recordings[topic]
         if not rec.in_bag:
             # Subscribed before any publisher was known: the sender exists now.
             self._add_to_bag(rec, self._offers(topic))
-        now = self.get_clock().now().nanoseconds
-        source = info.get("source_timestamp") if isinstance(info, dict) else None
+        now = self._log_clock.now().nanoseconds
         self._writer.write(topic, data, now, publish_time_ns=source if source else now)
         self._counts[topic] += 1
 

@@ -17,6 +17,10 @@ Each wait is on the message having been *handled* by its node, so no
 message is lost, reordered or applied a step late, and the same scenario run
 twice gives identical results.  This mirrors the core simulator step for
 step (``carry_follower.sim.simulate``).
+
+The nodes spin on rclpy's ``EventsExecutor`` (its ready queue lives in C++;
+the ``SingleThreadedExecutor`` rebuilds a wait set in Python for every
+callback, which made the ~45 messages of a control period cost ~15 ms).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -122,15 +126,27 @@ class LockstepRunner:
         )
         for make in extra_nodes:
             self.nodes.extra.append(make(context))
-        self.executor = SingleThreadedExecutor(context=context)
+        self.executor = EventsExecutor(context=context)
         for n in self.nodes.all():
             self.executor.add_node(n)
         self.tick = 0
+        self.interrupted = False
+
+    def interrupt(self, *_args) -> None:
+        """Stop at the next stage boundary with ``KeyboardInterrupt``.
+
+        Install as the SIGINT/SIGTERM handler while the runner spins: a
+        ``KeyboardInterrupt`` raised inside a callback would surface from
+        the ``EventsExecutor`` as a ``RuntimeError`` and leave it
+        mid-event; a flag checked between spins stops cleanly."""
+        self.interrupted = True
 
     # -- stepping -------------------------------------------------------------
     def _wait(self, cond, what: str) -> None:
         deadline = time.monotonic() + STAGE_TIMEOUT_S
         while not cond():
+            if self.interrupted:
+                raise KeyboardInterrupt
             if time.monotonic() > deadline:
                 raise StageTimeout(f"lockstep tick {self.tick}: timed out "
                                    f"waiting for {what}")
@@ -188,7 +204,16 @@ class LockstepRunner:
         c = self.nodes.controller
         if c in self.executor.get_nodes():
             self.executor.remove_node(c)
+            # The EventsExecutor still runs events queued for a removed
+            # node (e.g. after an interrupt mid-stage): let them run while
+            # the node is alive, then destroy it.
+            self._drain()
             c.destroy_node()
+
+    def _drain(self, quiet_s: float = 0.05) -> None:
+        end = time.monotonic() + quiet_s
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
 
     def spin_until_quiet(self, counts, quiet_s: float = 0.5,
                          timeout_s: float = 10.0) -> bool:

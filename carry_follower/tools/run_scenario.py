@@ -177,6 +177,7 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
     collector = None
     recorder = None
     interrupted = False
+    previous = {}
     try:
         def make_collector(context):
             node = Node("run_scenario", context=context)
@@ -191,7 +192,10 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 from ..nodes.recorder import Recorder
                 topics = topics_for(True)
                 nonlocal recorder
-                recorder = Recorder(context=context, parameter_overrides=[
+                # Without message info: the EventsExecutor of the lockstep
+                # cannot hand it over on raw subscriptions.
+                recorder = Recorder(context=context, message_info=False,
+                                    parameter_overrides=[
                     Parameter("output", value=str(args.record)),
                     Parameter("topics", value=list(topics)),
                     Parameter("types", value=list(topics.values())),
@@ -201,13 +205,16 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
         cli = (["--ros-args", "--params-file", args.params_file]
                if args.params_file else None)
         plant = plant_from_args(args, cfg)
-        node_params = {}
+        sims = {"publish_substeps": not args.control_rate_states}
+        node_params = {"leader_sim": dict(sims), "follower_sim": dict(sims)}
         if plant is not None:
-            node_params["follower_sim"] = {
-                f"robot.{k}": v for k, v in plant.to_mapping().items()}
+            node_params["follower_sim"].update({
+                f"robot.{k}": v for k, v in plant.to_mapping().items()})
         runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
                                 extra_nodes=extra, node_params=node_params,
                                 leader_records=leader_records)
+        previous = {sig: signal.signal(sig, runner.interrupt)
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
               f" s simulated", file=sys.stderr)
         t0 = time.monotonic()
@@ -216,7 +223,7 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
         runner.spin_until(lambda: collector.status_count >= n + 1, 5.0)
         sim_s = n * cfg.controller.ts
         print(f"lockstep: {n} steps, {sim_s:.2f} s simulated in "
-              f"{wall:.2f} s wall ({sim_s / wall:.1f}x real time)",
+              f"{wall:.3f} s wall ({sim_s / wall:.1f}x real time)",
               file=sys.stderr)
     except KeyboardInterrupt:
         interrupted = True
@@ -233,6 +240,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 runner.spin_until_quiet(lambda: dict(recorder.message_counts))
             runner.shutdown()
         rclpy.try_shutdown(context=ctx)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if args.record:
         print(f"bag written to {args.record}")
     if collector is None or not collector.data.follower:
@@ -425,6 +434,10 @@ def build_parser():
     ap.add_argument("--leader-from-bag", metavar="BAG",
                     help="(lockstep) drive a fresh plant and controller from "
                          "the leader odometry recorded in BAG")
+    ap.add_argument("--control-rate-states", action="store_true",
+                    help="(lockstep) the simulators publish their states "
+                         "at the control instants only, not at every "
+                         "sub-step (faster; D is then sampled every T_s)")
     ap.add_argument("--stamped", action="store_true",
                     help="leader/cmd_vel carries TwistStamped")
     ap.add_argument("--progress-period", type=float, default=2.0,
