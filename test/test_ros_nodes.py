@@ -38,11 +38,19 @@ from conftest import wait_for  # noqa: E402
 
 # -- lockstep against the core ------------------------------------------------
 
-def _lockstep_distances(ctx, cfg, scenario, duration=None):
-    runner = LockstepRunner(cfg, scenario, ctx)
+def _lockstep_distances(ctx, cfg, scenario, duration=None, sim_params=None,
+                        odom_stamps=None):
+    sims = sim_params or {}
+    runner = LockstepRunner(cfg, scenario, ctx, node_params={
+        "leader_sim": sims, "follower_sim": sims})
     ctrl = runner.nodes.controller
     dist, torque = [], []
     probe = Node("probe", context=ctx)
+    if odom_stamps is not None:
+        probe.create_subscription(
+            Odometry, "follower/odom",
+            lambda m: odom_stamps.append(m.header.stamp.sec * 10**9
+                                         + m.header.stamp.nanosec), 1000)
     probe.create_subscription(
         Float64MultiArray, "follower_controller/status",
         lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
@@ -62,10 +70,15 @@ def _lockstep_distances(ctx, cfg, scenario, duration=None):
     return n, np.array(dist[:n]), np.array(torque[:n])
 
 
-def test_lockstep_nodes_equal_core_simulator(ros_context):
+@pytest.mark.parametrize("substeps", [True, False],
+                         ids=["substep_states", "control_rate_states"])
+def test_lockstep_nodes_equal_core_simulator(ros_context, substeps):
     cfg = load_config()
     scenario = load_scenario("straight")
-    n, d_ros, u_ros = _lockstep_distances(ros_context, cfg, scenario)
+    stamps = []
+    n, d_ros, u_ros = _lockstep_distances(
+        ros_context, cfg, scenario, sim_params={"publish_substeps": substeps},
+        odom_stamps=stamps)
     trace = simulate(cfg, scenario)
     d_core = np.array(trace.distance)
     assert n == len(d_core) == 320
@@ -75,8 +88,15 @@ def test_lockstep_nodes_equal_core_simulator(ros_context):
     # Torques arrive in wheel_joints order [left, right]; core is [r, l].
     np.testing.assert_allclose(u_ros[:, ::-1], np.array(trace.torque),
                                rtol=0, atol=1e-9)
+    # ... and in fact bit for bit, whichever states the simulators publish.
+    assert np.array_equal(d_ros, d_core)
+    assert np.array_equal(u_ros[:, ::-1], np.array(trace.torque))
     assert d_ros.min() >= cfg.controller.d_min
     assert d_ros.max() <= cfg.controller.d_max
+    ts_ns = int(round(cfg.controller.ts * 1e9))
+    per_period = cfg.sim.substeps if substeps else 1
+    assert len(stamps) >= n * per_period
+    assert all(t % ts_ns == 0 for t in stamps) != substeps
 
 
 def test_lockstep_is_deterministic(ros_context):

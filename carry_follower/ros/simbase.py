@@ -11,6 +11,12 @@ Two ways to advance simulated physics:
   sub-step, stamped with its exact simulated time.  Nothing depends on
   callback order or wall time, so a run is reproducible bit for bit.
 
+``publish_substeps`` (default true) publishes a state at every sub-step, so
+bags and the summary see D at the sub-step rate (5 ms by default).  False
+publishes only the states at the control instants ``k T_s`` (in lockstep)
+or at the tick that first reaches a new control instant (free-running):
+a tenth of the messages by default, what the controller needs and no more.
+
 The sub-step period comes from the same parameters the core simulator uses
 (``controller.ts``, ``sim.substeps``), read from the shared params file.
 """
@@ -55,6 +61,12 @@ class SimNodeBase(Node):
             "follow /clock messages exactly (deterministic simulation)")
         self.frame_id = declare_plain(self, "frame_id", "odom",
                                       "fixed world frame of the odometry")
+        self.publish_substeps = declare_plain(
+            self, "publish_substeps", True,
+            "publish the state at every integration sub-step; false: only "
+            "at the control instants k*controller.ts")
+        self.ts_ns = int(round(ts * 1e9))
+        self._published_period: int | None = None
         self.last_ns: int | None = None
         if self.lockstep:
             self.create_subscription(Clock, "/clock", self._on_clock,
@@ -92,9 +104,13 @@ class SimNodeBase(Node):
 
     # -- timing ---------------------------------------------------------------
     def _advance_to(self, t_ns: int, publish_each: bool) -> None:
+        """Integrate up to ``t_ns``; publish every sub-step state
+        (``publish_each``) or the last one only, in either case only if
+        ``publish_substeps`` or the state is the first of a new control
+        period."""
         if self.last_ns is None:
             self.last_ns = t_ns
-            self.publish_state(t_ns)
+            self._publish(t_ns)
             return
         span = t_ns - self.last_ns
         if span <= 0:
@@ -102,13 +118,20 @@ class SimNodeBase(Node):
         n = max(1, min(MAX_CATCHUP_SUBSTEPS,
                        int(round(span / self.substep_ns))))
         start = self.last_ns
+        every = self.publish_substeps
         for i in range(n):
             t0 = start + (i * span) // n
             t1 = start + ((i + 1) * span) // n
             self.integrate(t0, (t1 - t0) * 1e-9)
             self.last_ns = t1
-            if publish_each or i == n - 1:
-                self.publish_state(t1)
+            if not (publish_each or i == n - 1):
+                continue
+            if every or t1 // self.ts_ns != self._published_period:
+                self._publish(t1)
+
+    def _publish(self, t_ns: int) -> None:
+        self._published_period = t_ns // self.ts_ns
+        self.publish_state(t_ns)
 
     def _on_clock(self, msg: Clock) -> None:
         self._advance_to(stamp_to_ns(msg.clock), publish_each=True)
