@@ -25,8 +25,8 @@ from std_msgs.msg import Float64MultiArray
 
 from ..model import DiffDriveModel, integrate_plant, wheel_speeds
 from ..params import ParameterError, RobotParams
-from ..ros.convert import (Rejected, msg_to_torques, ns_to_stamp,
-                           state_to_odometry, wheel_order)
+from ..ros.cdr import JointStateEncoder, OdometryEncoder
+from ..ros.convert import Rejected, msg_to_torques, wheel_order
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
@@ -63,6 +63,8 @@ class FollowerSim(SimNodeBase):
             "apply zero torque when no command arrived for this long [s]",
             lo=0.0)
         start = self.declare_body("follower/base_link", PAPER_FOLLOWER_START)
+        self._odom_enc = OdometryEncoder(self.frame_id, self.child_frame_id)
+        self._joint_enc = JointStateEncoder(self.joints)
         self.model = DiffDriveModel.from_params(self.robot)
         self.state = np.array([*start, 0.0, 0.0])
         self.wheel_angle = np.zeros(2)  # right, left [rad]
@@ -105,12 +107,10 @@ class FollowerSim(SimNodeBase):
         self.wheel_angle += 0.5 * duration_s * (w0 + w1)
 
     def publish_state(self, stamp_ns: int) -> None:
-        self.odom_pub.publish(state_to_odometry(
-            stamp_ns, self.frame_id, self.child_frame_id, self.state[:3],
-            self.state[3:]))
-        js = JointState()
-        js.header.stamp = ns_to_stamp(stamp_ns)
-        js.name = list(self.joints)
+        # Serialized here (carry_follower.ros.cdr): building the message
+        # objects cost more than the physics at the sub-step rate.
+        self.odom_pub.publish(self._odom_enc.encode(
+            stamp_ns, self.state[:3], self.state[3:]))
         rates = wheel_speeds(self.robot, *self.state[3:])
         u = getattr(self, "_u", np.zeros(2))
         pos, vel, eff = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
@@ -118,8 +118,8 @@ class FollowerSim(SimNodeBase):
             pos[idx] = float(self.wheel_angle[k])
             vel[idx] = float(rates[k])
             eff[idx] = float(u[k])
-        js.position, js.velocity, js.effort = pos, vel, eff
-        self.joint_pub.publish(js)
+        self.joint_pub.publish(self._joint_enc.encode(stamp_ns, pos, vel,
+                                                      eff))
 
 
 def main(args=None) -> int:

@@ -17,8 +17,8 @@ from nav_msgs.msg import Odometry
 
 from ..leader import LeaderModel
 from ..params import LeaderParams
-from ..ros.convert import (Rejected, cmd_to_twist, state_to_odometry,
-                           stamp_to_ns, twist_to_cmd)
+from ..ros.cdr import OdometryEncoder, twist_bytes
+from ..ros.convert import Rejected, stamp_to_ns, twist_to_cmd
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
@@ -38,6 +38,7 @@ class LeaderSim(SimNodeBase):
             "brake to zero when no command arrived for this long [s]",
             lo=0.0)
         start = self.declare_body("leader/base_link", PAPER_LEADER_START)
+        self._odom_enc = OdometryEncoder(self.frame_id, self.child_frame_id)
         self.model = LeaderModel.at(self.params, start)
         self.cmd = (0.0, 0.0)
         self.cmd_ns: int | None = None
@@ -84,10 +85,11 @@ class LeaderSim(SimNodeBase):
         self.model.advance(self.active_cmd(start_ns), duration_s, 1)
 
     def publish_state(self, stamp_ns: int) -> None:
-        self.odom_pub.publish(state_to_odometry(
-            stamp_ns, self.frame_id, self.child_frame_id, self.model.pose,
-            self.model.twist))
-        self.twist_pub.publish(cmd_to_twist(*self.model.twist))
+        # Serialized here (carry_follower.ros.cdr): building the message
+        # objects cost more than the physics at the sub-step rate.
+        self.odom_pub.publish(self._odom_enc.encode(
+            stamp_ns, self.model.pose, self.model.twist))
+        self.twist_pub.publish(twist_bytes(*self.model.twist))
 
 
 def main(args=None) -> int:

@@ -81,6 +81,7 @@ class Collector:
         from nav_msgs.msg import Odometry
         from std_msgs.msg import Float64MultiArray
 
+        from ..ros.cdr import odometry_view
         from ..ros.convert import Rejected, odometry_to_state
         self.data = RunData()
         self.cfg = cfg
@@ -95,19 +96,22 @@ class Collector:
         self.counts = {"/leader/odom": 0, "/follower/odom": 0,
                        "/follower_controller/status": 0}
 
+        # Raw bytes, decoded by carry_follower.ros.cdr: every sub-step state
+        # passes here, and rclpy's message objects cost ~10x more.
         def odom(which):
-            def cb(msg):
+            def cb(data):
                 self.counts[f"/{which}/odom"] += 1
                 try:
-                    stamp, pose, twist = odometry_to_state(msg)
+                    stamp, pose, twist = odometry_to_state(
+                        odometry_view(data))
                 except Rejected:
                     return
                 self.data.add_odom(which, stamp, pose, twist)
             return cb
         node.create_subscription(Odometry, "leader/odom", odom("leader"),
-                                 1000)
+                                 1000, raw=True)
         node.create_subscription(Odometry, "follower/odom", odom("follower"),
-                                 1000)
+                                 1000, raw=True)
         node.create_subscription(Float64MultiArray,
                                  "follower_controller/status",
                                  self._on_status, 1000)

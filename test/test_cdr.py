@@ -1,0 +1,100 @@
+"""The fast CDR codec against rclpy's own (de)serialization."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
+
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+
+from carry_follower.ros.cdr import (JointStateEncoder, OdometryEncoder,
+                                    odometry_view, twist_bytes)
+from carry_follower.ros.convert import (Rejected, odometry_to_state,
+                                        state_to_odometry)
+
+finite = hs.floats(-1e6, 1e6, allow_nan=False)
+frame = hs.text(hs.characters(min_codepoint=33, max_codepoint=0x2FF),
+                max_size=12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(stamp=hs.integers(0, 2**31 * 10**9 - 1), frame_id=frame, child=frame,
+       x=finite, y=finite, yaw=hs.floats(-10, 10), v=finite, w=finite)
+def test_odometry_bytes_are_the_message_rclpy_builds(stamp, frame_id, child,
+                                                     x, y, yaw, v, w):
+    data = OdometryEncoder(frame_id, child).encode(stamp, [x, y, yaw],
+                                                   [v, w])
+    ref = state_to_odometry(stamp, frame_id, child, [x, y, yaw], [v, w])
+    assert deserialize_message(data, Odometry) == ref
+    # and the view of rclpy's bytes reads every field back exactly
+    view = odometry_view(serialize_message(ref))
+    assert view.header.stamp.sec == ref.header.stamp.sec
+    assert view.header.stamp.nanosec == ref.header.stamp.nanosec
+    assert (view.header.frame_id, view.child_frame_id) == (frame_id, child)
+    p, q = ref.pose.pose.position, ref.pose.pose.orientation
+    assert tuple(view.pose.pose.position) == (p.x, p.y, p.z)
+    assert tuple(view.pose.pose.orientation) == (q.x, q.y, q.z, q.w)
+    assert tuple(view.twist.twist.linear) == (v, 0.0, 0.0)
+    assert tuple(view.twist.twist.angular) == (0.0, 0.0, w)
+    assert view.pose.covariance == tuple(ref.pose.covariance)
+    assert view.twist.covariance == tuple(ref.twist.covariance)
+
+
+def test_view_passes_the_same_checks_as_the_message():
+    msg = state_to_odometry(1_500_000_000, "odom", "base_link",
+                            [1.0, 2.0, 0.3], [0.4, -0.2])
+    a = odometry_to_state(odometry_view(serialize_message(msg)), "odom")
+    b = odometry_to_state(msg, "odom")
+    assert a[0] == b[0]
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+    with pytest.raises(Rejected) as err:
+        odometry_to_state(odometry_view(serialize_message(msg)), "map")
+    assert err.value.reason == "wrong_frame"
+    msg.pose.pose.position.x = math.nan
+    with pytest.raises(Rejected) as err:
+        odometry_to_state(odometry_view(serialize_message(msg)), "odom")
+    assert err.value.reason == "non_finite"
+    msg.pose.pose.position.x = 0.0
+    msg.pose.pose.orientation.w = 2.0
+    with pytest.raises(Rejected) as err:
+        odometry_to_state(odometry_view(serialize_message(msg)), "odom")
+    assert err.value.reason == "bad_quaternion"
+
+
+@pytest.mark.parametrize("cut", [0, 3, 20, 100, 700])
+def test_truncated_or_foreign_bytes_are_rejected(cut):
+    data = serialize_message(state_to_odometry(
+        5, "odom", "base_link", [0.0, 0.0, 0.0], [0.0, 0.0]))
+    with pytest.raises(Rejected) as err:
+        odometry_view(data[:cut])
+    assert err.value.reason == "malformed"
+    with pytest.raises(Rejected):
+        odometry_view(b"\x01\x00" + data[2:])   # big-endian header
+
+
+@pytest.mark.parametrize("names", [["left_wheel_joint", "right_wheel_joint"],
+                                   ["a", "bb"], ["abc"], []])
+def test_joint_state_bytes(names):
+    n = len(names)
+    pos, vel, eff = ([1.5, -2.0][:n], [3.25, 4.0][:n], [-0.5, 0.125][:n])
+    msg = deserialize_message(
+        JointStateEncoder(names).encode(12_000_000_007, pos, vel, eff),
+        JointState)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 7)
+    assert msg.header.frame_id == ""
+    assert list(msg.name) == names
+    assert (list(msg.position), list(msg.velocity), list(msg.effort)) \
+        == (pos, vel, eff)
+
+
+def test_twist_bytes():
+    msg = deserialize_message(twist_bytes(0.5, -0.25), Twist)
+    assert (msg.linear.x, msg.linear.y, msg.linear.z) == (0.5, 0.0, 0.0)
+    assert (msg.angular.x, msg.angular.y, msg.angular.z) == (0.0, 0.0, -0.25)
