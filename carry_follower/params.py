@@ -178,6 +178,11 @@ class RobotParams(_Group):
                 f"{self.torque_max}: zero torque must be within the limits")
 
 
+#: Upper limit of the band distances [m]: far beyond any carried object, and
+#: below where the bounds geometry overflows (a band of 1e300 m gave NaN).
+BAND_MAX = 100.0
+
+
 @dataclass(frozen=True)
 class ControllerParams(_Group):
     """The RHC follower: reference law, band, QP (paper eqs. 12-24)."""
@@ -191,13 +196,13 @@ class ControllerParams(_Group):
         "prediction horizon H_p (not given in the paper)", "steps", 1, 200))
     d_des: float = field(default=0.5, metadata=_p(
         "desired leader-follower distance D^d", "m", 0.0, lo_open=True,
-        runtime=True))
+        hi=BAND_MAX, runtime=True))
     d_min: float = field(default=0.4, metadata=_p(
         "smallest allowed distance D_min", "m", 0.0, lo_open=True,
-        runtime=True))
+        hi=BAND_MAX, runtime=True))
     d_max: float = field(default=0.6, metadata=_p(
         "largest allowed distance D_max", "m", 0.0, lo_open=True,
-        runtime=True))
+        hi=BAND_MAX, runtime=True))
     k_rho: float = field(default=1.5, metadata=_p(
         "distance gain K_rho of eq. 12", "1/s"))
     k_alpha: float = field(default=1.5, metadata=_p(

@@ -6,12 +6,16 @@ publishes ``follower/wheel_torques`` (``std_msgs/Float64MultiArray`` in
 ``wheel_joints`` order), a per-step status record on ``~/status`` (see
 :mod:`carry_follower.status`) and ``/diagnostics``.
 
-Safety: messages with NaN/Inf, a bad quaternion or the wrong frame are
-rejected (throttled warning, counted); states older than ``stale_timeout``
+Safety: messages with NaN/Inf, a bad quaternion, the wrong frame or
+magnitudes no robot has are rejected (throttled warning, counted by
+reason); so is a state stamped before (``out_of_order``) or at
+(``duplicate``) the one held.  States older than ``stale_timeout``
 make it brake (deadbeat brake on the follower's measured twist when only the
 leader is stale; zero torque when the follower's own state is stale) and
 report ERROR until fresh data returns; states stamped further than
-``future_tolerance`` ahead of the clock are rejected.  On shutdown it
+``future_tolerance`` ahead of the clock are rejected on arrival, and a held
+state that is that far ahead after the clock went back counts as stale.  A
+band change that breaks a rule is refused with the rule.  On shutdown it
 publishes zero torque.
 
 Readiness (status field ``readiness``, key and message prefix in
@@ -78,6 +82,10 @@ class FollowerControllerNode(Node):
         self.states: dict[str, tuple | None] = {"leader": None,
                                                 "follower": None}
         self.rejected: dict[str, int] = {}
+        #: Odometry messages that reached the callback, per stream:
+        #: every one is either held or counted in ``rejected``.
+        self.received = {"leader": 0, "follower": 0}
+        self.step_errors = 0
         self.steps = 0
         self.last_step_ns: int | None = None
         self.last_result = None
@@ -110,17 +118,27 @@ class FollowerControllerNode(Node):
                                throttle_duration_sec=1.0)
 
     def _on_odom(self, which: str, msg: Odometry) -> None:
+        self.received[which] += 1
         try:
             stamp, pose, twist = odometry_to_state(msg, self.frame_id)
         except Rejected as exc:
             self._reject(which, exc)
             return
-        if not self.lockstep:
-            now = self.get_clock().now().nanoseconds
-            if stamp - now > self.future_tolerance * 1e9:
-                self._reject(which, Rejected(
-                    "future_stamp", f"{(stamp - now) * 1e-9:.3f} s ahead"))
-                return
+        now = self.get_clock().now().nanoseconds
+        if not self.lockstep and stamp - now > self.future_tolerance * 1e9:
+            self._reject(which, Rejected(
+                "future_stamp", f"{(stamp - now) * 1e-9:.3f} s ahead"))
+            return
+        held = self.states[which]
+        if held is not None and stamp <= held[0] and self._fresh(which, now):
+            # A newer, still valid state is held: never step back to an
+            # older one.  (Once the held one is stale, e.g. after the
+            # source restarted its clock, the new stream takes over.)
+            self._reject(which, Rejected(
+                "duplicate" if stamp == held[0] else "out_of_order",
+                f"stamp {(stamp - held[0]) * 1e-9:+.3f} s from the held "
+                f"state"))
+            return
         self.states[which] = (stamp, pose, twist)
         if self.lockstep:
             self._maybe_lockstep_step()
@@ -142,7 +160,11 @@ class FollowerControllerNode(Node):
     # -- the step -----------------------------------------------------------
     def _fresh(self, which: str, now_ns: int) -> bool:
         s = self.states[which]
-        return s is not None and now_ns - s[0] <= self.stale_timeout * 1e9
+        if s is None or now_ns - s[0] > self.stale_timeout * 1e9:
+            return False
+        # After the clock went back, a held state can lie in the future:
+        # it says nothing about now.
+        return self.lockstep or s[0] - now_ns <= self.future_tolerance * 1e9
 
     def control_step(self, now_ns: int) -> None:
         self.last_step_ns = now_ns
@@ -157,6 +179,7 @@ class FollowerControllerNode(Node):
         # Before the first engagement, missing data is start-up (WARN);
         # losing it afterwards is a fault (ERROR).
         lost = st.ERROR if self.engaged_once else st.WARN
+        res = None
         if not foll_ok:
             torque = np.zeros(2)
             source, level = "stale_zero", lost
@@ -173,7 +196,21 @@ class FollowerControllerNode(Node):
         else:
             _, lp, lt = self.states["leader"]
             _, fp, ft = self.states["follower"]
-            res = self.core.step(lp, lt, fp, ft)
+            try:
+                res = self.core.step(lp, lt, fp, ft)
+            except ValueError as exc:
+                # Inputs passed the checks yet the core refused them (e.g.
+                # QP data it cannot represent): brake, count, carry on.
+                self.step_errors += 1
+                self.get_logger().error(f"controller step failed: {exc}",
+                                        throttle_duration_sec=1.0)
+        if foll_ok and lead_ok and res is None:
+            torque = self.core.brake(ft)
+            source, level = "brake", st.ERROR
+            msg = (f"{st.READINESS[readiness]}: controller step failed: "
+                   f"braking")
+            rec.update(v=ft[0], omega=ft[1])
+        elif foll_ok and lead_ok:
             self.last_result = res
             torque, source = res.torque, res.source
             rec.update(
@@ -250,6 +287,10 @@ class FollowerControllerNode(Node):
         for k, v in sorted(self.rejected.items()):
             kv[f"rejected_{k}"] = str(v)
         kv["rejected_total"] = str(sum(self.rejected.values()))
+        for k, v in self.received.items():
+            kv[f"received_{k}"] = str(v)
+        if self.step_errors:
+            kv["step_errors"] = str(self.step_errors)
         s.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
         arr = DiagnosticArray(status=[s])
         arr.header.stamp = ns_to_stamp(now_ns)
@@ -260,13 +301,17 @@ class FollowerControllerNode(Node):
         c = self.core.ctrl
         band = {"controller.d_min": c.d_min, "controller.d_des": c.d_des,
                 "controller.d_max": c.d_max}
-        for p in params:
-            if p.name in band:
-                band[p.name] = float(p.value)
         try:
+            for p in params:
+                if p.name in band:
+                    band[p.name] = float(p.value)
             check_band(band["controller.d_min"], band["controller.d_des"],
                        band["controller.d_max"])
-        except ParameterError as exc:
+            # Every field rule too (d_min > 0, finite, ...), as at start-up.
+            c.replace(d_min=band["controller.d_min"],
+                      d_des=band["controller.d_des"],
+                      d_max=band["controller.d_max"])
+        except (ParameterError, TypeError, ValueError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if any(p.name in band for p in params):
             self.core.set_band(band["controller.d_min"],

@@ -20,6 +20,14 @@ from ..geometry import quaternion_to_yaw, yaw_to_quaternion
 #: A quaternion whose norm differs from 1 by more than this is rejected.
 QUAT_NORM_TOL = 1e-3
 
+#: Odometry beyond these magnitudes is no robot's state but a corrupted
+#: message: rejected (``out_of_range``).  Far larger than any drive here
+#: (a 1000 km frame, 100 m/s, 100 rad/s), and far below where the QP's
+#: data stops being representable (near 1e20, OSQP refuses the update).
+MAX_ABS_POSITION = 1e6   # [m]
+MAX_ABS_SPEED = 1e2      # [m/s]
+MAX_ABS_RATE = 1e2       # [rad/s]
+
 
 class Rejected(ValueError):
     """An input message failed a check; ``reason`` is a counter key."""
@@ -48,6 +56,9 @@ def odometry_to_state(msg: Odometry, frame_id: str | None = None):
     if frame_id is not None and msg.header.frame_id != frame_id:
         raise Rejected("wrong_frame", f"frame_id '{msg.header.frame_id}', "
                                       f"expected '{frame_id}'")
+    if msg.header.stamp.nanosec >= 1_000_000_000:
+        raise Rejected("bad_stamp", f"nanosec {msg.header.stamp.nanosec} "
+                                    f">= 1e9")
     p = msg.pose.pose.position
     q = msg.pose.pose.orientation
     tw = msg.twist.twist
@@ -57,6 +68,17 @@ def odometry_to_state(msg: Odometry, frame_id: str | None = None):
     norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise Rejected("bad_quaternion", f"|q| = {norm:.6g}")
+    if max(abs(p.x), abs(p.y), abs(p.z)) > MAX_ABS_POSITION:
+        raise Rejected("out_of_range", f"position ({p.x:.3g}, {p.y:.3g}, "
+                                       f"{p.z:.3g}) beyond "
+                                       f"{MAX_ABS_POSITION:g} m")
+    if max(abs(tw.linear.x), abs(tw.linear.y)) > MAX_ABS_SPEED \
+            or abs(tw.angular.z) > MAX_ABS_RATE:
+        raise Rejected("out_of_range", f"twist ({tw.linear.x:.3g}, "
+                                       f"{tw.linear.y:.3g}, "
+                                       f"{tw.angular.z:.3g}) beyond "
+                                       f"{MAX_ABS_SPEED:g} m/s, "
+                                       f"{MAX_ABS_RATE:g} rad/s")
     yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
     return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, yaw]),
             np.array([tw.linear.x, tw.angular.z]))
