@@ -10,14 +10,17 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
-from .constraints import Bounds, compute_bounds
+from .band import StepInputs, make_mode
+from .constraints import Bounds
 from .model import DiffDriveModel, deadbeat_brake
 from .params import Config, ControllerParams, RobotParams, check_band
+from .prediction import HorizonPredictor, leader_arc
 from .qp import QpSolution, RhcQp
-from .reference import Reference, paper_reference
+from .reference import Reference, feedforward_reference, paper_reference
 
 #: Tolerance for reporting a bound as active at the first predicted step.
 ACTIVE_TOL = 1e-6
@@ -41,11 +44,45 @@ class StepResult:
     z_pred: np.ndarray          # (H_p, 2) predicted [v, omega]
     u_pred: np.ndarray          # (H_p, 2)
     distance: float             # current leader-follower distance D
+    disturbance: np.ndarray     # (2,) estimated acceleration on [v, omega]
+    slack_pos: np.ndarray | None  # (N,) slack of the position rows
+    constraint_info: object     # the constraint mode's own diagnostics
+    # what the predictions below are computed from (on demand)
+    _predictor: HorizonPredictor
+    _poses: tuple               # (leader_pose, leader_twist, fp, ft)
 
     @property
     def slack_max(self) -> float:
-        return float(np.nanmax(self.slack)) if np.any(
-            np.isfinite(self.slack)) else math.nan
+        sl = self.slack if self.slack_pos is None else np.concatenate(
+            [self.slack.reshape(-1), self.slack_pos])
+        return float(np.nanmax(sl)) if np.any(np.isfinite(sl)) else math.nan
+
+    @property
+    def pred_times(self) -> np.ndarray:
+        """Instants of the predictions [s after this step], (N,)."""
+        return self._predictor.times
+
+    @cached_property
+    def follower_pred(self) -> np.ndarray:
+        """Follower positions (N, 2) predicted along the applied plan (the
+        torque-driven model, not linearized); NaN if the QP failed."""
+        if not self.success:
+            return np.full((self._predictor.n, 2), math.nan)
+        _, _, fp, ft = self._poses
+        return self._predictor.positions(fp, ft, self.u_pred,
+                                         self.disturbance)
+
+    @cached_property
+    def leader_pred(self) -> np.ndarray:
+        """Leader positions (N, 2) predicted with its twist held."""
+        lp, lt, _, _ = self._poses
+        return leader_arc(lp, lt, self._predictor.times)
+
+    @cached_property
+    def d_pred(self) -> np.ndarray:
+        """Predicted D (N,) along the plan."""
+        r = self.follower_pred - self.leader_pred
+        return np.hypot(r[:, 0], r[:, 1])
 
     @property
     def active(self) -> dict[str, bool]:
@@ -80,12 +117,36 @@ class FollowerController:
         self.ctrl = ctrl
         self.model = DiffDriveModel.from_params(robot)
         self.ad, self.bd = self.model.discretize(ctrl.ts)
+        h = ctrl.horizon
+        self.predictor = HorizonPredictor(self.model, ctrl.ts, h,
+                                          ctrl.band_points)
+        self.mode = make_mode(ctrl.constraint_mode, ctrl, robot,
+                              self.predictor)
+        steps = (np.repeat(np.arange(h), ctrl.band_points)
+                 if self.mode.position_rows else None)
         self.qp = RhcQp(
-            self.ad, self.bd, ctrl.horizon, (ctrl.q_v, ctrl.q_omega),
+            self.ad, self.bd, h, (ctrl.q_v, ctrl.q_omega),
             (ctrl.r_right, ctrl.r_left), robot.torque_min, robot.torque_max,
             ctrl.slack_weight_l1, ctrl.slack_weight_l2, ctrl.eps_abs,
-            ctrl.eps_rel, ctrl.max_iter, ctrl.polish)
+            ctrl.eps_rel, ctrl.max_iter, ctrl.polish, pos_row_steps=steps,
+            solver=ctrl.solver)
         self._plan: np.ndarray | None = None  # last good torque sequence
+        # Disturbance observer: w is a constant acceleration on [v, omega];
+        # over one step it adds phi(a, T_s) w to z (like a torque would).
+        ad = np.diag(self.ad)
+        self._w_gain = np.array([
+            (self.bd[0, 0] / self.model.b1) if self.model.b1 else ctrl.ts,
+            (self.bd[1, 0] / self.model.b2) if self.model.b2 else ctrl.ts])
+        self._xi = np.zeros((2 * h, 2))
+        acc = np.zeros(2)
+        for j in range(h):
+            acc = ad * acc + 1.0
+            self._xi[2 * j:2 * j + 2] = np.diag(acc * self._w_gain)
+        tmax = max(abs(robot.torque_min), abs(robot.torque_max))
+        self._w_max = np.array([2.0 * tmax * self.model.b1,
+                                2.0 * tmax * self.model.b2])
+        self.disturbance = np.zeros(2)
+        self._last_applied: tuple | None = None  # (z, u) of the last step
         #: Tightening of the band on both sides [m] (from the configured
         #: input noise and delay); 0 leaves the band as configured.
         self.band_margin = 0.0
@@ -118,10 +179,38 @@ class FollowerController:
     def brake(self, follower_twist) -> np.ndarray:
         """The defined braking torque for the measured follower twist."""
         self._plan = None
+        self._last_applied = None
         self.qp.reset_warm_start()
         return deadbeat_brake(self.ad, self.bd,
                               _as_vec("follower_twist", follower_twist, 2),
                               self.robot.torque_min, self.robot.torque_max)
+
+    def _update_disturbance(self, ft: np.ndarray) -> None:
+        """Offset-free tracking: the part of the measured velocity change
+        the model does not explain, as a constant acceleration ``w``,
+        low-pass filtered with ``observer_gain`` and bounded by the
+        acceleration the motors themselves could give."""
+        if self._last_applied is None:
+            return
+        z_prev, u_prev = self._last_applied
+        resid = ft - (self.ad @ z_prev + self.bd @ u_prev)
+        w_meas = resid / self._w_gain
+        w = self.disturbance + self.ctrl.observer_gain * (
+            w_meas - self.disturbance)
+        self.disturbance = np.clip(w, -self._w_max, self._w_max)
+
+    def _nominal_plan(self, ft: np.ndarray) -> np.ndarray:
+        """The previous plan shifted one step (its last input held); without
+        one, the torque that holds the current velocities."""
+        h = self.ctrl.horizon
+        r = self.robot
+        if self._plan is not None and self._plan.shape[0] > 1:
+            plan = self._plan[1:]
+            pad = np.repeat(plan[-1:], h - plan.shape[0], axis=0)
+            return np.vstack([plan, pad]).reshape(-1)
+        hold = np.linalg.solve(self.bd, (np.eye(2) - self.ad) @ ft
+                               - self._w_gain * self.disturbance)
+        return np.tile(np.clip(hold, r.torque_min, r.torque_max), h)
 
     def step(self, leader_pose, leader_twist, follower_pose,
              follower_twist) -> StepResult:
@@ -133,14 +222,30 @@ class FollowerController:
         ft = _as_vec("follower_twist", follower_twist, 2)
         c, r = self.ctrl, self.robot
         h = c.horizon
-        ref = paper_reference(lp, lt, fp, c.d_des, c.k_rho, c.k_alpha,
-                              c.k_phi)
+        if c.reference_mode == "feedforward":
+            ref = feedforward_reference(lp, lt, fp, c.d_des, c.k_rho,
+                                        c.k_alpha, c.k_phi, c.ff_cos_min)
+        else:
+            ref = paper_reference(lp, lt, fp, c.d_des, c.k_rho, c.k_alpha,
+                                  c.k_phi)
         d_lo, d_hi = (c.d_min, c.d_max) if self.band_margin == 0.0 \
             else self.effective_band()
-        bounds = compute_bounds(c.constraint_mode, lp, lt, fp, d_lo, d_hi,
-                                c.ts, h, r.v_max, r.omega_max)
+        free = None
+        if c.disturbance_observer:
+            self._update_disturbance(ft)
+            free = self.qp.phi @ ft + self._xi @ self.disturbance
+        w = self.disturbance
+        rows = self.mode.rows(StepInputs(
+            leader_pose=lp, leader_twist=lt, follower_pose=fp,
+            follower_twist=ft, d_min=d_lo, d_max=d_hi,
+            u_nominal=(self._nominal_plan(ft) if self.mode.position_rows
+                       else None),
+            disturbance=w))
+        bounds = rows.bounds
         zref = np.tile([ref.v, ref.omega], (h, 1))
-        sol: QpSolution = self.qp.solve(ft, zref, bounds.lower, bounds.upper)
+        sol: QpSolution = self.qp.solve(
+            ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,
+            rows.pos_lower, rows.pos_upper, free=free)
         if sol.success:
             torque = sol.u[0]
             source = "qp"
@@ -162,10 +267,14 @@ class FollowerController:
             torque = np.zeros(2)
             source = "brake"
         distance = math.hypot(lp[0] - fp[0], lp[1] - fp[1])
+        if c.disturbance_observer:
+            self._last_applied = (ft, torque)
         return StepResult(
             torque=torque, source=source, status=sol.status,
             status_val=sol.status_val, success=sol.success,
             iterations=sol.iterations, solve_time_s=sol.solve_time_s,
             step_time_s=time.perf_counter() - t0, reference=ref,
             bounds=bounds, slack=sol.slack, z_pred=sol.z, u_pred=sol.u,
-            distance=distance)
+            distance=distance, disturbance=w.copy(), slack_pos=sol.slack_pos,
+            constraint_info=rows.info, _predictor=self.predictor,
+            _poses=(lp, lt, fp, ft))

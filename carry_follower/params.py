@@ -24,8 +24,9 @@ from typing import Any, Mapping
 
 import yaml
 
-CONSTRAINT_MODES = ("paper", "none")
-REFERENCE_MODES = ("paper",)
+CONSTRAINT_MODES = ("paper", "none", "predictive")
+REFERENCE_MODES = ("paper", "feedforward")
+SOLVERS = ("osqp", "daqp")
 
 
 class ParameterError(ValueError):
@@ -217,12 +218,14 @@ class ControllerParams(_Group):
         "weight of the right wheel torque, R[0,0]", "", 0.0, lo_open=True))
     r_left: float = field(default=0.1, metadata=_p(
         "weight of the left wheel torque, R[1,1]", "", 0.0, lo_open=True))
-    constraint_mode: str = field(default="paper", metadata=_p(
-        "distance-band constraints: 'paper' (eqs. 14-21) or 'none' "
+    constraint_mode: str = field(default="predictive", metadata=_p(
+        "distance-band constraints: 'predictive' (the band on the predicted "
+        "positions over the horizon), 'paper' (eqs. 14-21) or 'none' "
         "(unconstrained baseline: motor limits only)",
         choices=CONSTRAINT_MODES))
-    reference_mode: str = field(default="paper", metadata=_p(
-        "reference law: 'paper' (eqs. 12-13)", choices=REFERENCE_MODES))
+    reference_mode: str = field(default="feedforward", metadata=_p(
+        "reference law: 'feedforward' (the leader's motion fed forward) or "
+        "'paper' (eqs. 12-13)", choices=REFERENCE_MODES))
     slack_weight_l1: float = field(default=1.0e3, metadata=_p(
         "linear (exact-penalty) weight on bound slack", "", 0.0,
         lo_open=True))
@@ -236,6 +239,31 @@ class ControllerParams(_Group):
         "OSQP iteration limit", "", 1))
     polish: bool = field(default=True, metadata=_p(
         "OSQP solution polishing"))
+    solver: str = field(default="daqp", metadata=_p(
+        "QP solver: 'osqp' (ADMM, sparse) or 'daqp' (dense dual "
+        "active-set); both solve the same problem", choices=SOLVERS))
+    # -- the predictive band (constraint_mode 'predictive') ------------------
+    band_points: int = field(default=2, metadata=_p(
+        "instants per T_s at which the predicted D is constrained (the last "
+        "at the end of each step)", "", 1, 20))
+    band_decay: float = field(default=0.4, metadata=_p(
+        "decay rate gamma of the barrier condition h(t+T_s) >= (1-gamma) "
+        "h(t) on h = D - D_min and h = D_max - D (1: the band alone)", "",
+        0.0, 1.0, lo_open=True))
+    band_geometric_margin: float = field(default=0.002, metadata=_p(
+        "tightening of the band for the motion between constraint instants "
+        "and the linearization", "m", 0.0, 0.05))
+    # -- feed-forward reference (reference_mode 'feedforward') ---------------
+    ff_cos_min: float = field(default=0.5, metadata=_p(
+        "below this |cos alpha| the radial speed law v cos(alpha) = s fades "
+        "out instead of dividing by cos(alpha)", "", 0.05, 1.0))
+    # -- offset-free tracking --------------------------------------------------
+    disturbance_observer: bool = field(default=True, metadata=_p(
+        "estimate the unmodelled acceleration of v and omega and predict "
+        "with it (offset-free tracking)"))
+    observer_gain: float = field(default=0.5, metadata=_p(
+        "per-sample gain of the disturbance estimate", "", 0.0, 1.0,
+        lo_open=True))
 
     def __post_init__(self):
         self._validate_fields()
@@ -419,7 +447,9 @@ def paper_faithful_overrides() -> dict[str, Any]:
     regression test use them).
     """
     return {"controller.constraint_mode": "paper",
-            "controller.reference_mode": "paper"}
+            "controller.reference_mode": "paper",
+            "controller.disturbance_observer": False,
+            "controller.solver": "osqp"}
 
 
 def config_dir() -> Path:

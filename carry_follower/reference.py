@@ -62,3 +62,47 @@ def paper_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
     v = k_rho * (rho - d_des) + float(leader_twist[0])
     w = k_alpha * alpha + k_phi * phi
     return Reference(v=v, omega=w, rho=rho, alpha=alpha, phi=phi)
+
+
+def feedforward_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
+                          follower_pose: np.ndarray, d_des: float,
+                          k_rho: float, k_alpha: float, k_phi: float,
+                          cos_min: float) -> Reference:
+    """The reference with the leader's motion fed forward.
+
+    With ``psi`` the bearing from the follower to the leader,
+    ``alpha = psi - theta_f`` (eq. 11's alpha') and ``phi = theta_l -
+    theta_f`` (eq. 11's phi'), the distance and the bearing move as
+
+        dD/dt   = v_l cos(theta_l - psi) - v_f cos(alpha)
+        dpsi/dt = (v_l sin(theta_l - psi) + v_f sin(alpha)) / D.
+
+    ``v_f`` is chosen so that ``dD/dt = -K_rho (D - D^d)``: ``v_f cos(alpha)
+    = s`` with ``s = v_l cos(theta_l - psi) + K_rho (D - D^d)``, i.e.
+    ``v_f = s cos(alpha) / max(cos^2(alpha), cos_min^2)`` (the division
+    fades out smoothly where the leader is nearly abeam).  The paper's
+    eq. 12 is the special case ``alpha = 0``, ``theta_l = psi``; it adds
+    ``+v_l`` even when the leader drives towards the follower.  ``omega_f``
+    adds the bearing's own rate to eq. 13, so that ``alpha`` is held, not
+    chased: ``omega_f = dpsi/dt + K_alpha alpha + K_phi phi``.  On a circle
+    the distance then converges to ``D^d`` (the paper's law leaves an
+    offset, fig. 20).
+    """
+    xl, yl, thl = (float(a) for a in leader_pose)
+    xf, yf, thf = (float(a) for a in follower_pose)
+    vl = float(leader_twist[0])
+    dx, dy = xl - xf, yl - yf
+    rho = math.hypot(dx, dy)
+    if rho < RHO_EPS:
+        psi, alpha = thf, 0.0
+    else:
+        psi = math.atan2(dy, dx)
+        alpha = wrap_angle(psi - thf)
+    phi = wrap_angle(thl - thf)
+    ca = math.cos(alpha)
+    s = vl * math.cos(thl - psi) + k_rho * (rho - d_des)
+    v = s * ca / max(ca * ca, cos_min * cos_min)
+    psi_dot = 0.0 if rho < RHO_EPS else (
+        vl * math.sin(thl - psi) + v * math.sin(alpha)) / rho
+    w = psi_dot + k_alpha * alpha + k_phi * phi
+    return Reference(v=v, omega=w, rho=rho, alpha=alpha, phi=phi)

@@ -1,8 +1,11 @@
 # carry_follower parameters, in the ros__parameters layout that
 # `--ros-args --params-file` takes.  The core reads the same file
-# (carry_follower.params.load_config): one source of truth.  The paper's
-# values are the defaults; values the paper leaves out are marked (*) and
-# explained in the README.
+# (carry_follower.params.load_config): one source of truth, and the same
+# values as the parameter classes' defaults.  The paper's values where it
+# gives them; values it leaves out are marked (*) and explained in the
+# README.  The controller ships the improved modes (predictive band,
+# feed-forward reference, disturbance observer, DAQP); config/paper_mode.yaml
+# on top of this file gives the paper's method exactly.
 /**:
   ros__parameters:
     robot:
@@ -29,14 +32,21 @@
       q_omega: 10.0
       r_right: 0.1
       r_left: 0.1
-      constraint_mode: paper
-      reference_mode: paper
+      constraint_mode: predictive   # paper | none | predictive
+      reference_mode: feedforward   # paper | feedforward
       slack_weight_l1: 1000.0    # see README: 1e4 costs OSQP 3x the iterations
       slack_weight_l2: 100.0
       eps_abs: 1.0e-6
       eps_rel: 1.0e-6
       max_iter: 4000
       polish: true
+      solver: daqp            # osqp | daqp (same problem; see README)
+      band_points: 2          # constraint instants per T_s
+      band_decay: 0.4         # barrier decay gamma per T_s
+      band_geometric_margin: 0.002   # m
+      ff_cos_min: 0.5
+      disturbance_observer: true
+      observer_gain: 0.5
     leader:
       v_max: 1.0
       omega_max: 2.0

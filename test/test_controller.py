@@ -13,10 +13,12 @@ from numpy.testing import assert_allclose
 
 from carry_follower.controller import FollowerController, StepResult
 from carry_follower.model import deadbeat_brake
+from carry_follower.params import paper_faithful_overrides
 from carry_follower.params import Config, ParameterError
 
 PI = math.pi
-CFG = Config()
+# The paper's method: this file tests it (test_predictive.py the new mode).
+CFG = Config().with_overrides(paper_faithful_overrides())
 TMIN, TMAX = CFG.robot.torque_min, CFG.robot.torque_max
 H = CFG.controller.horizon
 

@@ -34,8 +34,10 @@ def test_robot_defaults_are_table_one():
     assert r.wheel_radius == 0.05
 
 
-def test_controller_defaults_are_the_papers():
+def test_controller_defaults_are_the_papers_gains_and_the_improved_modes():
     c = ControllerParams()
+    assert (c.constraint_mode, c.reference_mode, c.disturbance_observer,
+            c.solver) == ("predictive", "feedforward", True, "daqp")
     # K_phi = -0.3, K_rho = 1.5, K_alpha = 1.5.
     assert c.k_rho == 1.5
     assert c.k_alpha == 1.5
@@ -46,7 +48,17 @@ def test_controller_defaults_are_the_papers():
     # D^d = 0.5; first band of section V-A: [0.4, 0.6].
     assert c.d_des == 0.5
     assert (c.d_min, c.d_max) == (0.4, 0.6)
-    assert c.constraint_mode == "paper"
+
+
+def test_paper_mode_file_equals_the_paper_faithful_overrides():
+    from carry_follower.params import (paper_faithful_overrides,
+                                       read_params_file)
+    flat = read_params_file(CONFIG_FILE.with_name("paper_mode.yaml"))
+    assert flat == paper_faithful_overrides()
+    cfg = load_config(overrides=flat).controller
+    assert (cfg.constraint_mode, cfg.reference_mode, cfg.solver) == (
+        "paper", "paper", "osqp")
+    assert cfg.disturbance_observer is False
 
 
 # ------------------------------------------------------------ config file

@@ -7,7 +7,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from carry_follower.params import load_config
+from carry_follower.params import load_config, paper_faithful_overrides
 from carry_follower.plotting import FIGURES, plot_comparison, plot_trace
 from carry_follower.scenarios import load_scenario
 from carry_follower.sim import simulate
@@ -26,7 +26,8 @@ def assert_png(path, min_w=400, min_h=300):
 
 
 def _run(mode, duration):
-    cfg = load_config(overrides={"controller.d_min": 0.45,
+    cfg = load_config(overrides={**paper_faithful_overrides(),
+                                 "controller.d_min": 0.45,
                                  "controller.d_max": 0.55,
                                  "controller.constraint_mode": mode})
     trace = simulate(cfg, load_scenario("straight"), duration=duration)

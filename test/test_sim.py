@@ -15,7 +15,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from carry_follower.metrics import TIMING_KEYS
-from carry_follower.params import load_config
+from carry_follower.params import load_config, paper_faithful_overrides
 from carry_follower.scenarios import load_scenario
 from carry_follower.sim import simulate
 
@@ -30,7 +30,11 @@ SUMMARY_KEYS = {"d_min", "d_max", "violations", "time_outside_band_s",
 
 @functools.lru_cache(maxsize=None)
 def run(scenario: str, band: tuple[float, float], mode: str = "paper"):
-    cfg = load_config(overrides={"controller.d_min": band[0],
+    """The paper's method (``paper``, or its baseline ``none``) or another
+    constraint mode with the shipped settings."""
+    over = dict(paper_faithful_overrides()) if mode in ("paper", "none") \
+        else {}
+    cfg = load_config(overrides={**over, "controller.d_min": band[0],
                                  "controller.d_max": band[1],
                                  "controller.constraint_mode": mode})
     return simulate(cfg, load_scenario(scenario))
@@ -140,8 +144,9 @@ def test_cli_writes_summary_json(tmp_path):
     assert p.returncode == 0, p.stderr
     s = json.loads(out.read_text())
     assert SUMMARY_KEYS <= set(s)
-    # The same numbers as the in-process run (timings aside).
-    ref = run("straight", WIDE).summary()
+    # The same numbers as the in-process run (timings aside), with the
+    # shipped (default) modes.
+    ref = run("straight", WIDE, "predictive").summary()
     for k in SUMMARY_KEYS - set(TIMING_KEYS):
         assert s[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-15), k
     assert s["violations"] == 0

@@ -221,7 +221,12 @@ class FollowerControllerNode(Node):
                 slack_max=res.slack_max if res.success else 0.0,
                 qp_success=float(res.success), qp_status_val=res.status_val,
                 iterations=res.iterations, solve_time_s=res.solve_time_s,
-                step_time_s=res.step_time_s)
+                step_time_s=res.step_time_s,
+                dist_v=res.disturbance[0], dist_omega=res.disturbance[1])
+            if res.success:
+                d = res.d_pred
+                rec.update(d_pred_min=float(np.min(d)),
+                           d_pred_max=float(np.max(d)))
             level, msg = self._assess(res)
             msg = f"{st.READINESS[readiness]}: {msg}"
         rec.update(torque_right=torque[0], torque_left=torque[1],
@@ -252,7 +257,15 @@ class FollowerControllerNode(Node):
             return st.WARN, f"QP failed ({res.status}): previous plan"
         if not c.d_min <= res.distance <= c.d_max:
             return st.WARN, f"D = {res.distance:.3f} m outside band"
-        if res.slack_max > 1e-6:
+        if c.constraint_mode == "predictive":
+            # Slack on the barrier rows is the follower being asked to
+            # approach an edge more slowly than it can: not a fault.  The
+            # band itself predicted to break is.
+            d = res.d_pred
+            if np.any(d < c.d_min) or np.any(d > c.d_max):
+                return st.WARN, (f"D predicted to leave the band "
+                                 f"([{np.min(d):.3f}, {np.max(d):.3f}] m)")
+        elif res.slack_max > 1e-6:
             return st.WARN, f"bounds softened (slack {res.slack_max:.3g})"
         return st.OK, "following"
 

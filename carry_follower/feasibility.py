@@ -1,0 +1,51 @@
+"""What no controller can do: the distance a leader's step change forces.
+
+The controller samples every ``T_s``; a leader command that changes at a
+sample instant shows in the leader's odometry at the next one, so the
+follower learns of it one period late, and then its acceleration is bounded
+by its motors (eq. 5 with both wheels at the torque limit).  Along the line
+between the robots, if the leader's speed component steps from ``v0`` to
+``v1`` (at the leader model's acceleration limit) while the follower matched
+``v0``, the distance changes by at least
+
+    e = int_0^{t*} (v_l(t) - v_f(t)) dt,
+
+where the follower keeps ``v0`` for ``T_s`` and then accelerates as hard as
+it can towards ``v1``, and ``t*`` is when its speed has caught up with the
+leader's (after that the gap stops growing).  No causal controller does
+better: any follower speed closer to ``v1`` before ``T_s`` would need
+knowledge it does not have, and after ``T_s`` none accelerates faster.  A
+follower held at ``D^d`` therefore leaves the band when ``|e|`` exceeds the
+distance from ``D^d`` to the edge it moves towards.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .model import DiffDriveModel
+from .params import LeaderParams, RobotParams
+
+
+def radial_step_excursion(robot: RobotParams, leader: LeaderParams,
+                          ts: float, v0: float, v1: float,
+                          dt: float = 1e-5) -> float:
+    """The least change of D (m, signed: negative = the gap closes) when the
+    leader's speed along the line steps ``v0 -> v1`` and the follower,
+    matched at ``v0``, reacts one sample later at full torque."""
+    m = DiffDriveModel.from_params(robot)
+    sigma = 2.0 * (robot.torque_max if v1 > v0 else robot.torque_min)
+    sgn = 1.0 if v1 > v0 else -1.0
+    t, vl, vf, gap = 0.0, v0, v0, 0.0
+    if v1 == v0:
+        return 0.0
+    while True:
+        vl = v0 + sgn * min(leader.accel_max * t, abs(v1 - v0))
+        if t >= ts:
+            vf += dt * (m.a1 * vf + m.b1 * sigma)
+        gap += dt * (vl - vf)
+        t += dt
+        if t > ts and sgn * (vf - vl) >= 0.0 and abs(vl - v1) < 1e-12:
+            return gap
+        if t > 10.0:
+            return math.copysign(math.inf, gap)

@@ -1,0 +1,201 @@
+"""Positions over the horizon: the follower's, linearized in the torques,
+and the leader's, on a constant-twist arc.
+
+The QP's decisions are the torques ``U = [u_r(k), u_l(k), ..., u_l(k+H-1)]``.
+The follower's velocities ``z = [v, omega]`` are affine in ``U`` (eq. 22,
+exact for the zero-order hold), and so are the distance it travels and the
+angle it turns within any part of a step: with ``phi(a, t) = (e^{a t} -
+1)/a`` and ``psi(a, t) = (phi(a, t) - t)/a``, over ``[0, t]`` of step ``j``
+
+    int v = phi(a1, t) v_j + psi(a1, t) (b1 (u_r + u_l)_j + w_v)
+    int w = phi(a2, t) w_j + psi(a2, t) (b2 (u_r - u_l)_j + w_w)
+
+(``w`` is a constant acceleration disturbance, the disturbance observer's
+estimate; zero without it).  The horizon is cut into ``points`` segments per
+step; the position at the end of segment ``n`` is
+
+    p_n = p_0 + sum_{s <= n} l_s [cos th_s, sin th_s]
+
+with ``l_s`` the segment's length and ``th_s`` the heading at its middle
+(midpoint rule: the error is third order in the segment's duration).  Only
+the cosines and sines are nonlinear in ``U``; they are linearized about a
+nominal torque sequence (the previous plan shifted one step), which gives
+``p_n(U) ~ p_n(U_bar) + J_n (U - U_bar)``.  The affine maps from
+``(z_0, U, w)`` to ``l`` and ``th`` depend only on the model and ``T_s``
+and are computed once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import DiffDriveModel
+
+
+def _phi(a: float, t: float) -> float:
+    x = a * t
+    if abs(x) < 1e-8:
+        return t * (1.0 + 0.5 * x)
+    return math.expm1(x) / a
+
+
+def _psi(a: float, t: float) -> float:
+    """``int_0^t phi(a, s) ds``."""
+    x = a * t
+    if abs(x) < 1e-5:
+        return 0.5 * t * t * (1.0 + x / 3.0)
+    return (_phi(a, t) - t) / a
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The follower's positions at the instants, about a nominal ``U``."""
+
+    times: np.ndarray      # (N,) seconds after the current instant
+    u_nominal: np.ndarray  # (2H,)
+    positions: np.ndarray  # (N, 2) at the nominal U
+    headings: np.ndarray   # (N,) heading at the instants, nominal U
+    jac_x: np.ndarray      # (N, 2H) d x_n / d U
+    jac_y: np.ndarray      # (N, 2H) d y_n / d U
+
+    def positions_at(self, u: np.ndarray) -> np.ndarray:
+        """The linearized positions for another torque sequence ``u``."""
+        du = np.asarray(u, float).reshape(-1) - self.u_nominal
+        return self.positions + np.stack([self.jac_x @ du,
+                                          self.jac_y @ du], axis=1)
+
+
+class HorizonPredictor:
+    """Follower positions at ``points`` instants per step over ``H`` steps."""
+
+    def __init__(self, model: DiffDriveModel, ts: float, horizon: int,
+                 points: int):
+        self.model = model
+        self.ts = float(ts)
+        self.horizon = h = int(horizon)
+        self.points = p = int(points)
+        self.n = n = h * p
+        a1, a2, b1, b2 = model.a1, model.a2, model.b1, model.b2
+        ad = np.array([math.exp(a1 * ts), math.exp(a2 * ts)])
+        bd_v = _phi(a1, ts) * b1        # v(k+1) per (u_r + u_l)
+        bd_w = _phi(a2, ts) * b2        # omega(k+1) per (u_r - u_l)
+        # Velocities at the start of each step j = 0..H-1, affine in
+        # (z0, U, w): v_j = cv0[j] v0 + sum_i gv[j, i] (u_r + u_l)_i + cvw[j] w_v
+        jj = np.arange(h)
+        cv0 = ad[0] ** jj
+        cw0 = ad[1] ** jj
+        gv = np.zeros((h, h))
+        gw = np.zeros((h, h))
+        for j in range(h):
+            for i in range(j):
+                gv[j, i] = ad[0] ** (j - 1 - i) * bd_v
+                gw[j, i] = ad[1] ** (j - 1 - i) * bd_w
+        # w enters like an input: phi(a, Ts) w per step
+        cvw = np.array([sum(ad[0] ** m for m in range(j)) for j in jj]) \
+            * _phi(a1, ts)
+        cww = np.array([sum(ad[1] ** m for m in range(j)) for j in jj]) \
+            * _phi(a2, ts)
+        # Within step j at time t: travelled distance and turned angle.
+        tau = np.arange(1, p + 1) * ts / p            # segment ends
+        tmid = (np.arange(p) + 0.5) * ts / p          # segment middles
+        dist_v = np.array([_phi(a1, t) for t in tau])
+        dist_u = np.array([_psi(a1, t) for t in tau])
+        ang_w_end = _phi(a2, ts)
+        ang_u_end = _psi(a2, ts)
+        ang_w_mid = np.array([_phi(a2, t) for t in tmid])
+        ang_u_mid = np.array([_psi(a2, t) for t in tmid])
+        # Segment lengths l_s (s = j p + m) = D(tau_m) - D(tau_{m-1}).
+        seg_v = np.diff(np.concatenate([[0.0], dist_v]))   # per v_j
+        seg_u = np.diff(np.concatenate([[0.0], dist_u]))   # per b1 sum_j
+        # Maps on the sum/difference torques sigma = u_r + u_l and
+        # delta = u_r - u_l per step (H each), then to U.
+        len_z = np.zeros(n)       # per v0
+        len_s = np.zeros((n, h))  # per sigma
+        len_w = np.zeros(n)       # per w_v
+        th_z = np.zeros(n)        # per omega0
+        th_d = np.zeros((n, h))   # per delta
+        th_w = np.zeros(n)        # per w_w
+        for j in range(h):
+            for m in range(p):
+                s = j * p + m
+                len_z[s] = seg_v[m] * cv0[j]
+                len_s[s] = seg_v[m] * gv[j]
+                len_s[s, j] += seg_u[m] * b1
+                len_w[s] = seg_v[m] * cvw[j] + seg_u[m]
+                # heading at the middle of segment s: the turns of the
+                # whole steps before j, then part of step j
+                for i in range(j):
+                    th_z[s] += ang_w_end * cw0[i]
+                    th_d[s] += ang_w_end * gw[i]
+                    th_d[s, i] += ang_u_end * b2
+                    th_w[s] += ang_w_end * cww[i] + ang_u_end
+                th_z[s] += ang_w_mid[m] * cw0[j]
+                th_d[s] += ang_w_mid[m] * gw[j]
+                th_d[s, j] += ang_u_mid[m] * b2
+                th_w[s] += ang_w_mid[m] * cww[j] + ang_u_mid[m]
+        # sigma_i = U[2i] + U[2i+1], delta_i = U[2i] - U[2i+1]
+        to_sigma = np.zeros((h, 2 * h))
+        to_delta = np.zeros((h, 2 * h))
+        for i in range(h):
+            to_sigma[i, 2 * i] = to_sigma[i, 2 * i + 1] = 1.0
+            to_delta[i, 2 * i] = 1.0
+            to_delta[i, 2 * i + 1] = -1.0
+        self._len_z, self._len_w = len_z, len_w
+        self._len_u = len_s @ to_sigma       # (N, 2H)
+        self._th_z, self._th_w = th_z, th_w
+        self._th_u = th_d @ to_delta         # (N, 2H)
+        self.times = (np.repeat(jj, p) * ts
+                      + np.tile(tau, h))     # (N,) segment ends
+
+    def _lengths_headings(self, pose, z0, u, w):
+        u = np.asarray(u, float).reshape(-1)
+        lengths = self._len_z * z0[0] + self._len_u @ u + self._len_w * w[0]
+        heads = (pose[2] + self._th_z * z0[1] + self._th_u @ u
+                 + self._th_w * w[1])
+        return lengths, heads
+
+    def linearize(self, pose, z0, u_nominal, w=(0.0, 0.0)) -> Linearization:
+        """Positions and their Jacobians about ``u_nominal`` (2H,)."""
+        pose = np.asarray(pose, float)
+        z0 = np.asarray(z0, float)
+        w = np.asarray(w, float)
+        un = np.asarray(u_nominal, float).reshape(-1)
+        lengths, heads = self._lengths_headings(pose, z0, un, w)
+        c, s = np.cos(heads), np.sin(heads)
+        pos = np.empty((self.n, 2))
+        pos[:, 0] = pose[0] + np.cumsum(lengths * c)
+        pos[:, 1] = pose[1] + np.cumsum(lengths * s)
+        jx = np.cumsum(c[:, None] * self._len_u
+                       - (lengths * s)[:, None] * self._th_u, axis=0)
+        jy = np.cumsum(s[:, None] * self._len_u
+                       + (lengths * c)[:, None] * self._th_u, axis=0)
+        # heading at the segment ends: the mid heading plus the second half
+        return Linearization(times=self.times, u_nominal=un, positions=pos,
+                             headings=heads, jac_x=jx, jac_y=jy)
+
+    def positions(self, pose, z0, u, w=(0.0, 0.0)) -> np.ndarray:
+        """The (nonlinear) predicted positions for torques ``u``."""
+        pose = np.asarray(pose, float)
+        lengths, heads = self._lengths_headings(
+            pose, np.asarray(z0, float), u, np.asarray(w, float))
+        return np.stack([pose[0] + np.cumsum(lengths * np.cos(heads)),
+                         pose[1] + np.cumsum(lengths * np.sin(heads))],
+                        axis=1)
+
+
+def leader_arc(pose, twist, times) -> np.ndarray:
+    """Leader positions ``(N, 2)`` at ``times`` after now, holding its twist
+    (the exact unicycle arc for constant ``(v, omega)``)."""
+    x, y, th = (float(a) for a in pose)
+    v, w = float(twist[0]), float(twist[1])
+    t = np.asarray(times, float)
+    if abs(w) < 1e-9:
+        ang = th + 0.5 * w * t
+        return np.stack([x + v * t * np.cos(ang), y + v * t * np.sin(ang)],
+                        axis=1)
+    th1 = th + w * t
+    return np.stack([x + v / w * (np.sin(th1) - math.sin(th)),
+                     y - v / w * (np.cos(th1) - math.cos(th))], axis=1)

@@ -1,0 +1,104 @@
+"""Constraint mode ``predictive``: the band on the predicted positions.
+
+Where the paper bounds the follower's (v, omega) one step ahead, this mode
+constrains the distance itself at ``N = H_p * band_points`` instants over
+the horizon, between the follower's predicted positions (torque-driven
+model, linearized about the previous plan: ``prediction.py``) and the
+leader's (its current twist held: ``prediction.leader_arc``).
+
+At each instant ``t_n`` with nominal follower position ``p_n`` and predicted
+leader position ``l_n``, ``nu_n = (p_n - l_n) / |p_n - l_n|`` and the row is
+
+    lo_n <= nu_n . (p(t_n) - l_n) <= hi_n.
+
+* ``D >= D_min`` (outside the keep-out disc C1, not convex) as the half-plane
+  ``nu_n . (p - l_n) >= lo_n``: since ``|p - l_n| >= nu_n . (p - l_n)``, every
+  point it admits is at least ``lo_n`` from the leader, whatever the
+  linearization error.
+* ``D <= D_max`` (inside the disc C2, convex) as the tangent
+  ``nu_n . (p - l_n) <= hi_n``: it admits ``|p - l_n|`` up to
+  ``hi_n / cos(e)`` for a point at angle ``e`` from ``nu_n``, an error of
+  second order in the plan's change between samples; the geometric margin
+  covers it and the motion between instants (``band_points`` instants per
+  step; the D_max disc is convex, so between two instants inside it only
+  the curvature of the relative path can leave it).
+* Barrier decay: ``h_n >= (1 - gamma)^(t_n / T_s) h_0`` for
+  ``h = D - D_min`` and ``h = D_max - D`` (``h_0`` from the measured
+  distance), the discrete-time control-barrier condition
+  ``h(t + T_s) >= (1 - gamma) h(t)`` unrolled from the measured state.  It
+  limits how fast the follower may approach an edge by how far away the edge
+  is, so the follower turns or brakes while still well inside; with
+  ``h_0 < 0`` (outside) it asks for a recovery at the same rate.
+
+Both edges use the band tightened by ``band_geometric_margin`` (and by the
+controller's input margin, through ``d_min``/``d_max``).  The rows are
+soft (exact penalty in the QP); the velocity bounds are the motor limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .band import ConstraintRows, StepInputs
+from .constraints import motor_bounds
+from .prediction import Linearization, leader_arc
+
+
+@dataclass(frozen=True)
+class PredictiveInfo:
+    """What the rows were built from (for status, plots and tests)."""
+
+    times: np.ndarray            # (N,)
+    leader: np.ndarray           # (N, 2) predicted leader positions
+    follower_nominal: np.ndarray  # (N, 2) follower positions, nominal plan
+    normals: np.ndarray          # (N, 2)
+    lower: np.ndarray            # (N,) bounds on the distance
+    upper: np.ndarray            # (N,)
+    linearization: Linearization
+
+
+class PredictiveMode:
+    name = "predictive"
+
+    def __init__(self, ctrl, robot, predictor):
+        self.ctrl, self.robot = ctrl, robot
+        self.predictor = predictor
+        self.position_rows = predictor.n
+        # decay factor of the barrier envelope at each instant
+        self._rho = (1.0 - ctrl.band_decay) ** (predictor.times / ctrl.ts)
+        self._motor = motor_bounds(robot.v_max, robot.omega_max,
+                                   ctrl.horizon)
+
+    def rows(self, s: StepInputs) -> ConstraintRows:
+        c = self.ctrl
+        lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
+                                       s.u_nominal, s.disturbance)
+        lead = leader_arc(s.leader_pose, s.leader_twist, lin.times)
+        rel = lin.positions - lead
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        nu = np.empty_like(rel)
+        ok = dist > 1e-9
+        nu[ok] = rel[ok] / dist[ok, None]
+        if not np.all(ok):
+            # on top of the leader: push back along the follower's heading
+            th = float(s.follower_pose[2])
+            nu[~ok] = (-math.cos(th), -math.sin(th))
+        g = nu[:, :1] * lin.jac_x + nu[:, 1:] * lin.jac_y
+        # nu . (p - l) ~ g U + const
+        const = np.einsum("ij,ij->i", nu, rel) - g @ lin.u_nominal
+        d0 = math.hypot(s.follower_pose[0] - s.leader_pose[0],
+                        s.follower_pose[1] - s.leader_pose[1])
+        a = s.d_min + c.band_geometric_margin
+        b = s.d_max - c.band_geometric_margin
+        rho = self._rho
+        lower = a + rho * (d0 - a)
+        upper = b + rho * (d0 - b)
+        info = PredictiveInfo(times=lin.times, leader=lead,
+                              follower_nominal=lin.positions, normals=nu,
+                              lower=lower, upper=upper, linearization=lin)
+        return ConstraintRows(bounds=self._motor, pos_matrix=g,
+                              pos_lower=lower - const,
+                              pos_upper=upper - const, info=info)
