@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.carry_follower-setup
 OUT    ?= out
 
-.PHONY: setup test demo reproduce bench robustness clean
+.PHONY: setup test demo reproduce evaluate bench robustness clean
 .DEFAULT_GOAL := demo
 
 $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
@@ -28,7 +28,7 @@ test: $(STAMP)
 demo: $(STAMP)
 	rm -rf $(OUT)/demo_bag $(OUT)/demo_plots
 	$(PY) -m carry_follower.tools.run_scenario --mode lockstep \
-	    --scenario straight --dmin 0.4 --dmax 0.6 \
+	    --scenario s_curve --dmin 0.45 --dmax 0.55 --compare-paper \
 	    --record $(OUT)/demo_bag --summary-json $(OUT)/demo_summary.json \
 	    --plots $(OUT)/demo_plots
 	@echo "demo: bag $(OUT)/demo_bag, summary $(OUT)/demo_summary.json, plots $(OUT)/demo_plots/"
@@ -38,6 +38,9 @@ reproduce: $(STAMP)
 
 robustness: $(STAMP)
 	$(PY) -m carry_follower.tools.robustness --json $(OUT)/robustness.json
+
+evaluate: $(STAMP)
+	$(PY) -m carry_follower.evaluate --random 200 --mismatch --out $(OUT)/evaluation
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py

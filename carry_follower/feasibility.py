@@ -23,24 +23,29 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .model import DiffDriveModel
 from .params import LeaderParams, RobotParams
 
 
 def radial_step_excursion(robot: RobotParams, leader: LeaderParams,
                           ts: float, v0: float, v1: float,
-                          dt: float = 1e-5) -> float:
+                          dt: float = 1e-5, along: float = 1.0) -> float:
     """The least change of D (m, signed: negative = the gap closes) when the
     leader's speed along the line steps ``v0 -> v1`` and the follower,
-    matched at ``v0``, reacts one sample later at full torque."""
+    matched at ``v0``, reacts one sample later at full torque.  ``along``
+    (0..1] is |cos| of the angle between the leader's heading and the line:
+    its speed along the line ramps at ``along * accel_max``."""
     m = DiffDriveModel.from_params(robot)
+    ramp = leader.accel_max * max(abs(along), 1e-6)
     sigma = 2.0 * (robot.torque_max if v1 > v0 else robot.torque_min)
     sgn = 1.0 if v1 > v0 else -1.0
     t, vl, vf, gap = 0.0, v0, v0, 0.0
     if v1 == v0:
         return 0.0
     while True:
-        vl = v0 + sgn * min(leader.accel_max * t, abs(v1 - v0))
+        vl = v0 + sgn * min(ramp * t, abs(v1 - v0))
         if t >= ts:
             vf += dt * (m.a1 * vf + m.b1 * sigma)
         gap += dt * (vl - vf)
@@ -49,3 +54,41 @@ def radial_step_excursion(robot: RobotParams, leader: LeaderParams,
             return gap
         if t > 10.0:
             return math.copysign(math.inf, gap)
+
+
+def forced_excursions(trace, robot: RobotParams, leader: LeaderParams,
+                      profile, d_des: float) -> list[tuple[float, float]]:
+    """``(t, e)`` for every change of the leader's command in ``profile``:
+    ``e`` the least change of D it forces (:func:`radial_step_excursion`),
+    with the line between the robots as it was in ``trace`` at that
+    instant and the follower assumed at ``D^d`` on it."""
+    ts = trace.ts
+    t = np.asarray(trace.t)
+    lp = np.asarray(trace.leader_pose)
+    fp = np.asarray(trace.follower_pose)
+    out = []
+    for i in range(1, len(profile.t) + 1):
+        tc = profile.t[i] if i < len(profile.t) else profile.end
+        v_old = profile.v[i - 1]
+        v_new = profile.v[i] if i < len(profile.t) else 0.0
+        if v_new == v_old:
+            continue
+        k = int(np.searchsorted(t, tc - 1e-9))
+        if k >= len(t):
+            continue
+        u = lp[k, :2] - fp[k, :2]
+        n = math.hypot(*u)
+        if n < 1e-9:
+            continue
+        c = float(np.dot(u / n, [math.cos(lp[k, 2]), math.sin(lp[k, 2])]))
+        e = radial_step_excursion(robot, leader, ts, v_old * c, v_new * c,
+                                  along=c, dt=1e-4)
+        out.append((float(tc), e))
+    return out
+
+
+def forced_out_of_band(excursions, d_des: float, d_min: float,
+                       d_max: float) -> bool:
+    """Whether any forced excursion from ``D^d`` crosses an edge."""
+    return any(d_des + e < d_min or d_des + e > d_max
+               for _, e in excursions)

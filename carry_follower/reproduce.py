@@ -26,14 +26,18 @@ from pathlib import Path
 from typing import Any
 
 from .metrics import RMS_AFTER_S
-from .params import Config, load_config
+from .params import Config, load_config, paper_faithful_overrides
 from .scenarios import load_scenario
 from .sim import simulate
 
 SCENARIOS = ("straight", "circle")
 BANDS = ((0.40, 0.60), (0.45, 0.55))
-MODES = ("paper", "none")
+#: ``paper`` and ``none`` are the paper's method and its baseline (with
+#: ``params.paper_faithful_overrides``); ``predictive`` is the shipped
+#: default (predictive band, feed-forward reference, disturbance observer).
+MODES = ("paper", "none", "predictive")
 MODE_LABELS = {
+    "predictive": "default (predictive band, feed-forward, observer)",
     "paper": "paper mode (constraints of eqs. 14-21)",
     "none": "baseline (motor limits only)",
 }
@@ -59,7 +63,7 @@ COLUMNS = (
     # key, header, width, formatter
     ("scenario", "scenario", 8, str),
     ("band", "band [m]", 12, lambda b: f"[{b[0]:.2f}, {b[1]:.2f}]"),
-    ("constraint_mode", "mode", 5, str),
+    ("constraint_mode", "mode", 10, str),
     ("d_min", "min D [m]", 9, lambda v: f"{v:.3f}"),
     ("d_max", "max D [m]", 9, lambda v: f"{v:.3f}"),
     ("violations", "violations", 10, str),
@@ -88,9 +92,13 @@ def _json_safe(v: Any) -> Any:
 
 
 def case_config(band, mode: str, base: Config | None = None) -> Config:
-    """The paper's configuration with ``band`` and ``mode`` applied."""
-    over = {"controller.d_min": band[0], "controller.d_max": band[1],
-            "controller.constraint_mode": mode}
+    """The configuration of one row: ``paper`` and ``none`` are the paper's
+    method exactly (``paper_faithful_overrides``), ``predictive`` the
+    shipped default; ``band`` applied."""
+    over = dict(paper_faithful_overrides()) if mode in ("paper", "none") \
+        else {}
+    over.update({"controller.d_min": band[0], "controller.d_max": band[1],
+                 "controller.constraint_mode": mode})
     if base is None:
         return load_config(overrides=over)
     return base.with_overrides(over)

@@ -36,9 +36,9 @@ def _row(data, scenario, band, mode):
 
 
 @pytest.mark.slow
-def test_json_has_the_eight_runs(table_only):
+def test_json_has_the_twelve_runs(table_only):
     rc, _, _, data = table_only
-    assert len(data["rows"]) == 8
+    assert len(data["rows"]) == 12
     assert {(r["scenario"], tuple(r["band"]), r["constraint_mode"])
             for r in data["rows"]} == CASES
     for r in data["rows"]:
@@ -85,10 +85,10 @@ def test_paper_figures_beside_the_table(table_only):
     lines = stdout.splitlines()
     assert re.match(r"scenario\s+band \[m\]\s+mode\s+min D", lines[0])
     body = [ln for ln in lines if re.match(r"(straight|circle)\s", ln)]
-    assert len(body) == 8
+    assert len(body) == 12
     assert "[0.401, 0.554]" in body[0]
     md = (out / "reproduction.md").read_text()
-    assert md.count("\n| straight |") == 4 and md.count("\n| circle |") == 4
+    assert md.count("\n| straight |") == 6 and md.count("\n| circle |") == 6
     assert not (out / "plots").exists()
 
 
@@ -147,3 +147,16 @@ def test_bad_params_file_is_a_usage_error(tmp_path, capsys):
     assert reproduce.main(["--out", str(tmp_path / "o"), "--params-file",
                            str(bad), "--quiet"]) == 2
     assert "controller.d" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_default_mode_beats_the_paper_on_its_own_scenarios(table_only):
+    """The shipped mode holds every band and its RMS(D - D^d) after 2 s is
+    no larger than paper mode's on each of the paper's four scenarios."""
+    _, _, _, data = table_only
+    for s in ("straight", "circle"):
+        for b in ((0.4, 0.6), (0.45, 0.55)):
+            new = _row(data, s, b, "predictive")
+            old = _row(data, s, b, "paper")
+            assert new["violations"] == 0 and new["solver_failures"] == 0
+            assert new["d_rms_error"] <= old["d_rms_error"]

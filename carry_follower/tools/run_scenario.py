@@ -159,7 +159,34 @@ def _finish(data: RunData, args, scenario_name: str, mode: str,
         for p in plot_trace(data.arrays(), summary, args.plots,
                             prefix=f"{scenario_name}_"):
             print(f"wrote {p}")
+    if getattr(args, "compare_paper", False) and args.scenario != "teleop":
+        print_paper_comparison(summary, args, cfg)
     return summary
+
+
+#: Rows of the side-by-side comparison with the paper's method.
+COMPARE_KEYS = (("violations", "samples outside the band", "d"),
+                ("time_outside_band_s", "time outside the band [s]", ".3f"),
+                ("d_min", "min D [m]", ".4f"), ("d_max", "max D [m]", ".4f"),
+                ("d_rms_error", "RMS(D - D^d) after 2 s [m]", ".4f"),
+                ("solver_failures", "QP failures", "d"))
+
+
+def print_paper_comparison(summary: dict, args, cfg: Config) -> dict:
+    """The same drive and band with the paper's method (core simulator,
+    which lockstep equals), printed beside this run's figures."""
+    from ..params import paper_faithful_overrides
+    from ..sim import simulate
+    paper_cfg = cfg.with_overrides(paper_faithful_overrides())
+    paper = simulate(paper_cfg, scenario_from_args(args),
+                     args.duration).summary()
+    mode = cfg.controller.constraint_mode
+    print(f"\nthis run ({mode}) beside the paper's method on the same "
+          f"drive and band:")
+    print(f"  {'':30s} {'this run':>10s} {'paper':>10s}")
+    for key, label, fmt in COMPARE_KEYS:
+        print(f"  {label:30s} {summary[key]:>10{fmt}} {paper[key]:>10{fmt}}")
+    return paper
 
 
 # -- lockstep -------------------------------------------------------------------
@@ -460,6 +487,9 @@ def build_parser():
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
                          "engaged and every node up within S seconds")
+    ap.add_argument("--compare-paper", action="store_true",
+                    help="also run the paper's method on the same drive and "
+                         "band (core simulator) and print both side by side")
     return ap
 
 

@@ -1,0 +1,282 @@
+"""The predictive band, the feed-forward reference, the disturbance observer
+and the DAQP solver: the shipped modes."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose
+
+from carry_follower.band import StepInputs, make_mode
+from carry_follower.controller import FollowerController
+from carry_follower.feasibility import radial_step_excursion
+from carry_follower.model import DiffDriveModel, integrate_plant
+from carry_follower.params import (Config, LeaderParams, RobotParams,
+                                   load_config, paper_faithful_overrides)
+from carry_follower.prediction import HorizonPredictor, leader_arc
+from carry_follower.scenarios import (HARD_SET, PAPER_SCENARIOS,
+                                      load_scenario, random_drive)
+from carry_follower.sim import simulate
+
+ROBOT = RobotParams()
+MODEL = DiffDriveModel.from_params(ROBOT)
+WIDE, TIGHT = (0.4, 0.6), (0.45, 0.55)
+
+
+@functools.lru_cache(maxsize=None)
+def run(name: str, band, plant_key=None, factor=1.0, **over):
+    cfg = load_config(overrides={"controller.d_min": band[0],
+                                 "controller.d_max": band[1],
+                                 **{f"controller.{k}": v
+                                    for k, v in over.items()}})
+    plant = None
+    if plant_key is not None:
+        plant = cfg.robot.replace(
+            **{plant_key: getattr(cfg.robot, plant_key) * factor})
+    sc = random_drive(int(name[7:])) if name.startswith("random_") \
+        else load_scenario(name)
+    return simulate(cfg, sc, plant=plant)
+
+
+# -- the linearized prediction ------------------------------------------------
+
+def _rollout(pose, z0, u, points, substeps=40):
+    """Positions at the predictor's instants from the simulator's own RK4."""
+    st_ = np.array([*pose, *z0], float)
+    out = []
+    u = np.asarray(u).reshape(-1, 2)
+    for j in range(u.shape[0]):
+        for _ in range(points):
+            st_ = integrate_plant(MODEL, st_, u[j], 0.05 / points, substeps)
+            out.append(st_[:2].copy())
+    return np.array(out)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_prediction_matches_the_simulator_open_loop(seed):
+    rng = np.random.default_rng(seed)
+    pred = HorizonPredictor(MODEL, 0.05, 10, 2)
+    pose = rng.uniform([-2, -2, -math.pi], [2, 2, math.pi])
+    z0 = rng.uniform([-1.0, -3.0], [1.0, 3.0])
+    u = rng.uniform(-1.5, 1.5, 20)
+    # Over the 0.5 s horizon, with torques jumping across the full range
+    # every step: within 0.2 mm of the RK4 integration (midpoint rule).
+    assert np.max(np.abs(pred.positions(pose, z0, u)
+                         - _rollout(pose, z0, u, 2))) < 2e-4
+
+
+def test_prediction_jacobian_against_finite_differences():
+    rng = np.random.default_rng(1)
+    pred = HorizonPredictor(MODEL, 0.05, 10, 3)
+    for _ in range(5):
+        pose = rng.uniform(-1, 1, 3)
+        z0 = rng.uniform([-0.8, -2], [0.8, 2])
+        u = rng.uniform(-1.5, 1.5, 20)
+        w = rng.uniform(-1, 1, 2)
+        lin = pred.linearize(pose, z0, u, w)
+        assert_allclose(lin.positions, pred.positions(pose, z0, u, w),
+                        atol=1e-14)
+        for i in range(20):
+            d = np.zeros(20)
+            d[i] = 1e-6
+            fd = (pred.positions(pose, z0, u + d, w)
+                  - pred.positions(pose, z0, u - d, w)) / 2e-6
+            assert_allclose(fd[:, 0], lin.jac_x[:, i], atol=1e-8)
+            assert_allclose(fd[:, 1], lin.jac_y[:, i], atol=1e-8)
+
+
+def test_linearization_error_is_second_order():
+    pred = HorizonPredictor(MODEL, 0.05, 10, 2)
+    pose, z0 = np.array([0.0, 0.0, 0.3]), np.array([0.4, 0.5])
+    u0 = np.full(20, 0.2)
+    lin = pred.linearize(pose, z0, u0)
+    rng = np.random.default_rng(2)
+    direction = rng.uniform(-1, 1, 20)
+    errs = []
+    for eps in (0.1, 0.05, 0.025):
+        u = u0 + eps * direction
+        errs.append(np.max(np.abs(lin.positions_at(u)
+                                  - pred.positions(pose, z0, u))))
+    # halving the step quarters the error
+    assert errs[1] / errs[0] == pytest.approx(0.25, abs=0.03)
+    assert errs[2] / errs[1] == pytest.approx(0.25, abs=0.03)
+
+
+def test_leader_arc_is_the_leader_model():
+    from carry_follower.leader import LeaderModel
+    lm = LeaderModel(LeaderParams(), np.array([1.0, 2.0, 0.4]),
+                     np.array([0.5, 0.7]))
+    times = np.arange(1, 21) * 0.025
+    arc = leader_arc(lm.pose, lm.twist, times)
+    pts = []
+    for _ in range(20):
+        lm.advance((0.5, 0.7), 0.025, 5)
+        pts.append(lm.pose[:2].copy())
+    assert_allclose(arc, np.array(pts), atol=1e-12)
+
+
+# -- the rows ---------------------------------------------------------------
+
+def _mode(points=2):
+    cfg = Config()
+    pred = HorizonPredictor(MODEL, cfg.controller.ts, cfg.controller.horizon,
+                            points)
+    return make_mode("predictive", cfg.controller.replace(band_points=points),
+                     cfg.robot, pred), pred
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1),
+       px=st.floats(-3, 3), py=st.floats(-3, 3))
+def test_min_half_plane_never_admits_a_point_inside_c1(seed, px, py):
+    rng = np.random.default_rng(seed)
+    mode, pred = _mode()
+    lp = rng.uniform([-1, -1, -math.pi], [1, 1, math.pi])
+    lt = rng.uniform([-0.5, -1], [0.5, 1])
+    fp = lp + np.r_[rng.uniform(0.3, 0.7) * np.array(
+        [math.cos(a := rng.uniform(-math.pi, math.pi)), math.sin(a)]), 0.0]
+    ft = rng.uniform([-0.5, -1], [0.5, 1])
+    rows = mode.rows(StepInputs(lp, lt, fp, ft, 0.4, 0.6,
+                                rng.uniform(-1.5, 1.5, 20), np.zeros(2)))
+    info = rows.info
+    p = np.array([px, py])
+    for n in range(pred.n):
+        # the half-plane of instant n, on any point of the plane
+        if info.normals[n] @ (p - info.leader[n]) >= info.lower[n]:
+            assert np.hypot(*(p - info.leader[n])) >= info.lower[n] - 1e-12
+            assert info.lower[n] >= 0.4 - 1e-12 or \
+                np.hypot(*(fp[:2] - lp[:2])) < 0.4 + 0.002
+
+
+def test_rows_are_the_linearized_distance():
+    mode, pred = _mode()
+    lp, lt = np.array([0.0, 0.0, 0.2]), np.array([0.5, 0.3])
+    fp, ft = np.array([-0.5, 0.0, 0.0]), np.array([0.45, 0.1])
+    un = np.tile([0.3, 0.25], 10)
+    rows = mode.rows(StepInputs(lp, lt, fp, ft, 0.4, 0.6, un, np.zeros(2)))
+    # at the nominal plan, G U + const equals nu . (p - l) = D exactly
+    d_nom = np.hypot(*(rows.info.follower_nominal - rows.info.leader).T)
+    const = rows.pos_lower - rows.info.lower
+    assert_allclose(rows.pos_matrix @ un - const, d_nom, atol=1e-12)
+    # the barrier envelope: the band widens from D0 towards its edges
+    d0 = 0.5
+    lo, hi = rows.info.lower, rows.info.upper
+    assert np.all(np.diff(lo) < 0) and np.all(np.diff(hi) > 0)
+    assert np.all(lo > 0.4) and np.all(hi < 0.6) and np.all(lo < d0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_step_is_finite_and_within_limits_for_any_state(seed):
+    rng = np.random.default_rng(seed)
+    c = FollowerController.from_config(Config())
+    for _ in range(4):
+        lp = rng.uniform([-5, -5, -4], [5, 5, 4])
+        fp = lp + np.r_[rng.uniform(-1.5, 1.5, 2), rng.uniform(-4, 4)]
+        lt = rng.uniform([-1, -2], [1, 2])
+        ft = rng.uniform([-1.5, -4], [1.5, 4])
+        r = c.step(lp, lt, fp, ft)
+        assert np.all(np.isfinite(r.torque))
+        assert np.all(r.torque >= ROBOT.torque_min)
+        assert np.all(r.torque <= ROBOT.torque_max)
+        assert r.source in ("qp", "previous_plan", "brake")
+        if r.success:
+            assert np.all(np.isfinite(r.d_pred))
+
+
+# -- closed loop ---------------------------------------------------------------
+
+#: (drive, band) the physics forbids (test_impossible_cases_are_impossible)
+IMPOSSIBLE = {("reverse", TIGHT)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("band", [WIDE, TIGHT], ids=["wide", "tight"])
+@pytest.mark.parametrize("name", PAPER_SCENARIOS + HARD_SET)
+def test_default_mode_holds_the_band(name, band):
+    s = run(name, band).summary()
+    assert s["solver_failures"] == 0
+    if (name, band) in IMPOSSIBLE:
+        # as close to the edge as the physics lets it
+        assert s["d_min"] > 0.4 and s["d_max"] < 0.6
+        return
+    assert s["violations"] == 0, s
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_default_mode_holds_the_wide_band_on_random_drives(seed):
+    assert run(f"random_{seed}", WIDE).summary()["violations"] == 0
+
+
+def test_impossible_cases_are_impossible():
+    """The leader's 1 m/s reversal, seen one sample late, closes the gap by
+    more than the 0.05 m from D^d to the tight band's D_min."""
+    e = radial_step_excursion(ROBOT, LeaderParams(), 0.05, 0.5, -0.5)
+    assert e < -0.05
+    # ... while every smaller step in the hard set leaves room
+    assert radial_step_excursion(ROBOT, LeaderParams(), 0.05, 0.5, 0.0) \
+        > -0.05
+    assert radial_step_excursion(ROBOT, LeaderParams(), 0.05, 0.0, 0.5) \
+        < 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("band", [WIDE, TIGHT], ids=["wide", "tight"])
+def test_circle_converges_to_d_des(band):
+    tr = run("circle", band)
+    t, d = np.asarray(tr.t_sub), np.asarray(tr.d_sub)
+    driving = (t >= 5.0) & (t < 4 * math.pi)   # until the final stop
+    assert np.max(np.abs(d[driving] - 0.5)) <= 0.005
+    # the paper's law does not (fig. 20): an offset of 3 cm and more
+    paper = run("circle", band, **{k.split(".")[1]: v for k, v in
+                                   paper_faithful_overrides().items()})
+    dp = np.asarray(paper.d_sub)
+    assert np.max(np.abs(dp[driving] - 0.5)) > 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("factor", [0.7, 1.3])
+@pytest.mark.parametrize("key", ["mass", "viscous_friction", "yaw_inertia"])
+def test_model_mismatch_circle(key, factor):
+    tr = run("circle", TIGHT, key, factor)
+    assert tr.summary()["violations"] == 0
+    t, d = np.asarray(tr.t_sub), np.asarray(tr.d_sub)
+    settled = (t >= 8.0) & (t < 4 * math.pi)
+    assert np.max(np.abs(d[settled] - 0.5)) <= 0.010
+
+
+@pytest.mark.slow
+def test_disturbance_observer_removes_the_friction_offset():
+    with_obs = run("circle", WIDE, "viscous_friction", 1.3)
+    without = run("circle", WIDE, "viscous_friction", 1.3,
+                  disturbance_observer=False)
+    t = np.asarray(with_obs.t_sub)
+    settled = (t >= 8.0) & (t < 4 * math.pi)
+    e_with = np.max(np.abs(np.asarray(with_obs.d_sub)[settled] - 0.5))
+    e_without = np.max(np.abs(np.asarray(without.d_sub)[settled] - 0.5))
+    assert e_with < 0.002 < e_without
+
+
+# -- solvers ------------------------------------------------------------------
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["paper", "predictive"])
+@pytest.mark.parametrize("name", PAPER_SCENARIOS + HARD_SET)
+def test_daqp_and_osqp_give_the_same_torques(name, mode):
+    over = paper_faithful_overrides() if mode == "paper" else {}
+    torques = {}
+    for solver in ("osqp", "daqp"):
+        cfg = load_config(overrides={**over, "controller.solver": solver,
+                                     "controller.d_min": 0.45,
+                                     "controller.d_max": 0.55})
+        tr = simulate(cfg, load_scenario(name))
+        assert tr.summary()["solver_failures"] == 0
+        torques[solver] = np.asarray(tr.torque)
+    assert np.max(np.abs(torques["osqp"] - torques["daqp"])) <= 1e-6
