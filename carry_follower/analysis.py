@@ -16,8 +16,12 @@ import math
 
 import numpy as np
 
-from .metrics import summarize
+from .metrics import latency_summary, summarize
 from .status import SOURCES, decode_many
+
+#: Status fields of the latency budget, in latency_summary's order.
+LATENCY_FIELDS = ("readiness", "state_age_leader_s", "state_age_follower_s",
+                  "cycle_latency_s", "late_cycles", "skipped_cycles")
 
 
 class RunData:
@@ -92,6 +96,9 @@ class RunData:
             out["source"] = np.array([SOURCES[int(s)] for s in
                                       cols["source"]])
             out["level"] = cols["level"]
+            for k in LATENCY_FIELDS:
+                if k in cols:
+                    out[k] = cols[k]
             out["band_d_min"] = cols["d_min"]
             out["band_d_max"] = cols["d_max"]
             out["band_d_des"] = cols["d_des"]
@@ -127,7 +134,7 @@ class RunData:
         success = a.get("success", np.zeros(0, bool))
         source = a.get("source", np.zeros(0, str))
         ran_qp = np.isin(source, ("qp", "previous_plan", "brake"))
-        return summarize(
+        out = summarize(
             a["t_sub"], a["d_sub"], float(d_min), float(d_max),
             float(d_des), steps=n,
             solver_failures=int(np.sum(ran_qp & ~success)),
@@ -135,6 +142,9 @@ class RunData:
             if n else [],
             slack_max=a.get("slack_max"),
             fallbacks=int(np.sum(source != "qp")))
+        if n and all(k in a for k in LATENCY_FIELDS):
+            out.update(latency_summary(*(a[k] for k in LATENCY_FIELDS)))
+        return out
 
 
 def margin(d: float, d_min: float, d_max: float) -> float:

@@ -61,3 +61,51 @@ def summarize(t_sub, d_sub, d_min: float, d_max: float, d_des: float,
 
 #: Keys that depend on the machine's speed, not on the run's numbers.
 TIMING_KEYS = ("step_time_median_us", "step_time_p99_us")
+
+
+#: The realtime latency budget (see :func:`latency_summary`); all 0 in
+#: lockstep, where nothing takes simulated time.
+LATENCY_KEYS = ("odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
+                "state_age_leader_p99_ms", "state_age_follower_p99_ms",
+                "cycle_latency_p50_ms", "cycle_latency_p99_ms",
+                "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
+
+
+def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
+                    cycle_latency_s, late_cycles, skipped_cycles) -> dict:
+    """The latency budget from the controller's status records, over the
+    steps from its first engagement on.
+
+    ``state_age_*`` is the age of the newest state of each robot a step
+    used, at the instant its torque was published; odometry->torque
+    latency is the older of the two.  ``cycle_latency`` runs from the
+    instant the timer was due to the torque publish.  ``late_cycles`` and
+    ``skipped_cycles`` are the watchdog's running counters: the summary
+    gives their increase over those steps (including the first).
+    """
+    ready = np.asarray(readiness, float) == 2
+    if not ready.any():
+        return {}
+    first = int(np.argmax(ready))
+    sel = ready.copy()
+    sel[:first] = False
+    age_l = np.asarray(state_age_leader_s, float)[sel] * 1e3
+    age_f = np.asarray(state_age_follower_s, float)[sel] * 1e3
+    o2t = np.maximum(age_l, age_f)
+    cyc = np.asarray(cycle_latency_s, float)[sel] * 1e3
+
+    def grown(counter):
+        c = np.asarray(counter, float)
+        before = c[first - 1] if first > 0 else 0.0
+        return int(c[-1] - before)
+    return {
+        "odom_to_torque_p50_ms": float(np.percentile(o2t, 50)),
+        "odom_to_torque_p99_ms": float(np.percentile(o2t, 99)),
+        "state_age_leader_p99_ms": float(np.percentile(age_l, 99)),
+        "state_age_follower_p99_ms": float(np.percentile(age_f, 99)),
+        "cycle_latency_p50_ms": float(np.percentile(cyc, 50)),
+        "cycle_latency_p99_ms": float(np.percentile(cyc, 99)),
+        "cycle_latency_max_ms": float(cyc.max()),
+        "late_cycles": grown(late_cycles),
+        "skipped_cycles": grown(skipped_cycles),
+    }

@@ -167,6 +167,13 @@ def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
     assert min(drive) > engaged_at
     s = json.loads(out.read_text())
     assert s["steps"] > 0
+    # The latency budget is in the summary, and it is a real run's: the
+    # states a step used are older than zero, the counters are counts.
+    from carry_follower.metrics import LATENCY_KEYS
+    assert set(LATENCY_KEYS) <= set(s)
+    assert s["odom_to_torque_p50_ms"] > 0.0 and s["cycle_latency_p50_ms"] > 0
+    assert s["late_cycles"] >= 0 and s["skipped_cycles"] >= 0
+    assert "odom_to_torque_p99_ms" in res.stdout
 
 
 # -- the Fast DDS profile ---------------------------------------------------------
@@ -262,3 +269,146 @@ def test_profile_drops_shared_memory_and_stays_on_loopback(
     assert all(s.startswith("0100007F:") for s in socks), socks  # 127.0.0.1
     shm, socks = seen["default"]
     assert any("fastrtps_port" in s for s in shm), shm
+
+
+# -- the latency budget -------------------------------------------------------------
+
+def test_watchdog_counts_late_and_skipped_cycles():
+    from carry_follower.watchdog import CycleWatchdog
+    ms = 1_000_000
+    w = CycleWatchdog(50 * ms)
+    assert w.fire(1000 * ms, None, 1050 * ms) == 0  # due unknown
+    assert w.fire(1050 * ms, 1050 * ms, 1100 * ms) == 0
+    assert w.fire(1110 * ms, 1100 * ms, 1150 * ms) == 10 * ms  # 20 %: on time
+    assert (w.late_cycles, w.skipped_cycles) == (0, 0)
+    assert w.fire(1161 * ms, 1150 * ms, 1200 * ms) == 11 * ms  # late
+    assert (w.late_cycles, w.skipped_cycles) == (1, 0)
+    # 120 ms late: the instants 1250 and 1300 passed without a firing.
+    assert w.fire(1320 * ms, 1200 * ms, 1350 * ms) == 120 * ms
+    assert (w.late_cycles, w.skipped_cycles) == (2, 2)
+    # Without the next due instant the skipped ones follow from the delay.
+    w2 = CycleWatchdog(50 * ms)
+    w2.fire(1175 * ms, 1000 * ms, None)
+    assert (w2.late_cycles, w2.skipped_cycles) == (1, 3)
+    # The clock jumped back (simulation restarted): not a late cycle.
+    assert w.fire(10 * ms, 1350 * ms, 60 * ms) == 0
+    assert (w.late_cycles, w.skipped_cycles) == (2, 2)
+    with pytest.raises(ValueError):
+        CycleWatchdog(0)
+
+
+def _advance(h, t_ns, feed=False):
+    """Tick the synthetic clock in 10 ms steps up to ``t_ns`` (feeding both
+    odometries stamped at each tick if asked)."""
+    while h.t_ns < t_ns:
+        h.clock(min(t_ns, h.t_ns + 10_000_000))
+        if feed:
+            h.fresh_pair()
+        for _ in range(3):
+            h.ex.spin_once(timeout_sec=0.005)
+
+
+def _record_at(h, t_ns):
+    assert wait_for(lambda: any(int(round(r["stamp_s"][0] * 1e9)) == t_ns
+                                for r in h.status), h.ex), \
+        f"no step at {t_ns}: {[r['stamp_s'][0] for r in h.status[-3:]]}"
+    return next(r for r in h.status
+                if int(round(r["stamp_s"][0] * 1e9)) == t_ns)
+
+
+def test_latency_counters_on_a_synthetic_clock(harness):
+    """On simulated time nothing takes time, so every figure is exact: the
+    state ages are the clock minus the stamps used, the cycle latency is
+    how late the timer fired, and the watchdog counts what was late."""
+    h = harness
+    ms = 1_000_000
+    _advance(h, h.t_ns + 500 * ms, feed=True)
+    assert wait_for(lambda: h.status and h.status[-1]["readiness"][0]
+                    == st.ENGAGED, h.ex)
+    steps = [int(round(r["stamp_s"][0] * 1e9)) for r in h.status]
+    assert all(b - a == 50 * ms for a, b in zip(steps[-5:], steps[-4:]))
+    for r in h.status:
+        assert r["late_cycles"][0] == 0 and r["skipped_cycles"][0] == 0
+    for r in h.status[2:]:
+        assert r["cycle_latency_s"][0] == 0.0
+    # A delayed state: the follower's newest is 30 ms old, the leader's
+    # 10 ms, at the instant D the timer fires.
+    d = steps[-1] + 50 * ms
+    while d - 30 * ms <= h.t_ns:
+        d += 50 * ms
+    _advance(h, d - 30 * ms)
+    h.odom("follower", h.t_ns, [1.0, 0.5, math.pi / 2], [0.3, 0.1])
+    assert wait_for(lambda: h.ctrl.states["follower"][0] == h.t_ns, h.ex)
+    _advance(h, d - 10 * ms)
+    h.odom("leader", h.t_ns, [1.0, 1.0, math.pi / 2], [0.5, 0.0])
+    assert wait_for(lambda: h.ctrl.states["leader"][0] == h.t_ns, h.ex)
+    _advance(h, d)
+    r = _record_at(h, d)
+    assert r["state_age_follower_s"][0] == pytest.approx(0.030, abs=1e-12)
+    assert r["state_age_leader_s"][0] == pytest.approx(0.010, abs=1e-12)
+    assert r["cycle_latency_s"][0] == 0.0
+    # Exactly 20 % late (10 ms) is on time; 20 ms late is a late cycle.
+    _advance(h, d + 40 * ms, feed=True)
+    h.clock(d + 60 * ms)
+    r = _record_at(h, d + 60 * ms)
+    assert r["cycle_latency_s"][0] == pytest.approx(0.010, abs=1e-12)
+    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (0, 0)
+    _advance(h, d + 90 * ms, feed=True)
+    h.clock(d + 120 * ms)
+    r = _record_at(h, d + 120 * ms)
+    assert r["cycle_latency_s"][0] == pytest.approx(0.020, abs=1e-12)
+    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (1, 0)
+    # Due at d + 150 ms, fired 60 ms late: the instant d + 200 ms passes
+    # without a firing.
+    _advance(h, d + 140 * ms, feed=True)
+    h.clock(d + 210 * ms)
+    r = _record_at(h, d + 210 * ms)
+    assert r["cycle_latency_s"][0] == pytest.approx(0.060, abs=1e-12)
+    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (2, 1)
+    _advance(h, d + 250 * ms, feed=True)
+    r = _record_at(h, d + 250 * ms)
+    assert r["cycle_latency_s"][0] == 0.0
+    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (2, 1)
+    # The counters reach /diagnostics.
+    _advance(h, d + 800 * ms, feed=True)
+    assert wait_for(lambda: any(
+        kv["late_cycles"] == "2" and kv["skipped_cycles"] == "1"
+        for _, _, kv in _diag_messages(h)), h.ex)
+
+
+def test_latency_summary_from_status_records():
+    """Hand-made status records through RunData: the summary's latency
+    figures are those of the engaged steps only."""
+    import numpy as np
+
+    from carry_follower.analysis import RunData
+    from carry_follower.metrics import LATENCY_KEYS
+    data = RunData()
+    t0 = 10**9
+    for k in range(201):  # 1 s of sub-steps at 5 ms
+        t = t0 + k * 5_000_000
+        data.add_odom("leader", t, [1.0, 1.0 + 1e-3 * k, 0.0], [0.2, 0.0])
+        data.add_odom("follower", t, [1.0, 0.5 + 1e-3 * k, 0.0], [0.2, 0.0])
+    ages_f = [0.001 * (k % 5) for k in range(20)]
+    for k in range(20):
+        rec = {"stamp_s": (t0 + k * 50_000_000) * 1e-9, "distance": 0.5,
+               "d_min": 0.4, "d_des": 0.5, "d_max": 0.6,
+               "readiness": 0 if k < 3 else 2, "qp_success": 1.0,
+               "state_age_leader_s": 9.0 if k < 3 else 0.002,
+               "state_age_follower_s": ages_f[k],
+               "cycle_latency_s": 0.5 if k < 3 else 0.001 * (k == 10) * 30,
+               # 4 late cycles during start-up, 1 once engaged (step 10)
+               "late_cycles": 4 + (k >= 10), "skipped_cycles": 2 * (k >= 10)}
+        data.add_status(st.STATUS_LABEL, st.encode(rec))
+    s = data.summary()
+    assert set(LATENCY_KEYS) <= set(s)
+    eng_f = np.array(ages_f[3:]) * 1e3
+    o2t = np.maximum(2.0, eng_f)
+    assert s["odom_to_torque_p99_ms"] == pytest.approx(np.percentile(o2t, 99))
+    assert s["odom_to_torque_p50_ms"] == pytest.approx(np.median(o2t))
+    assert s["state_age_leader_p99_ms"] == pytest.approx(2.0)
+    assert s["state_age_follower_p99_ms"] == pytest.approx(
+        np.percentile(eng_f, 99))
+    assert s["cycle_latency_max_ms"] == pytest.approx(30.0)
+    assert s["cycle_latency_p50_ms"] == 0.0
+    assert (s["late_cycles"], s["skipped_cycles"]) == (1, 2)

@@ -24,6 +24,14 @@ Readiness (status field ``readiness``, key and message prefix in
 ``engaged``.  Missing data before the first engagement is a start-up
 warning; losing it afterwards is an error.
 
+Latency budget (status fields): ``state_age_leader_s`` and
+``state_age_follower_s``, the age of the newest state of each robot the
+step used at the instant its torque was published; ``cycle_latency_s``,
+from the instant the timer was due to that publish; ``late_cycles`` and
+``skipped_cycles``, a watchdog's running counts of timer firings more than
+20 % of ``T_s`` late and of control instants passed without a firing
+(:mod:`carry_follower.watchdog`).
+
 ``lockstep: true`` replaces the timer by a data trigger: a step runs when
 the leader and follower states of the same sample instant ``k T_s`` are both
 in, which makes a simulation deterministic.
@@ -49,6 +57,7 @@ from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
                            torques_to_msg)
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
+from ..watchdog import CycleWatchdog
 from .follower_sim import declare_wheels
 
 BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
@@ -107,8 +116,12 @@ class FollowerControllerNode(Node):
         self.create_subscription(Odometry, "follower/odom",
                                  lambda m: self._on_odom("follower", m), 100)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.watchdog = CycleWatchdog(self.ts_ns)
+        self._due_ns: int | None = None  # instant the running cycle was due
+        self._next_due_ns: int | None = None
+        self._timer = None
         if not self.lockstep:
-            self.create_timer(ctrl.ts, self._on_timer)
+            self._timer = self.create_timer(ctrl.ts, self._on_timer)
 
     # -- inputs -------------------------------------------------------------
     def _reject(self, which: str, exc: Rejected) -> None:
@@ -155,7 +168,30 @@ class FollowerControllerNode(Node):
         self.control_step(stamp)
 
     def _on_timer(self) -> None:
-        self.control_step(self.get_clock().now().nanoseconds)
+        now = self.get_clock().now().nanoseconds
+        until = self._timer.time_until_next_call()
+        due, self._next_due_ns = self._next_due_ns, (
+            None if until is None else now + until)
+        self.watchdog.fire(now, due, self._next_due_ns)
+        self._due_ns = due if due is not None else now
+        self.control_step(now)
+
+    def _cycle_timing(self, now_ns: int) -> dict:
+        """The latency budget of the step at ``now_ns`` whose torque was
+        just published: the age of each state it used at that moment, the
+        time from the instant the timer was due to the publish, and the
+        watchdog's counters."""
+        pub_ns = self.get_clock().now().nanoseconds
+        due = self._due_ns if self._due_ns is not None else now_ns
+        self._due_ns = None
+        out = {"cycle_latency_s": (pub_ns - due) * 1e-9,
+               "late_cycles": self.watchdog.late_cycles,
+               "skipped_cycles": self.watchdog.skipped_cycles}
+        for which in ("leader", "follower"):
+            s = self.states[which]
+            out[f"state_age_{which}_s"] = (
+                (pub_ns - s[0]) * 1e-9 if s is not None else 0.0)
+        return out
 
     # -- the step -----------------------------------------------------------
     def _fresh(self, which: str, now_ns: int) -> bool:
@@ -234,6 +270,7 @@ class FollowerControllerNode(Node):
                    readiness=readiness)
         self.level, self.level_msg = level, msg
         self.torque_pub.publish(torques_to_msg(torque, self.order))
+        rec.update(self._cycle_timing(now_ns))
         self.status_pub.publish(_status_msg(st.encode(rec)))
         self._maybe_diagnostics(now_ns)
 
@@ -287,6 +324,8 @@ class FollowerControllerNode(Node):
                              hardware_id=self.get_fully_qualified_name())
         c = self.core.ctrl
         kv = {"readiness": st.READINESS[self.readiness],
+              "late_cycles": str(self.watchdog.late_cycles),
+              "skipped_cycles": str(self.watchdog.skipped_cycles),
               "band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
               "steps": str(self.steps),
               "constraint_mode": c.constraint_mode}
