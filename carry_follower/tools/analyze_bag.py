@@ -25,10 +25,10 @@ COMPARE_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
                 "step_time_median_us")
 
 
-def load_run(path) -> RunData:
+def load_run(path, reader: BagReader | None = None) -> RunData:
     """A :class:`RunData` from a bag (bare .mcap or rosbag2 directory)."""
     from ..ros.convert import Rejected, odometry_to_state
-    reader = BagReader(path)
+    reader = BagReader(path) if reader is None else reader
     topics = reader.topics()
     missing = [t for t in WANTED[:2] if t not in topics]
     if missing:
@@ -51,9 +51,22 @@ def load_run(path) -> RunData:
 
 
 def bag_summary(path) -> tuple[RunData, dict]:
-    data = load_run(path)
+    """The run and its summary; ``bag_complete`` is false for a bag whose
+    recorder never closed it (killed): read up to its last complete
+    chunk."""
+    reader = BagReader(path)
+    data = load_run(path, reader)
     s = data.summary()
     s["bag"] = str(path)
+    s["bag_complete"] = reader.complete
+    if not reader.complete:
+        end = reader.end_time_ns
+        start = reader.start_time_ns
+        span = (end - start) * 1e-9 if end is not None and start is not None \
+            else 0.0
+        print(f"warning: {path}: not closed (no summary; was the recorder "
+              f"killed?): read {reader.message_count} messages, {span:.2f} "
+              f"s, up to its last complete chunk", file=sys.stderr)
     return data, s
 
 

@@ -1,0 +1,469 @@
+"""Process faults on a realtime run: SIGKILL and restart the controller,
+SIGKILL the recorder and the leader simulator, mid-drive; measure what the
+others do.
+
+The nodes are the installed executables, started as ``run_scenario --mode
+realtime`` starts them (same parameters file, initial poses, paused Twist
+source enabled once the controller is engaged, the package's Fast DDS
+profile).  This process watches the topics with its own node, on the same
+wall clock the simulators stamp with.  One run, in drive time (from the
+moment the Twist source is enabled, straight scenario):
+
+1. at 1.5 s: SIGKILL ``follower_controller``.  Measured: when the plant's
+   applied effort (``follower/joint_states``) becomes zero, from the last
+   torque command seen and from the kill; how far the follower rolls from
+   the kill until the new controller's first torque, and when it stands
+   (|v| < 0.01 m/s).
+2. at 2.5 s: start a new ``follower_controller`` with the same arguments.
+   Measured: the time to its first status record and to its first QP
+   torque (re-engaged); then the band recovered: the time from the restart
+   to the moment from which D stays inside [D_min, D_max] for 2 s (D from
+   the two odometries).
+3. then: SIGKILL the recorder.  Afterwards the bag must be readable (no
+   summary: read up to its last complete chunk; the time from its last
+   message to the kill is what was lost), and ``analyze_bag`` must read it,
+   exit 0 and warn.
+4. 1 s later: SIGKILL ``leader_sim``.  Measured: from the last leader
+   odometry stamp to the controller's first ``stale_brake`` step (bound:
+   ``stale_timeout + T_s``).
+
+``python -m carry_follower.tools.process_faults --runs 5`` prints the
+figures of each run and the counts over all runs (``--json`` writes them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from ..params import load_config
+from ..scenarios import load_scenario
+
+KILL_CONTROLLER_S = 1.5
+RESTART_S = 2.5
+#: After the restart: wait for the new controller's first QP torque (at
+#: most REENGAGE_TIMEOUT_S), then for D to stay in the band HOLD_S.
+REENGAGE_TIMEOUT_S = 30.0
+HOLD_S = 2.0
+RECOVER_TIMEOUT_S = 12.0
+#: The controller's default stale_timeout [s] (the runs use the defaults).
+STALE_TIMEOUT_S = 0.5
+
+
+@dataclass
+class RunFigures:
+    """What one run measured (times in s, distances in m)."""
+
+    engaged_after_start_s: float = math.nan
+    # controller killed
+    zero_torque_after_last_cmd_s: float = math.nan
+    zero_torque_after_kill_s: float = math.nan
+    rolled_m: float = math.nan
+    rolled_s: float = math.nan
+    d_max_outage_m: float = math.nan
+    # controller restarted
+    restart_first_status_s: float = math.nan
+    restart_first_qp_s: float = math.nan
+    band_recovered_s: float = math.nan
+    d_min_after_recovery_m: float = math.nan
+    d_max_after_recovery_m: float = math.nan
+    # recorder killed
+    bag_complete: bool | None = None
+    bag_messages: int = 0
+    bag_lost_s: float = math.nan
+    analyze_bag_exit: int | None = None
+    analyze_bag_warned: bool | None = None
+    # leader killed
+    brake_after_last_leader_s: float = math.nan
+    brake_after_kill_s: float = math.nan
+    leader_silent_before_kill_s: float = math.nan
+    leader_gap_max_s: float = math.nan
+    brake_bound_s: float = math.nan
+    notes: list = field(default_factory=list)
+
+
+def _env_for(prefix: Path, domain: int, dds_profile: bool = True) -> dict:
+    from ..ros.processes import (dds_profile_path, with_dds_profile,
+                                 workspace_env)
+    env = workspace_env(prefix)
+    if dds_profile:
+        env = with_dds_profile(env, dds_profile_path(prefix))
+    env["ROS_DOMAIN_ID"] = str(domain)
+    return env
+
+
+class Watcher:
+    """This process's view of the run: O(1) work per message."""
+
+    def __init__(self, node):
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        self.lead_t: list[int] = []
+        self.lead_xy: list[tuple] = []
+        self.foll_t: list[int] = []
+        self.foll_xy: list[tuple] = []
+        self.foll_v: list[float] = []
+        self.effort: list[tuple] = []      # (stamp, |effort| max)
+        self.cmd_rx: list[int] = []        # receipt times of torques
+        self.status: list[tuple] = []      # (rx, stamp, source, readiness)
+        self._idx = None
+
+        def odom(which):
+            t_list = self.lead_t if which == "leader" else self.foll_t
+            xy = self.lead_xy if which == "leader" else self.foll_xy
+
+            def cb(m):
+                t_list.append(m.header.stamp.sec * 10 ** 9
+                              + m.header.stamp.nanosec)
+                p = m.pose.pose.position
+                xy.append((p.x, p.y))
+                if which == "follower":
+                    self.foll_v.append(m.twist.twist.linear.x)
+            return cb
+        node.create_subscription(Odometry, "leader/odom", odom("leader"),
+                                 1000)
+        node.create_subscription(Odometry, "follower/odom",
+                                 odom("follower"), 1000)
+        node.create_subscription(
+            JointState, "follower/joint_states",
+            lambda m: self.effort.append((
+                m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec,
+                max(abs(e) for e in m.effort) if m.effort else 0.0)), 1000)
+        node.create_subscription(
+            Float64MultiArray, "follower/wheel_torques",
+            lambda m: self.cmd_rx.append(time.time_ns()), 1000)
+        node.create_subscription(Float64MultiArray,
+                                 "follower_controller/status",
+                                 self._on_status, 1000)
+
+    def _on_status(self, m):
+        if self._idx is None:
+            names = m.layout.dim[0].label.split(",")
+            self._idx = (names.index("stamp_s"), names.index("source"),
+                         names.index("readiness"))
+        i, j, k = self._idx
+        self.status.append((time.time_ns(), int(round(m.data[i] * 1e9)),
+                            int(m.data[j]), int(m.data[k])))
+
+    def distance_series(self, t0: int, t1: int):
+        """(stamp, D) for follower samples in [t0, t1], paired with the
+        latest leader sample at or before each."""
+        out = []
+        lo = bisect.bisect_left(self.foll_t, t0)
+        for n in range(lo, len(self.foll_t)):
+            t = self.foll_t[n]
+            if t > t1:
+                break
+            j = bisect.bisect_right(self.lead_t, t) - 1
+            if j < 0 or t - self.lead_t[j] > 20_000_000:
+                continue
+            (fx, fy), (lx, ly) = self.foll_xy[n], self.lead_xy[j]
+            out.append((t, math.hypot(lx - fx, ly - fy)))
+        return out
+
+
+def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
+            scenario_name: str = "straight", quiet: bool = True
+            ) -> RunFigures:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from .. import status as st
+    from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
+                                 set_parameters_of, stop_all, wait_until)
+    from .run_scenario import topics_for, write_params_file
+
+    fig = RunFigures()
+    cfg = load_config()
+    scenario = load_scenario(scenario_name)
+    env = _env_for(prefix, domain, dds_profile)
+    work.mkdir(parents=True, exist_ok=True)
+    logs = work / "logs"
+    params = write_params_file(cfg, work / "params.yaml")
+    ros_args = ["--params-file", str(params)]
+    csv = work / "leader_twist.csv"
+    scenario.profile.to_csv(csv)
+    bag = work / "bag"
+    topics = topics_for(False)
+
+    def fmt(pose):
+        return "[" + ",".join(repr(float(x)) for x in pose) + "]"
+    specs = {
+        "recorder": ("recorder", [
+            "-p", f"output:={bag}", "-p", f"topics:=[{','.join(topics)}]",
+            "-p", f"types:=[{','.join(topics.values())}]"]),
+        "leader_sim": ("leader_sim", ros_args + [
+            "-p", f"initial_pose:={fmt(scenario.leader_start)}"]),
+        "follower_sim": ("follower_sim", ros_args + [
+            "-p", f"initial_pose:={fmt(scenario.follower_start)}"]),
+        "follower_controller": ("follower_controller", ros_args),
+        "twist_player": ("twist_player", ["-p", f"csv:={csv}",
+                                          "-p", "enabled:=false"]),
+    }
+    saved = os.environ.copy()
+    os.environ.clear()
+    os.environ.update(env)  # this process's participant: the same DDS setup
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=(
+        rclpy.signals.SignalHandlerOptions.NO))
+    node = Node("process_faults", context=ctx)
+    w = Watcher(node)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def spin():
+        ex.spin_once(timeout_sec=0.01)
+    procs: dict[str, NodeProcess] = {}
+    t_rec_kill = None
+    t_start = time.monotonic()
+    try:
+        for name, (exe, args) in specs.items():
+            procs[name] = NodeProcess(name, exe, args, env, logs)
+        alive = lambda: [p for p in procs.values()]  # noqa: E731
+        if not wait_until(lambda: w.status and w.status[-1][3] == st.ENGAGED
+                          and {"twist_player", "recorder"} <= set(
+                              node.get_node_names()), 60.0, spin=spin,
+                          procs=alive()):
+            raise NodeFailed("not engaged within 60 s")
+        fig.engaged_after_start_s = time.monotonic() - t_start
+        set_parameters_of(node, "twist_player", {"enabled": True}, spin)
+        t_drive = time.monotonic()
+
+        def until(drive_s):
+            while time.monotonic() - t_drive < drive_s:
+                check_alive(alive())
+                spin()
+
+        def wait_for(cond, timeout_s):
+            end = time.monotonic() + timeout_s
+            while not cond() and time.monotonic() < end:
+                check_alive(alive())
+                spin()
+            return cond()
+
+        def pause(seconds):
+            end = time.monotonic() + seconds
+            wait_for(lambda: time.monotonic() > end, seconds + 1.0)
+
+        # 1. controller killed
+        until(KILL_CONTROLLER_S)
+        t_kill = time.time_ns()
+        procs["follower_controller"].proc.send_signal(signal.SIGKILL)
+        procs["follower_controller"].proc.wait(5)
+        procs.pop("follower_controller").stop()
+        until(RESTART_S)
+        last_cmd = max((t for t in w.cmd_rx if t <= t_kill), default=None)
+        zero = next((t for t, e in w.effort if t > t_kill and e == 0.0),
+                    None)
+        if zero is not None and last_cmd is not None:
+            fig.zero_torque_after_last_cmd_s = (zero - last_cmd) * 1e-9
+            fig.zero_torque_after_kill_s = (zero - t_kill) * 1e-9
+        # 2. controller restarted
+        t_restart = time.time_ns()
+        exe, args = specs["follower_controller"]
+        n_status = len(w.status)
+        procs["follower_controller"] = NodeProcess(
+            "follower_controller", exe, args, env, work / "logs_restart")
+        qp_code = st.SOURCE_CODE["qp"]
+        wait_for(lambda: any(s[2] == qp_code for s in w.status[n_status:]),
+                 REENGAGE_TIMEOUT_S)
+        after = w.status[n_status:]
+        if after:
+            fig.restart_first_status_s = (after[0][0] - t_restart) * 1e-9
+        qp = next((s for s in after if s[2] == qp_code), None)
+        lo, hi = cfg.controller.d_min, cfg.controller.d_max
+        t_in = None
+        if qp is not None:
+            fig.restart_first_qp_s = (qp[0] - t_restart) * 1e-9
+            k0 = bisect.bisect_left(w.foll_t, t_kill)
+            k1 = bisect.bisect_left(w.foll_t, qp[1])
+            path = w.foll_xy[k0:k1]
+            if len(path) > 1:
+                fig.rolled_m = sum(math.dist(a, b)
+                                   for a, b in zip(path, path[1:]))
+                still = next((w.foll_t[k] for k in range(k0, k1)
+                              if abs(w.foll_v[k]) < 0.01), None)
+                if still is not None:
+                    fig.rolled_s = (still - t_kill) * 1e-9
+            outage = w.distance_series(t_kill, qp[1])
+            if outage:
+                fig.d_max_outage_m = max(d for _, d in outage)
+
+            def held_in_band():
+                nonlocal t_in
+                series = w.distance_series(qp[1], time.time_ns())
+                if not series:
+                    return False
+                last_out = max((t for t, d in series
+                                if not lo <= d <= hi), default=None)
+                t_in = series[0][0] if last_out is None else next(
+                    (t for t, _ in series if t > last_out), None)
+                return t_in is not None and \
+                    series[-1][0] - t_in >= HOLD_S * 1e9
+            if wait_for(held_in_band, RECOVER_TIMEOUT_S):
+                fig.band_recovered_s = (t_in - t_restart) * 1e-9
+                inside = [d for _, d in w.distance_series(
+                    t_in, time.time_ns())]
+                fig.d_min_after_recovery_m = min(inside)
+                fig.d_max_after_recovery_m = max(inside)
+        # 3. recorder killed
+        t_rec_kill = time.time_ns()
+        procs["recorder"].proc.send_signal(signal.SIGKILL)
+        procs["recorder"].proc.wait(5)
+        procs.pop("recorder").stop()
+        pause(1.0)
+        # 4. leader killed
+        n_status = len(w.status)
+        t_lead_kill = time.time_ns()
+        procs["leader_sim"].proc.send_signal(signal.SIGKILL)
+        procs["leader_sim"].proc.wait(5)
+        procs.pop("leader_sim").stop()
+        brake_code = st.SOURCE_CODE["stale_brake"]
+        wait_for(lambda: any(s[2] == brake_code
+                             for s in w.status[n_status:]), 3.0)
+        pause(0.3)
+        last_lead = w.lead_t[-1] if w.lead_t else None
+        brake = next((s for s in w.status[n_status:]
+                      if s[2] == brake_code), None)
+        fig.brake_bound_s = STALE_TIMEOUT_S + cfg.controller.ts
+        if last_lead is not None:
+            fig.leader_silent_before_kill_s = (t_lead_kill - last_lead) * 1e-9
+            gaps = [b - a for a, b in zip(w.lead_t, w.lead_t[1:])]
+            fig.leader_gap_max_s = max(gaps) * 1e-9 if gaps else math.nan
+        if brake is not None and last_lead is not None:
+            fig.brake_after_last_leader_s = (brake[1] - last_lead) * 1e-9
+            fig.brake_after_kill_s = (brake[1] - t_lead_kill) * 1e-9
+    finally:
+        stop_all(list(procs.values()))
+        node.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown(context=ctx)
+        os.environ.clear()
+        os.environ.update(saved)
+    # The recorder's bag, cut by SIGKILL.
+    from ..bag import BagReader
+    try:
+        reader = BagReader(bag)
+        fig.bag_complete = reader.complete
+        fig.bag_messages = reader.message_count
+        if reader.end_time_ns is not None and t_rec_kill is not None:
+            fig.bag_lost_s = (t_rec_kill - reader.end_time_ns) * 1e-9
+    except Exception as exc:  # noqa: BLE001 - reported as a figure
+        fig.notes.append(f"bag unreadable: {exc}")
+    res = subprocess.run([sys.executable, "-m",
+                          "carry_follower.tools.analyze_bag", str(bag)],
+                         capture_output=True, text=True, timeout=120,
+                         env=env)
+    fig.analyze_bag_exit = res.returncode
+    fig.analyze_bag_warned = "warning" in res.stderr and \
+        "not closed" in res.stderr
+    if not quiet:
+        print(res.stderr.strip(), file=sys.stderr)
+    return fig
+
+
+FIGURE_LINES = [
+    ("engaged after start", "engaged_after_start_s", "s"),
+    ("controller killed: zero torque after its last command",
+     "zero_torque_after_last_cmd_s", "s"),
+    ("controller killed: zero torque after the kill",
+     "zero_torque_after_kill_s", "s"),
+    ("controller killed: follower rolled", "rolled_m", "m"),
+    ("controller killed: follower stood after", "rolled_s", "s"),
+    ("controller killed: max D during the outage", "d_max_outage_m", "m"),
+    ("restart: first status after", "restart_first_status_s", "s"),
+    ("restart: first QP torque after", "restart_first_qp_s", "s"),
+    ("restart: band recovered after", "band_recovered_s", "s"),
+    ("after recovery: min D", "d_min_after_recovery_m", "m"),
+    ("after recovery: max D", "d_max_after_recovery_m", "m"),
+    ("recorder killed: bag time lost", "bag_lost_s", "s"),
+    ("recorder killed: bag messages read", "bag_messages", ""),
+    ("leader killed: brake after last leader state",
+     "brake_after_last_leader_s", "s"),
+    ("leader killed: brake after the kill", "brake_after_kill_s", "s"),
+    ("leader odometry: largest gap seen here", "leader_gap_max_s", "s"),
+]
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.3f}"
+    return str(v)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="process_faults",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--domain", type=int, default=None,
+                    help="ROS_DOMAIN_ID (default: from the process id)")
+    ap.add_argument("--no-dds-profile", action="store_true")
+    ap.add_argument("--json", metavar="PATH")
+    args = ap.parse_args(argv)
+    from ..ros.processes import default_prefix
+    prefix = default_prefix()
+    if prefix is None:
+        print("error: run 'make setup' first (no ament prefix)",
+              file=sys.stderr)
+        return 2
+    domain = args.domain if args.domain is not None else \
+        1 + (os.getpid() * 13) % 100
+    runs = []
+    for k in range(args.runs):
+        with tempfile.TemporaryDirectory(prefix="process_faults_") as d:
+            fig = one_run(prefix, Path(d), domain,
+                          dds_profile=not args.no_dds_profile)
+        runs.append(fig)
+        print(f"run {k + 1}: " + ", ".join(
+            f"{key}={_fmt(getattr(fig, key))}" for _, key, _ in
+            FIGURE_LINES) + (f" notes={fig.notes}" if fig.notes else ""),
+            flush=True)
+    cfg = load_config()
+    bound_brake = STALE_TIMEOUT_S + cfg.controller.ts  # = 0.5 + T_s too
+    print(f"\n{len(runs)} runs, load average "
+          f"{open('/proc/loadavg').read().split()[:3]}")
+    for label, key, unit in FIGURE_LINES:
+        vals = [getattr(r, key) for r in runs]
+        vals = [v for v in vals if isinstance(v, (int, float))
+                and not (isinstance(v, float) and math.isnan(v))]
+        if vals:
+            print(f"  {label:<55} min {min(vals):8.3f}  max "
+                  f"{max(vals):8.3f} {unit}  ({len(vals)}/{len(runs)})")
+        else:
+            print(f"  {label:<55} not measured in any run")
+    n = len(runs)
+    print("counts:")
+    print(f"  zero torque within torque_timeout + T_s = {bound_brake:.2f} s "
+          f"of the last command: "
+          f"{sum(r.zero_torque_after_last_cmd_s <= bound_brake for r in runs)}/{n}")
+    print(f"  re-engaged (QP torque) after restart: "
+          f"{sum(not math.isnan(r.restart_first_qp_s) for r in runs)}/{n}")
+    print(f"  band recovered and held until the next fault: "
+          f"{sum(not math.isnan(r.band_recovered_s) for r in runs)}/{n}")
+    print(f"  bag readable after SIGKILL, not complete: "
+          f"{sum(r.bag_complete is False and r.bag_messages > 0 for r in runs)}/{n}")
+    print(f"  analyze_bag exit 0 with a warning: "
+          f"{sum(r.analyze_bag_exit == 0 and bool(r.analyze_bag_warned) for r in runs)}/{n}")
+    print(f"  brake within stale_timeout + T_s = {bound_brake:.2f} s: "
+          f"{sum(r.brake_after_last_leader_s <= bound_brake for r in runs)}/{n}")
+    if args.json:
+        Path(args.json).write_text(json.dumps([asdict(r) for r in runs],
+                                              indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""Process faults on a realtime run, with the installed executables started
+as ``run_scenario --mode realtime`` starts them: the controller killed and
+restarted, the recorder and the leader simulator killed, mid-drive (see
+:mod:`carry_follower.tools.process_faults`, which also prints the figures
+over repeated runs)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from carry_follower.params import load_config
+from carry_follower.tools.process_faults import STALE_TIMEOUT_S, one_run
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def test_killed_and_restarted_processes(workspace, domain_id, tmp_path):
+    ts = load_config().controller.ts
+    torque_timeout = 0.5  # follower_sim's default
+    fig = one_run(workspace, tmp_path, domain_id)
+    print(fig)
+    # Controller killed: the plant holds the last torque for torque_timeout
+    # (not less), then applies zero at its next sub-step (a period more of
+    # slack for the timers on a loaded machine; the figure is printed).
+    assert torque_timeout - 0.02 <= fig.zero_torque_after_last_cmd_s \
+        <= torque_timeout + 2 * ts, fig
+    assert 0.0 < fig.rolled_m < 1.0, fig
+    # Restarted: torques from the QP again, and the band recovers and holds.
+    assert math.isfinite(fig.restart_first_qp_s), fig
+    assert math.isfinite(fig.band_recovered_s), fig
+    d = load_config().controller
+    assert d.d_min <= fig.d_min_after_recovery_m <= \
+        fig.d_max_after_recovery_m <= d.d_max
+    # Recorder killed: the bag is readable up to its last complete chunk
+    # (written at least every second), and analyze_bag reads it, warning.
+    assert fig.bag_complete is False and fig.bag_messages > 1000, fig
+    assert 0.0 <= fig.bag_lost_s <= 1.5, fig
+    assert fig.analyze_bag_exit == 0 and fig.analyze_bag_warned, fig
+    # Leader killed: the controller brakes once the leader state is older
+    # than stale_timeout, at its next step (one more period of slack for
+    # the timer on a loaded machine; the figure is printed).
+    assert fig.leader_silent_before_kill_s < ts, fig  # it was publishing
+    assert STALE_TIMEOUT_S < fig.brake_after_last_leader_s \
+        <= STALE_TIMEOUT_S + 2 * ts, fig
