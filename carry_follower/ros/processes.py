@@ -132,14 +132,16 @@ class NodeProcess:
     """One node in its own process, output to a log file."""
 
     def __init__(self, name: str, executable: str, ros_args: list[str],
-                 env: dict, log_dir: Path):
+                 env: dict, log_dir: Path, wrapper: tuple[str, ...] = ()):
+        """``wrapper``: a command that execs the node (e.g. ``nsenter -t
+        PID -n`` to run it in another network namespace)."""
         self.name = name
         self.path = resolve_executable(executable, env)
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "wb")
-        self.cmd = [str(self.path), "--ros-args", "-r", f"__node:={name}",
-                    *ros_args]
+        self.cmd = [*wrapper, str(self.path), "--ros-args", "-r",
+                    f"__node:={name}", *ros_args]
         self.proc = subprocess.Popen(
             self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
             stderr=subprocess.STDOUT, start_new_session=True)
