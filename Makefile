@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.carry_follower-setup
 OUT    ?= out
 
-.PHONY: setup test demo reproduce evaluate bench robustness clean
+.PHONY: setup test demo reproduce evaluate bench robustness process-faults two-hosts clean
 .DEFAULT_GOAL := demo
 
 $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
@@ -44,6 +44,12 @@ evaluate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
+
+process-faults: $(STAMP)
+	$(PY) -m carry_follower.tools.process_faults --runs 6
+
+two-hosts: $(STAMP)
+	$(PY) -m carry_follower.tools.two_hosts --scenario straight
 
 clean:
 	rm -rf build install log $(OUT) $(STAMP)

@@ -182,6 +182,20 @@ def inside(args) -> int:
         while time.monotonic() < t_stop:
             spin()
         summary = collector.data.summary()
+
+        def gap(store):
+            t = sorted(store)
+            return max((b - a for a, b in zip(t, t[1:])), default=0) * 1e-9
+        from ..status import SOURCES, decode_many
+        steps = decode_many(collector.data.status_label or "",
+                            collector.data.status_rows) \
+            if collector.data.status_rows else {"source": []}
+        summary.update(
+            leader_odom_gap_max_s=gap(collector.data.leader),
+            follower_odom_gap_max_s=gap(collector.data.follower),
+            steps_by_source={name: int(sum(1 for x in steps["source"]
+                                           if int(x) == k))
+                             for k, name in enumerate(SOURCES)})
         summary.update(
             scenario=scenario.name, mode="two_hosts",
             engaged_after_start_s=engaged_s,
