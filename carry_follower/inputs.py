@@ -132,6 +132,10 @@ class InputConditioner:
         self.est[which] = Estimate(stamp_ns, pose, twist, var)
         return True
 
+    def reset(self, which: str) -> None:
+        """Forget ``which``'s estimate (its stream restarted)."""
+        self.est[which] = None
+
     def applied(self, t_ns: int, torque) -> None:
         """The controller applies ``torque`` from ``t_ns`` on."""
         self.torques.append((t_ns, np.asarray(torque, dtype=float).copy()))
@@ -202,24 +206,34 @@ class InputConditioner:
 
     # -- one control instant --------------------------------------------------
     def decide(self, ctrl, t_ns: int,
-               stale_timeout_s: float = STALE_TIMEOUT_S) -> Decision:
+               stale_timeout_s: float = STALE_TIMEOUT_S,
+               fresh: tuple[bool, bool] | None = None) -> Decision:
         """The control step at ``t_ns``: the conditioned states through
         ``ctrl`` (a :class:`~carry_follower.controller.FollowerController`),
         or the defined brake when a state is stale or missing (stale
         follower: zero torque; stale leader: deadbeat brake on the
-        follower's twist).  Records the torque as applied."""
+        follower's measured twist).  Records the torque as applied.
+        ``fresh`` = ``(leader, follower)`` overrides the staleness test
+        (the node adds its own rules to it)."""
         limit_ns = stale_timeout_s * 1e9
         ages = (self.age_s("leader", t_ns), self.age_s("follower", t_ns))
-        fresh = {r: self.est[r] is not None
-                 and t_ns - self.est[r].stamp_ns <= limit_ns for r in ROBOTS}
+        if fresh is None:
+            fresh = {r: self.est[r] is not None
+                     and t_ns - self.est[r].stamp_ns <= limit_ns
+                     for r in ROBOTS}
+        else:
+            fresh = dict(zip(ROBOTS, fresh))
         foll = self.state_at("follower", t_ns) if fresh["follower"] else None
         if foll is None:
             ctrl.brake(np.zeros(2))
             dec = Decision(np.zeros(2), "stale_zero", None, None, None, 0.0,
                            ages)
         elif not fresh["leader"]:
-            dec = Decision(ctrl.brake(foll[1]), "stale_brake", None, None,
-                           foll, 0.0, ages)
+            # The brake acts on the measured twist (the newest estimate),
+            # as the node always did.
+            e = self.est["follower"]
+            dec = Decision(ctrl.brake(e.twist), "stale_brake", None, None,
+                           (e.pose, e.twist), 0.0, ages)
         else:
             lead = self.state_at("leader", t_ns)
             c = ctrl.ctrl

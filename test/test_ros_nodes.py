@@ -241,7 +241,9 @@ def test_controller_follows_fresh_data(harness):
     last = harness.status[-1]
     assert last["source"][0] == st.SOURCE_CODE["qp"]
     assert last["level"][0] == st.OK
-    assert last["distance"][0] == pytest.approx(0.5)
+    # The states are up to 10 ms old at the step and predicted forward to
+    # it (leader at 0.5 m/s, follower at 0.3 m/s): D grows by < 5 mm.
+    assert 0.5 < last["distance"][0] < 0.505
     assert _all_finite(harness.torques)
 
 

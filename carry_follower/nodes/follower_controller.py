@@ -32,9 +32,20 @@ from the instant the timer was due to that publish; ``late_cycles`` and
 20 % of ``T_s`` late and of control instants passed without a firing
 (:mod:`carry_follower.watchdog`).
 
+Inputs go through the core's :class:`~carry_follower.inputs.InputConditioner`
+(``inputs.*`` parameters): noisy states are filtered where a noise is
+declared, both robots are predicted forward to the control instant, and the
+band is tightened by the margin the declared noise and the leader state's
+age call for (status ``band_margin``; ``discarded_states`` counts the
+duplicate and out-of-order states).  A state aged 0 without declared noise
+reaches the QP untouched.
+
 ``lockstep: true`` replaces the timer by a data trigger: a step runs when
 the leader and follower states of the same sample instant ``k T_s`` are both
-in, which makes a simulation deterministic.
+in (``lockstep_trigger: states``), or when ``lockstep/tick``
+(``rosgraph_msgs/Clock``) announces the instant (``lockstep_trigger:
+tick``: with faults between the simulators and the controller, the states
+of ``k T_s`` may never come).  Either makes a simulation deterministic.
 """
 
 from __future__ import annotations
@@ -47,14 +58,16 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .. import status as st
 from ..controller import FollowerController
-from ..params import (ControllerParams, ParameterError, RobotParams,
-                      check_band)
+from ..inputs import InputConditioner
+from ..params import (ControllerParams, InputParams, ParameterError,
+                      RobotParams, SimParams, check_band)
 from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
-                           torques_to_msg)
+                           stamp_to_ns, torques_to_msg)
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..watchdog import CycleWatchdog
@@ -70,6 +83,10 @@ class FollowerControllerNode(Node):
         robot = declare_group(self, RobotParams)
         ctrl = declare_group(self, ControllerParams)
         self.core = FollowerController(robot, ctrl)
+        inputs = declare_group(self, InputParams)
+        sim = declare_group(self, SimParams)
+        self.inputs = InputConditioner(robot, inputs,
+                                       ctrl.ts / sim.substeps)
         self.joints, self.order = declare_wheels(self)
         self.frame_id = declare_plain(
             self, "frame_id", "odom", "fixed frame both odometries must use")
@@ -82,6 +99,14 @@ class FollowerControllerNode(Node):
         self.lockstep = declare_plain(
             self, "lockstep", False,
             "step on synchronized inputs instead of a timer (simulation)")
+        self.lockstep_trigger = declare_plain(
+            self, "lockstep_trigger", "states",
+            "with lockstep: 'states' (step when both states of k T_s are "
+            "in) or 'tick' (step on lockstep/tick)")
+        if self.lockstep_trigger not in ("states", "tick"):
+            raise ParameterError(
+                f"lockstep_trigger = {self.lockstep_trigger!r}: must be one "
+                f"of ['states', 'tick']")
         diag_period = declare_plain(
             self, "diagnostics_period", 0.5,
             "period of /diagnostics [s] (also sent on a level change)",
@@ -122,6 +147,9 @@ class FollowerControllerNode(Node):
         self._timer = None
         if not self.lockstep:
             self._timer = self.create_timer(ctrl.ts, self._on_timer)
+        elif self.lockstep_trigger == "tick":
+            self.create_subscription(Clock, "lockstep/tick", self._on_tick,
+                                     100)
 
     # -- inputs -------------------------------------------------------------
     def _reject(self, which: str, exc: Rejected) -> None:
@@ -152,8 +180,13 @@ class FollowerControllerNode(Node):
                 f"stamp {(stamp - held[0]) * 1e-9:+.3f} s from the held "
                 f"state"))
             return
+        if held is not None and stamp <= held[0]:
+            # The held state went stale and the stream restarted behind
+            # it: the conditioner starts over with the new stream.
+            self.inputs.reset(which)
+        self.inputs.ingest(which, stamp, pose, twist)
         self.states[which] = (stamp, pose, twist)
-        if self.lockstep:
+        if self.lockstep and self.lockstep_trigger == "states":
             self._maybe_lockstep_step()
 
     def _maybe_lockstep_step(self) -> None:
@@ -166,6 +199,11 @@ class FollowerControllerNode(Node):
         if self.last_step_ns is not None and stamp <= self.last_step_ns:
             return
         self.control_step(stamp)
+
+    def _on_tick(self, msg: Clock) -> None:
+        stamp = stamp_to_ns(msg.clock)
+        if self.last_step_ns is None or stamp > self.last_step_ns:
+            self.control_step(stamp)
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
@@ -216,32 +254,41 @@ class FollowerControllerNode(Node):
         # losing it afterwards is a fault (ERROR).
         lost = st.ERROR if self.engaged_once else st.WARN
         res = None
+        try:
+            # The conditioned states through the QP, or the defined brake
+            # (the same code as the core simulator's).
+            dec = self.inputs.decide(self.core, now_ns, self.stale_timeout,
+                                     fresh=(lead_ok, foll_ok))
+        except ValueError as exc:
+            # Inputs passed the checks yet the core refused them (e.g.
+            # QP data it cannot represent): brake, count, carry on.
+            dec = None
+            self.step_errors += 1
+            self.get_logger().error(f"controller step failed: {exc}",
+                                    throttle_duration_sec=1.0)
+        rec.update(band_margin=dec.margin if dec is not None else 0.0,
+                   discarded_states=self._discarded_total())
         if not foll_ok:
-            torque = np.zeros(2)
+            torque = dec.torque
             source, level = "stale_zero", lost
             msg = (f"{st.READINESS[readiness]}: follower state stale or "
                    f"missing: zero torque")
-            self.core.brake(np.zeros(2))
         elif not lead_ok:
-            _, _, ft = self.states["follower"]
-            torque = self.core.brake(ft)
+            ft = dec.follower[1]
+            torque = dec.torque
             source, level = "stale_brake", lost
             msg = (f"{st.READINESS[readiness]}: leader state stale or "
                    f"missing: braking")
             rec.update(v=ft[0], omega=ft[1])
         else:
-            _, lp, lt = self.states["leader"]
-            _, fp, ft = self.states["follower"]
-            try:
-                res = self.core.step(lp, lt, fp, ft)
-            except ValueError as exc:
-                # Inputs passed the checks yet the core refused them (e.g.
-                # QP data it cannot represent): brake, count, carry on.
-                self.step_errors += 1
-                self.get_logger().error(f"controller step failed: {exc}",
-                                        throttle_duration_sec=1.0)
+            if dec is not None:
+                res = dec.result
+                ft = dec.follower[1]
+            else:
+                _, _, ft = self.states["follower"]
         if foll_ok and lead_ok and res is None:
             torque = self.core.brake(ft)
+            self.inputs.applied(now_ns, torque)
             source, level = "brake", st.ERROR
             msg = (f"{st.READINESS[readiness]}: controller step failed: "
                    f"braking")
@@ -306,6 +353,11 @@ class FollowerControllerNode(Node):
             return st.WARN, f"bounds softened (slack {res.slack_max:.3g})"
         return st.OK, "following"
 
+    def _discarded_total(self) -> int:
+        """Duplicate and out-of-order states (counted in ``rejected``)."""
+        return sum(v for k, v in self.rejected.items()
+                   if k.endswith(("_duplicate", "_out_of_order")))
+
     def _maybe_diagnostics(self, now_ns: int) -> None:
         due = (self._last_diag_ns is None
                or now_ns - self._last_diag_ns >= self.diag_period_ns
@@ -339,6 +391,8 @@ class FollowerControllerNode(Node):
         for k, v in sorted(self.rejected.items()):
             kv[f"rejected_{k}"] = str(v)
         kv["rejected_total"] = str(sum(self.rejected.values()))
+        kv["discarded_states"] = str(self._discarded_total())
+        kv["band_margin"] = f"{self.core.band_margin:.4f}"
         for k, v in self.received.items():
             kv[f"received_{k}"] = str(v)
         if self.step_errors:
