@@ -27,6 +27,7 @@ setup(
             "leader_sim = carry_follower.nodes.leader_sim:main",
             "follower_sim = carry_follower.nodes.follower_sim:main",
             "follower_controller = carry_follower.nodes.follower_controller:main",
+            "fault_relay = carry_follower.nodes.fault_relay:main",
             "twist_player = carry_follower.nodes.twist_player:main",
             "recorder = carry_follower.nodes.recorder:main",
             "run_scenario = carry_follower.tools.run_scenario:main",

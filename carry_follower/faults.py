@@ -235,9 +235,10 @@ class State:
     """An odometry state as the controller takes it."""
 
     stamp_ns: int
-    pose: np.ndarray      # [x, y, yaw]
-    twist: np.ndarray     # [v, omega]
+    pose: np.ndarray | None   # [x, y, yaw]; None: unreadable, passed on
+    twist: np.ndarray | None  # [v, omega]
     perturbed: bool = False
+    raw: object = None        # the message it came from (relay)
 
 
 class Channel:
@@ -311,13 +312,13 @@ class Channel:
 
     def perturb(self, msg, noise: np.ndarray):
         f = self.faults
-        if not isinstance(msg, State) or not f.perturbs:
+        if not isinstance(msg, State) or not f.perturbs or msg.pose is None:
             return msg
         pose = msg.pose + np.array(f.pose_bias) + noise[:3] * np.array(
             [f.pose_noise, f.pose_noise, f.yaw_noise])
         twist = msg.twist + np.array(f.twist_bias) + noise[3:] * np.array(
             [f.v_noise, f.omega_noise])
-        return State(msg.stamp_ns, pose, twist, True)
+        return State(msg.stamp_ns, pose, twist, True, msg.raw)
 
 
 class FaultChannels:

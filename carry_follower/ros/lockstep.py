@@ -81,9 +81,14 @@ class LockstepRunner:
     def __init__(self, cfg: Config, scenario: Scenario, context: Context,
                  cli_args: list[str] | None = None,
                  node_params: dict | None = None, extra_nodes=(),
-                 leader_records=None):
+                 leader_records=None, faults=None):
         """``leader_records`` (from ``bag_leader.recorded_leader``) replace
-        the simulated leader and its Twist source by a recorded leader."""
+        the simulated leader and its Twist source by a recorded leader.
+
+        ``faults`` (a :class:`~carry_follower.faults.FaultSpec`) puts a
+        ``fault_relay`` between the simulators and the controller and
+        between the controller and the plant; the controller then steps on
+        ``lockstep/tick``, after the relay has released what is due."""
         from ..nodes.bag_leader import BagLeader
         from ..nodes.follower_controller import FollowerControllerNode
         from ..nodes.follower_sim import FollowerSim
@@ -104,8 +109,33 @@ class LockstepRunner:
             return common + [Parameter(k, value=v) for k, v in more.items()]
 
         kw = {"context": context, "cli_args": cli_args}
+        ctrl_kw, plant_kw = dict(kw), dict(kw)
+        self.faults = faults
+        if faults is not None:
+            from ..nodes.fault_relay import CONTROLLER_REMAPS, PLANT_REMAPS
+            if leader_records is not None:
+                raise ValueError("faults need the simulated leader, not a "
+                                 "recorded one")
+            for name in ("leader_sim", "follower_sim"):
+                if node_params.get(name, {}).get("publish_substeps") is False:
+                    raise ValueError("faults need the states of every "
+                                     "sub-step (publish_substeps true)")
+
+            def remapped(remaps):
+                out = list(cli_args or ["--ros-args"])
+                for r in remaps:
+                    out += ["-r", r]
+                return out
+            ctrl_kw["cli_args"] = remapped(CONTROLLER_REMAPS)
+            plant_kw["cli_args"] = remapped(PLANT_REMAPS)
+            node_params = dict(node_params)
+            node_params["follower_controller"] = {
+                **node_params.get("follower_controller", {}),
+                "lockstep_trigger": "tick"}
         clock = Node("lockstep_clock", context=context)
         self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._tick_pub = clock.create_publisher(Clock, "lockstep/tick",
+                                                CLOCK_QOS)
         if leader_records is not None:
             leader = BagLeader(leader_records, context=context)
         else:
@@ -117,13 +147,21 @@ class LockstepRunner:
             leader=leader,
             follower=FollowerSim(parameter_overrides=params(
                 "follower_sim",
-                {"initial_pose": list(scenario.follower_start)}), **kw),
+                {"initial_pose": list(scenario.follower_start)}), **plant_kw),
             controller=FollowerControllerNode(
-                parameter_overrides=params("follower_controller", {}), **kw),
+                parameter_overrides=params("follower_controller", {}),
+                **ctrl_kw),
             twist=None if leader_records is not None else TwistPlayer(
                 profile=scenario.profile,
                 parameter_overrides=params("twist_player", {}), **kw),
         )
+        self.relay = None
+        if faults is not None:
+            from ..nodes.fault_relay import FaultRelayNode
+            self.relay = FaultRelayNode(spec=faults, context=context,
+                                        parameter_overrides=params(
+                                            "fault_relay", {}))
+            self.nodes.extra.append(self.relay)
         for make in extra_nodes:
             self.nodes.extra.append(make(context))
         self.executor = EventsExecutor(context=context)
@@ -157,6 +195,8 @@ class LockstepRunner:
 
     def step(self) -> None:
         """One control period: tick ``k`` at ``t_k = k T_s``."""
+        if self.relay is not None:
+            return self._step_with_faults()
         n = self.nodes
         t_ns = self.tick * self.ts_ns
         steps = n.controller.steps
@@ -169,6 +209,45 @@ class LockstepRunner:
                    "follower_controller step")
         self._wait(lambda: n.follower.torque_count > torques,
                    "follower_sim torque")
+        if n.twist is not None:
+            cmds = n.leader.cmd_count
+            n.twist.publish_at(t_ns * 1e-9)
+            self._wait(lambda: n.leader.cmd_count > cmds,
+                       "leader_sim command")
+        self.tick += 1
+
+    def _step_with_faults(self) -> None:
+        """:meth:`step` with the relay between the nodes: the simulators'
+        states reach the relay, which releases what is due by ``t_k``; the
+        controller steps on the tick; its torque goes through the relay
+        (released now if due now) to the plant."""
+        from ..faults import TORQUE_STREAM
+        n, relay = self.nodes, self.relay
+        t_ns = self.tick * self.ts_ns
+        steps = n.controller.steps
+        self.publish_clock(t_ns)
+        self._wait(lambda: n.leader.last_ns == t_ns, "leader_sim state")
+        self._wait(lambda: n.follower.last_ns == t_ns, "follower_sim state")
+        self._wait(lambda: relay.last_stamp_ns["leader_odom"] == t_ns
+                   and relay.last_stamp_ns["follower_odom"] == t_ns,
+                   "fault_relay states")
+        relay.release(t_ns)
+
+        def states_in():
+            got = n.controller.received
+            return (got["leader"] == relay.published["leader_odom"]
+                    and got["follower"] == relay.published["follower_odom"])
+        self._wait(states_in, "follower_controller states")
+        self._tick_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+        self._wait(lambda: n.controller.steps > steps
+                   and n.controller.last_step_ns == t_ns,
+                   "follower_controller step")
+        self._wait(lambda: relay.received[TORQUE_STREAM]
+                   >= n.controller.steps, "fault_relay torque")
+        relay.release(t_ns)
+        self._wait(lambda: n.follower.torque_count
+                   + sum(n.follower.rejected.values())
+                   == relay.published[TORQUE_STREAM], "follower_sim torque")
         if n.twist is not None:
             cmds = n.leader.cmd_count
             n.twist.publish_at(t_ns * 1e-9)

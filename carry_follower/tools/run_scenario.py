@@ -31,8 +31,8 @@ from ..analysis import RunData, margin
 from ..params import Config, ParameterError
 from ..scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
                          TwistProfile)
-from ..sim import (build_arg_parser, config_from_args, plant_from_args,
-                   print_summary, scenario_from_args)
+from ..sim import (build_arg_parser, config_from_args, faults_from_args,
+                   plant_from_args, print_summary, scenario_from_args)
 
 #: The run's topics and types: what the recorder writes.
 TOPICS = {
@@ -192,7 +192,7 @@ def print_paper_comparison(summary: dict, args, cfg: Config) -> dict:
 # -- lockstep -------------------------------------------------------------------
 
 def run_lockstep(args, cfg: Config, scenario: Scenario,
-                 leader_records=None) -> int:
+                 leader_records=None, faults=None) -> int:
     """``leader_records`` (from a bag) replace the simulated leader."""
     import rclpy
     from rclpy.context import Context
@@ -243,7 +243,7 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 f"robot.{k}": v for k, v in plant.to_mapping().items()})
         runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
                                 extra_nodes=extra, node_params=node_params,
-                                leader_records=leader_records)
+                                leader_records=leader_records, faults=faults)
         previous = {sig: signal.signal(sig, runner.interrupt)
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
@@ -283,7 +283,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
 
 # -- realtime -------------------------------------------------------------------
 
-def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
+def run_realtime(args, cfg: Config, scenario: Scenario | None,
+                 faults=None) -> int:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -365,11 +366,22 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None) -> int:
             "-p", f"initial_pose:={fmt(leader_start)}",
             "-p", f"stamped:={'true' if args.stamped else 'false'}"],
             env, log_dir))
+        ctrl_remaps, plant_remaps = [], []
+        if faults is not None:
+            # The relay sits between the simulators and the controller and
+            # between the controller and the plant (faults/... topics).
+            from ..nodes.fault_relay import CONTROLLER_REMAPS, PLANT_REMAPS
+            spec_file = work / "faults.yaml"
+            spec_file.write_text(yaml.safe_dump(faults.to_mapping()))
+            procs.append(NodeProcess("fault_relay", "fault_relay", [
+                "-p", f"faults_file:={spec_file}"], env, log_dir))
+            ctrl_remaps = [a for r in CONTROLLER_REMAPS for a in ("-r", r)]
+            plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         procs.append(NodeProcess("follower_sim", "follower_sim",
-                                 ros_args + plant_args + [
+                                 ros_args + plant_args + plant_remaps + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
         procs.append(NodeProcess("follower_controller", "follower_controller",
-                                 ros_args, env, log_dir))
+                                 ros_args + ctrl_remaps, env, log_dir))
         if scenario is not None:
             # The Twist source starts now, paused, and is enabled once all
             # are connected: no process joins the graph during the drive
@@ -498,6 +510,12 @@ def main(argv=None) -> int:
     leader_records = None
     try:
         cfg = config_from_args(args)
+        faults = faults_from_args(args)
+        if faults is not None and (args.leader_from_bag
+                                   or args.control_rate_states):
+            raise ValueError("--faults needs the simulated leader and the "
+                             "states of every sub-step (not "
+                             "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
         if args.scenario == "teleop":
             if args.mode != "realtime":
@@ -523,8 +541,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if args.mode == "lockstep":
-        return run_lockstep(args, cfg, scenario, leader_records)
-    return run_realtime(args, cfg, scenario)
+        return run_lockstep(args, cfg, scenario, leader_records, faults)
+    return run_realtime(args, cfg, scenario, faults)
 
 
 def _scenario_from_bag(bag) -> tuple[Scenario, list]:

@@ -1,0 +1,147 @@
+"""``fault_relay``: faults between the simulators and the controller.
+
+Sits on the three streams a carrying robot depends on and passes them on
+through the core's fault channels (:mod:`carry_follower.faults`, the spec
+file of the ``faults_file`` parameter):
+
+* ``leader/odom`` -> ``faults/leader/odom`` and ``follower/odom`` ->
+  ``faults/follower/odom`` (remap the controller's inputs there);
+* ``follower/wheel_torques`` -> ``faults/follower/wheel_torques`` (remap
+  the plant's input there).
+
+Messages are taken and passed on as CDR bytes (``raw=True``): one that is
+not perturbed leaves as it came; a perturbed one is re-encoded with the
+same stamp and frames (:mod:`carry_follower.ros.cdr`).  Odometry the relay
+cannot read (malformed, non-finite, bad quaternion) passes unperturbed:
+rejecting it is the controller's job.
+
+``lockstep: false``: the send time is the node's clock at receipt, and a
+1 ms timer publishes what is due.  ``lockstep: true``: the send time of a
+state is its stamp, a torque's is the current tick, and the lockstep
+runner calls :meth:`FaultRelayNode.release` at each tick: the same
+deliveries, in the same order, as the core simulator's.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from ..faults import (TORQUE_STREAM, DeliveryQueue, FaultChannels, FaultSpec,
+                      FaultSpecError, State, load_faults)
+from ..params import ParameterError
+from ..ros.cdr import OdometryEncoder, odometry_view
+from ..ros.convert import Rejected, odometry_to_state
+from ..ros.params import declare_plain
+from ..ros.spin import run_node
+
+#: Stream -> (input topic, output topic, message type).
+TOPICS = {
+    "leader_odom": ("leader/odom", "faults/leader/odom", Odometry),
+    "follower_odom": ("follower/odom", "faults/follower/odom", Odometry),
+    TORQUE_STREAM: ("follower/wheel_torques",
+                    "faults/follower/wheel_torques", Float64MultiArray),
+}
+
+#: Remaps that put the relay between the nodes: controller, plant.
+CONTROLLER_REMAPS = ("leader/odom:=faults/leader/odom",
+                     "follower/odom:=faults/follower/odom")
+PLANT_REMAPS = ("follower/wheel_torques:=faults/follower/wheel_torques",)
+
+
+class FaultRelayNode(Node):
+
+    def __init__(self, spec: FaultSpec | None = None, **kwargs):
+        super().__init__("fault_relay", **kwargs)
+        path = declare_plain(self, "faults_file", "",
+                             "fault spec YAML (empty: pass everything on)")
+        self.lockstep = declare_plain(
+            self, "lockstep", False,
+            "send times from stamps and ticks, release() per tick")
+        if spec is None:
+            try:
+                spec = load_faults(path) if path else FaultSpec()
+            except (FaultSpecError, OSError) as exc:
+                raise ParameterError(f"faults_file = {path!r}: {exc}") \
+                    from None
+        self.spec = spec
+        self.channels = FaultChannels(spec)
+        self.queue = DeliveryQueue()
+        self.tick_ns = 0
+        self.received = {s: 0 for s in TOPICS}
+        self.published = {s: 0 for s in TOPICS}
+        self.last_stamp_ns: dict[str, int | None] = {s: None for s in TOPICS}
+        self.pubs = {}
+        self._encoders: dict[tuple[str, str], OdometryEncoder] = {}
+        for stream, (src, dst, typ) in TOPICS.items():
+            self.pubs[stream] = self.create_publisher(typ, dst, 100)
+            self.create_subscription(
+                typ, src, lambda m, s=stream: self._on_msg(s, m), 100,
+                raw=True)
+        if not self.lockstep:
+            self.create_timer(0.001, self._on_timer)
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _on_msg(self, stream: str, data: bytes) -> None:
+        self.received[stream] += 1
+        ch = self.channels[stream]
+        if stream == TORQUE_STREAM:
+            t = self.tick_ns if self.lockstep else self._now_ns()
+            out = ch.send(t, data)
+        else:
+            frames = None
+            try:
+                view = odometry_view(data)
+                frames = (view.header.frame_id, view.child_frame_id)
+                stamp, pose, twist = odometry_to_state(view)
+            except Rejected:
+                stamp = (view.header.stamp.sec * 1_000_000_000
+                         + view.header.stamp.nanosec) if frames else 0
+                pose = twist = None
+            self.last_stamp_ns[stream] = stamp
+            t = stamp if self.lockstep else self._now_ns()
+            out = ch.send(t, State(stamp, pose, twist, raw=(data, frames)),
+                          stamp)
+        self.queue.push([(d, (stream, m)) for d, m in out])
+
+    def _publish(self, stream: str, m) -> None:
+        if stream == TORQUE_STREAM:
+            out = m
+        elif not m.perturbed:
+            out = m.raw[0]
+        else:
+            frames = m.raw[1]
+            enc = self._encoders.get(frames)
+            if enc is None:
+                enc = self._encoders[frames] = OdometryEncoder(*frames)
+            out = enc.encode(m.stamp_ns, m.pose, m.twist)
+        self.pubs[stream].publish(out)
+        self.published[stream] += 1
+
+    def release(self, t_ns: int) -> int:
+        """Publish everything due by ``t_ns``; returns how many."""
+        self.tick_ns = t_ns
+        due = self.queue.pop_due(t_ns)
+        for _, (stream, m) in due:
+            self._publish(stream, m)
+        return len(due)
+
+    def _on_timer(self) -> None:
+        if len(self.queue):
+            self.release(self._now_ns())
+
+    def counts(self) -> dict:
+        return self.channels.counts()
+
+
+def main(args=None) -> int:
+    return run_node(FaultRelayNode, "fault_relay", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
