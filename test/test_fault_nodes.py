@@ -60,7 +60,7 @@ def _lockstep(ctx, cfg, scenario, duration, faults):
         assert wait_for(lambda: len(rows) >= n + 1, runner.executor, 5.0)
         relay = runner.relay
         counts = relay.counts() if relay is not None else None
-        discarded = dict(runner.nodes.controller.inputs.discarded)
+        discarded = dict(runner.nodes.controller.rejected)
     finally:
         runner.executor.remove_node(probe)
         probe.destroy_node()
