@@ -36,6 +36,7 @@ setup(
             "teleop_keyboard = carry_follower.tools.teleop_keyboard:main",
             "reproduce = carry_follower.reproduce:main",
             "robustness = carry_follower.tools.robustness:main",
+            "sweep = carry_follower.sweep:main",
         ],
     },
 )
