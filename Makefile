@@ -22,8 +22,11 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 
 setup: $(STAMP)
 
+# Tests run on pytest-xdist workers (each with its own ROS domains, see
+# test/domains.py); TEST_WORKERS=0 runs them in one process.
+TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS)
 
 demo: $(STAMP)
 	rm -rf $(OUT)/demo_bag $(OUT)/demo_plots

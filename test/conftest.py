@@ -4,7 +4,6 @@ discovery, set in the environment so that child processes inherit them."""
 
 from __future__ import annotations
 
-import itertools
 import os
 import time
 
@@ -13,13 +12,13 @@ import pytest
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
 
-# Domains 1..100 spread by process id, so that two test runs side by side
-# do not share a domain either.
-_domains = itertools.count(1 + (os.getpid() * 7) % 97)
+# One allocator for every test: unique per test, never shared between the
+# xdist workers of a run, spread by run (see domains.py).
+from domains import next_domain_id  # noqa: E402,F401
 
-
-def next_domain_id() -> int:
-    return 1 + (next(_domains) % 100)
+# A test that starts ROS without asking for a domain still gets one of its
+# worker's own, never the default 0 every run would share.
+os.environ["ROS_DOMAIN_ID"] = str(next_domain_id())
 
 
 @pytest.fixture

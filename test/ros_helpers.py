@@ -11,8 +11,6 @@ Import the fixture into a test module with ``from ros_helpers import ros``.
 
 from __future__ import annotations
 
-import itertools
-import os
 import time
 import warnings
 from typing import Callable
@@ -33,13 +31,13 @@ import rclpy  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-_domain_counter = itertools.count()
-
+from domains import next_domain_id  # noqa: E402
 
 def unique_domain_id() -> int:
-    """A domain id in [1, 100] that differs between consecutive tests and,
-    most likely, between concurrent pytest processes on this machine."""
-    return 1 + (os.getpid() * 37 + next(_domain_counter)) % 100
+    """A domain id that differs between the tests of a run, is never used
+    by two xdist workers at once and most likely differs from concurrent
+    runs on this machine (see domains.py)."""
+    return next_domain_id()
 
 
 class RosHarness:

@@ -20,6 +20,8 @@ from carry_follower.params import load_config
 from carry_follower.scenarios import load_scenario
 from carry_follower.sim import simulate
 
+from domains import next_domain_id
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 PAPER = [("straight", 0.4, 0.6), ("straight", 0.45, 0.55),
@@ -127,7 +129,7 @@ def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
 def lockstep_bag(tmp_path_factory):
     d = tmp_path_factory.mktemp("lockstep")
     env = os.environ.copy()
-    env["ROS_DOMAIN_ID"] = "151"
+    env["ROS_DOMAIN_ID"] = str(next_domain_id())
     res = run_tool("run_scenario", ["--scenario", "straight", "--record",
                                     d / "bag", "--summary-json",
                                     d / "run.json", "--quiet"], env=env)
@@ -191,7 +193,7 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
 def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     other = tmp_path / "baseline.mcap"
     env = os.environ.copy()
-    env["ROS_DOMAIN_ID"] = "152"
+    env["ROS_DOMAIN_ID"] = str(next_domain_id())
     res = run_tool("run_scenario", ["--scenario", "straight", "--baseline",
                                     "--dmin", 0.45, "--dmax", 0.55,
                                     "--record", other, "--quiet"], env=env)
@@ -206,7 +208,7 @@ def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
 def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     from carry_follower.tools.analyze_bag import load_run
     env = os.environ.copy()
-    env["ROS_DOMAIN_ID"] = "153"
+    env["ROS_DOMAIN_ID"] = str(next_domain_id())
     res = run_tool("run_scenario", ["--leader-from-bag", lockstep_bag / "bag",
                                     "--record", tmp_path / "replayed",
                                     "--quiet"], env=env)
