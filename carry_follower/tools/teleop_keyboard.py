@@ -26,6 +26,8 @@ MOVES = {
     "k": (0, 0), " ": (0, 0),
 }
 SPEED = {"q": 1.1, "z": 0.9}
+#: How long quitting waits for the subscribers to acknowledge the stop [s].
+STOP_ACK_TIMEOUT_S = 2.0
 
 
 class KeyTeleop:
@@ -55,6 +57,7 @@ def main(argv=None) -> int:
     import rclpy
     from geometry_msgs.msg import Twist, TwistStamped
     from rclpy.executors import ExternalShutdownException
+    from rclpy.duration import Duration
     from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
 
@@ -120,6 +123,10 @@ def main(argv=None) -> int:
         if rclpy.ok():
             teleop.key("k")
             publish()
+            # The stop must reach the leader: exiting right after publish()
+            # can tear the participant down before a (busy) subscriber has
+            # taken the sample, and the stop is lost.
+            pub.wait_for_all_acked(Duration(seconds=STOP_ACK_TIMEOUT_S))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
