@@ -53,14 +53,17 @@ TOPICS = {"/leader/odom": "nav_msgs/msg/Odometry",
 TS = 0.05
 
 
-def engaged_log_time(path: Path) -> float | None:
+def engaged_log_time(path: Path) -> tuple[float, float] | None:
+    """Wall time of the controller's 'engaged' line, and the seconds from
+    its node's creation it reports (the rest is process start-up)."""
     try:
         text = path.read_text(errors="replace")
     except OSError:
         return None
     for line in text.splitlines():
         if "]: engaged" in line:
-            return float(line.split("[")[2].split("]")[0])
+            after = line.rsplit("(", 1)[1].split(" s after")[0]
+            return float(line.split("[")[2].split("]")[0]), float(after)
     return None
 
 
@@ -99,9 +102,11 @@ def one_run(config: str, domain: int, prefix: Path, work: Path,
         while engaged is None and time.monotonic() < deadline:
             time.sleep(0.05)
             engaged = engaged_log_time(ctrl_log)
-        out["engaged_s"] = (engaged - t0) if engaged is not None else None
         if engaged is None:
+            out["engaged_s"] = None
             return out
+        out["engaged_s"] = engaged[0] - t0
+        out["node_to_engaged_s"] = engaged[1]
         time.sleep(0.5)
         c0 = {p.name: cpu_seconds(p.proc.pid) for p in procs}
         w0 = time.monotonic()
@@ -183,7 +188,9 @@ def main(argv=None) -> int:
             results[c].append(r)
             eng = r.get("engaged_s")
             print(f"run {i + 1:2d} {c:<24} engaged "
-                  f"{'-' if eng is None else f'{eng:5.2f} s'}  join gap "
+                  f"{'-' if eng is None else f'{eng:5.2f} s'} (node "
+                  f"{r.get('node_to_engaged_s', float('nan')):4.2f} s)"
+                  f"  join gap "
                   f"{r.get('join_gap_s') or float('nan'):5.3f} s  late "
                   f"{r.get('late_cycles', '-')}  skipped "
                   f"{r.get('skipped_cycles', '-')}", file=sys.stderr,
@@ -193,6 +200,7 @@ def main(argv=None) -> int:
           f"join {args.join_at} s after engaged; loadavg before "
           f"[{load0}] after [{load1}]")
     hdr = (f"{'config':<24} {'engaged<=2s':>11} {'engaged med/max [s]':>20}"
+           f" {'node->engaged med/max':>22}"
            f" {'join gap>150ms':>14} {'join gap med/max [s]':>21}"
            f" {'late':>5} {'skip':>5}")
     print(hdr)
@@ -200,9 +208,13 @@ def main(argv=None) -> int:
         rs = results[c]
         eng = [r["engaged_s"] for r in rs if r.get("engaged_s") is not None]
         gaps = [r["join_gap_s"] for r in rs if r.get("join_gap_s")]
+        node = [r["node_to_engaged_s"] for r in rs
+                if r.get("node_to_engaged_s") is not None]
         print(f"{c:<24} {sum(e <= 2.0 for e in eng):>5}/{len(rs):<5}"
               f" {statistics.median(eng) if eng else np.nan:>9.2f}/"
               f"{max(eng) if eng else np.nan:<10.2f}"
+              f" {statistics.median(node) if node else np.nan:>11.2f}/"
+              f"{max(node) if node else np.nan:<10.2f}"
               f" {sum(g > 0.150 for g in gaps):>6}/{len(gaps):<7}"
               f" {statistics.median(gaps) if gaps else np.nan:>10.3f}/"
               f"{max(gaps) if gaps else np.nan:<10.3f}"

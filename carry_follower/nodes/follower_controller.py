@@ -51,6 +51,7 @@ of ``k T_s`` may never come).  Either makes a simulation deterministic.
 from __future__ import annotations
 
 import sys
+import time
 
 import numpy as np
 import rclpy
@@ -80,6 +81,7 @@ class FollowerControllerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("follower_controller", **kwargs)
+        self._created_s = time.monotonic()
         robot = declare_group(self, RobotParams)
         ctrl = declare_group(self, ControllerParams)
         self.core = FollowerController(robot, ctrl)
@@ -327,8 +329,10 @@ class FollowerControllerNode(Node):
         self.readiness = readiness
         if readiness == st.ENGAGED and not self.engaged_once:
             self.engaged_once = True
-            self.get_logger().info("engaged: leader and follower states "
-                                   "fresh, stepping the QP")
+            self.get_logger().info(
+                "engaged: leader and follower states fresh, stepping the QP "
+                f"({time.monotonic() - self._created_s:.2f} s after the "
+                "node was created)")
         elif readiness != st.ENGAGED and self.engaged_once:
             self.get_logger().warn(f"disengaged: {st.READINESS[readiness]}",
                                    throttle_duration_sec=1.0)
