@@ -70,9 +70,11 @@ def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
                           spin=lambda: ex.spin_once(timeout_sec=0.05),
                           procs=procs)
         assert seen, (len(odoms), len(diags), [p.tail() for p in procs])
-        # No follower state: the controller reports ERROR (stale data).
+        # No follower state yet: the controller waits for it (a start-up
+        # warning; losing data once engaged is an error, tested in-process).
         last = diags[-1].status[0]
-        assert last.level == b"\x02", (last.level, last.message,
+        assert last.message.startswith("waiting for follower")
+        assert last.level == b"\x01", (last.level, last.message,
                                        [(d.status[0].hardware_id,
                                          d.status[0].message)
                                         for d in diags])
