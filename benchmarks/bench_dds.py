@@ -21,7 +21,10 @@ Configurations, interleaved run by run so they share the machine's load:
 ``default`` (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, no XML),
 ``profile`` (``share/carry_follower/dds/fastdds_loopback_udp.xml``), and
 ``profile+default-joiner`` (the system on the profile, the joining process
-on defaults, like an outside tool).  Prints counts; asserts nothing::
+on defaults, like an outside tool); ``+single`` / ``+events`` choose the
+node processes' executor (``CARRY_FOLLOWER_EXECUTOR``; events is the
+default for the simulators, controller and Twist source).  Prints counts;
+asserts nothing::
 
     python benchmarks/bench_dds.py [--runs 20] [--configs default,profile]
 """
@@ -80,9 +83,13 @@ def one_run(config: str, domain: int, prefix: Path, work: Path,
     base["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     for var in ("FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_STATIC_PEERS"):
         base.pop(var, None)
-    system = (base if config == "default"
+    parts = config.split("+")
+    system = (base if parts[0] == "default"
               else with_dds_profile(base, dds_profile_path(prefix)))
-    joiner_env = system if config != "profile+default-joiner" else base
+    for kind in ("single", "events"):
+        if kind in parts:
+            system = dict(system, CARRY_FOLLOWER_EXECUTOR=kind)
+    joiner_env = base if "default-joiner" in parts else system
     logs = work / f"{config}_{domain}"
     bag = logs / "run.mcap"
     procs = []

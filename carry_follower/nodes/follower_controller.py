@@ -448,7 +448,8 @@ def _status_msg(values) -> Float64MultiArray:
 
 
 def main(args=None) -> int:
-    return run_node(FollowerControllerNode, "follower_controller", args)
+    return run_node(FollowerControllerNode, "follower_controller", args,
+                    executor="events")
 
 
 if __name__ == "__main__":

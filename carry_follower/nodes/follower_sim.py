@@ -123,7 +123,7 @@ class FollowerSim(SimNodeBase):
 
 
 def main(args=None) -> int:
-    return run_node(FollowerSim, "follower_sim", args)
+    return run_node(FollowerSim, "follower_sim", args, executor="events")
 
 
 if __name__ == "__main__":

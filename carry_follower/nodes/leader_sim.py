@@ -93,7 +93,7 @@ class LeaderSim(SimNodeBase):
 
 
 def main(args=None) -> int:
-    return run_node(LeaderSim, "leader_sim", args)
+    return run_node(LeaderSim, "leader_sim", args, executor="events")
 
 
 if __name__ == "__main__":

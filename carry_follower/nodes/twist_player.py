@@ -107,7 +107,7 @@ class TwistPlayer(Node):
 
 
 def main(args=None) -> int:
-    return run_node(TwistPlayer, "twist_player", args)
+    return run_node(TwistPlayer, "twist_player", args, executor="events")
 
 
 if __name__ == "__main__":

@@ -6,10 +6,23 @@ down at once and a node could then no longer publish its stop command).
 The node's ``destroy_node`` runs with the context still valid: the
 controller publishes zero torque, the Twist source a zero Twist.  A bad
 parameter exits with code 2 and a message naming it.
+
+The control-loop nodes (simulators, controller, Twist source) spin on
+rclpy's ``EventsExecutor``: its ready queue lives in C++, and per message
+it costs about half the CPU of the ``SingleThreadedExecutor``'s wait set
+(measured with ``benchmarks/bench_dds.py``), which matters at 200 Hz
+odometry on a loaded machine.  The recorder keeps the
+``SingleThreadedExecutor`` (raw subscriptions fail in the
+``EventsExecutor`` of this rclpy).  ``CARRY_FOLLOWER_EXECUTOR=single`` or
+``events`` overrides the choice for every node.
+While spinning, SIGINT/SIGTERM set a flag checked between events (an
+exception raised inside an ``EventsExecutor`` callback would leave it
+mid-event).
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -20,8 +33,37 @@ from rclpy.signals import SignalHandlerOptions
 from ..params import ParameterError
 
 
+#: Environment variable choosing the node processes' executor.
+EXECUTOR_ENV = "CARRY_FOLLOWER_EXECUTOR"
+
+
+def _spin(node, kind: str) -> None:
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+        ex = SingleThreadedExecutor(context=node.context)
+    elif kind == "events":
+        from rclpy.experimental import EventsExecutor
+        ex = EventsExecutor(context=node.context)
+    else:
+        raise ParameterError(f"{EXECUTOR_ENV} = {kind!r}: must be 'events' "
+                             f"or 'single'")
+    stop: list[int] = []
+
+    def on_signal(signum, _frame):
+        stop.append(signum)
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    ex.add_node(node)
+    try:
+        while not stop and rclpy.ok(context=node.context):
+            ex.spin_once(timeout_sec=0.1)
+    finally:
+        ex.remove_node(node)
+        ex.shutdown()
+
+
 def run_node(factory, name: str, args=None,
-             startup_errors=(ParameterError,)) -> int:
+             startup_errors=(ParameterError,), executor: str = "single") -> int:
     """Build the node with ``factory`` and spin it; ``startup_errors``
     raised while building it exit with code 2 and their message."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -30,7 +72,7 @@ def run_node(factory, name: str, args=None,
     node = None
     try:
         node = factory()
-        rclpy.spin(node)
+        _spin(node, os.environ.get(EXECUTOR_ENV) or executor)
     except startup_errors as exc:
         what = "bad parameter: " if isinstance(exc, ParameterError) else ""
         print(f"{name}: {what}{exc}", file=sys.stderr)
