@@ -1,21 +1,27 @@
 #!/usr/bin/env python3
-"""Time one controller step against the bare QP solve it contains.
+"""Controller step against the bare QP solve it contains, per solver, QP
+form, constraint mode and horizon, in one run.
 
-Collects the inputs ``(leader_pose, leader_twist, follower_pose,
-follower_twist)`` the controller saw in a closed-loop run of the paper's
-straight scenario, then replays them and times, interleaved in one loop:
+For each constraint mode (``paper``: the paper-faithful settings; ``none``
+and ``predictive``: the shipped settings with that mode) and each horizon
+H_p, the controller inputs ``(leader_pose, leader_twist, follower_pose,
+follower_twist)`` of one closed-loop run of the scenario are collected, then
+replayed through a fresh controller per variant (solver x QP form).  Each
+step is timed from outside (``FollowerController.step``, everything), and
+the bare solve is the solver's own update + solve inside that very step
+(``StepResult.solve_time_s``: ``perf_counter`` around exactly those calls),
+so both figures come from the same problems with the same warm starts.
+The step minus the solve is the Python around it (reference, constraint
+rows, QP vectors, checks, result).
 
-(a) ``FollowerController.step`` (reference + bounds + QP + result);
-(b) the bare OSQP ``update(q, l, u)`` + ``solve()`` of the very same QP data
-    (the vectors the controller's ``RhcQp`` builds) on a second,
-    identically set-up ``RhcQp``, fed the same sequence of problems, so its
-    warm start follows the controller's;
-(c) the parts of the step around the solve: the reference law, the bounds,
-    and building the QP vectors.
+Every variant of one (mode, H_p) replays the same states, interleaved pass
+by pass, so a change in the machine's load hits them alike.  Fewer passes at
+large H_p keep the run short.  At the end, the lockstep real-time factor
+with and without recording (``bench_lockstep.py``), unless ``--no-lockstep``.
 
 Prints figures, asserts nothing (timing is no pass/fail test)::
 
-    python benchmarks/bench_step.py [--repeat 20] [--horizon 10]
+    python benchmarks/bench_step.py [--horizons 5 10 20 40 80] [--passes 3]
 """
 
 from __future__ import annotations
@@ -31,14 +37,16 @@ import numpy as np
 import osqp
 import scipy
 
-from carry_follower.constraints import compute_bounds
 from carry_follower.controller import FollowerController
-from carry_follower.params import load_config
-from carry_follower.reference import paper_reference
+from carry_follower.params import (ControllerParams, load_config,
+                                   paper_faithful_overrides)
 from carry_follower.scenarios import load_scenario
 from carry_follower.sim import simulate
 
 ns = time.perf_counter_ns
+MODES = ("paper", "none", "predictive")
+HORIZONS = (5, 10, 20, 40, 80)
+HAS_FORM = "qp_form" in ControllerParams.__dataclass_fields__
 
 
 def cpu_model() -> str:
@@ -51,6 +59,36 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "?"
+
+
+def variants(solvers, forms):
+    out = []
+    for s in solvers:
+        for f in (forms if HAS_FORM else ("condensed",)):
+            if s == "daqp" and f == "sparse":
+                continue  # see qp.py: DAQP takes the condensed form only
+            out.append((s, f))
+    return out
+
+
+def config_for(mode: str, horizon: int, solver: str, form: str | None,
+               scenario_band):
+    over = dict(paper_faithful_overrides()) if mode == "paper" else {}
+    over.update({"controller.constraint_mode": mode,
+                 "controller.horizon": horizon,
+                 "controller.solver": solver})
+    if form is not None and HAS_FORM:
+        over["controller.qp_form"] = form
+    if scenario_band is not None:
+        over["controller.d_min"], over["controller.d_max"] = scenario_band
+    return load_config(overrides=over)
+
+
 def collect_states(cfg, scenario_name: str):
     """The controller inputs of a closed-loop run, as float arrays."""
     trace = simulate(cfg, load_scenario(scenario_name))
@@ -60,130 +98,116 @@ def collect_states(cfg, scenario_name: str):
 
 
 def one_pass(cfg, states, out=None):
-    """Replay ``states`` once through a fresh controller and a fresh bare
-    QP; append timings [ns] to ``out`` (a dict of lists) if given."""
-    c, r = cfg.controller, cfg.robot
-    h = c.horizon
+    """Replay ``states`` once through a fresh controller; append the step
+    and solve times [ns] and the iterations to ``out`` if given."""
     ctrl = FollowerController.from_config(cfg)
-    bare = FollowerController.from_config(cfg).qp  # identical set-up
-    solver = bare._solver
-    solved = osqp.SolverStatus.OSQP_SOLVED
-    agree = 0
+    fails = 0
+    step = ctrl.step
     for lp, lt, fp, ft in states:
         t0 = ns()
-        res = ctrl.step(lp, lt, fp, ft)
+        res = step(lp, lt, fp, ft)
         t1 = ns()
-        zref = np.tile([res.reference.v, res.reference.omega], (h, 1))
-        q, lvec, uvec = ctrl.qp._vectors(ft, zref, res.bounds.lower,
-                                         res.bounds.upper)
-        t2 = ns()
-        solver.update(q=q, l=lvec, u=uvec)
-        sol = solver.solve(raise_error=False)
-        t3 = ns()
-        if sol.info.status_val != solved:
-            bare.reset_warm_start()  # as RhcQp.solve does
-        agree += int(sol.info.iter == res.iterations)
-        # (c) the parts around the solve, on the same state
-        t4 = ns()
-        paper_reference(lp, lt, fp, c.d_des, c.k_rho, c.k_alpha, c.k_phi)
-        t5 = ns()
-        compute_bounds(c.constraint_mode, lp, lt, fp, c.d_min, c.d_max,
-                       c.ts, h, r.v_max, r.omega_max)
-        t6 = ns()
-        zref = np.tile([res.reference.v, res.reference.omega], (h, 1))
-        ctrl.qp._vectors(ft, zref, res.bounds.lower, res.bounds.upper)
-        t7 = ns()
+        fails += int(not res.success)
         if out is not None:
             out["step"].append(t1 - t0)
-            out["bare"].append(t3 - t2)
-            out["osqp_run"].append(sol.info.run_time * 1e9)
-            out["reference"].append(t5 - t4)
-            out["bounds"].append(t6 - t5)
-            out["vectors"].append(t7 - t6)
-            out["iterations"].append(res.iterations)
-    return agree
+            out["solve"].append(res.solve_time_s * 1e9)
+            out["iter"].append(res.iterations)
+    return fails
 
 
-def stats_us(x_ns):
-    x = np.asarray(x_ns, float) / 1e3
-    return np.median(x), np.percentile(x, 99), x.mean()
+def passes_for(h: int, base: int) -> int:
+    return max(1, base if h <= 10 else base // 2 if h <= 20 else 1)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeat", type=int, default=20,
-                    help="timed passes over the run's states "
-                         "(default: %(default)s)")
-    ap.add_argument("--horizon", type=int,
-                    help="prediction horizon H_p (default: the config's)")
+    ap.add_argument("--horizons", type=int, nargs="+", default=HORIZONS)
+    ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
+    ap.add_argument("--solvers", nargs="+", default=("osqp", "daqp"),
+                    choices=("osqp", "daqp"))
+    ap.add_argument("--forms", nargs="+", default=("condensed", "sparse"),
+                    choices=("condensed", "sparse"))
+    ap.add_argument("--passes", type=int, default=3,
+                    help="timed passes over the run's states at H_p <= 10 "
+                         "(half at 20, one above; default: %(default)s)")
     ap.add_argument("--scenario", default="straight",
                     help="scenario of config/scenarios.yaml "
                          "(default: %(default)s)")
     ap.add_argument("--band", type=float, nargs=2, metavar=("DMIN", "DMAX"),
                     help="distance band [m] (default: the config's)")
+    ap.add_argument("--no-lockstep", action="store_true",
+                    help="skip the lockstep real-time factor")
+    ap.add_argument("--lockstep-repeat", type=int, default=1)
     args = ap.parse_args(argv)
-    over = {}
-    if args.horizon is not None:
-        over["controller.horizon"] = args.horizon
-    if args.band is not None:
-        over["controller.d_min"], over["controller.d_max"] = args.band
-    cfg = load_config(overrides=over)
-    c = cfg.controller
 
+    import daqp  # noqa: F401  (version for the header)
+    from importlib.metadata import version
     print(f"machine   {platform.platform()}, {cpu_model()}, "
           f"{platform.machine()}")
     print(f"software  python {platform.python_version()}, numpy "
           f"{np.__version__}, scipy {scipy.__version__}, osqp "
-          f"{osqp.__version__}")
-    states = collect_states(cfg, args.scenario)
-    print(f"run       {args.scenario}, band [{c.d_min:.2f}, {c.d_max:.2f}] "
-          f"m, constraints {c.constraint_mode}, H_p = {c.horizon}, "
-          f"T_s = {c.ts} s, eps_abs = {c.eps_abs:g}, polish "
-          f"{'on' if c.polish else 'off'}")
-    print(f"samples   {len(states)} states x {args.repeat} repetitions = "
-          f"{len(states) * args.repeat} (after 1 warm-up pass; gc off while "
-          f"timing)")
-
-    one_pass(cfg, states)  # warm-up: imports, caches, allocator
-    out = {k: [] for k in ("step", "bare", "osqp_run", "reference",
-                           "bounds", "vectors", "iterations")}
-    agree = 0
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(args.repeat):
-            agree += one_pass(cfg, states, out)
-    finally:
-        if gc_was:
-            gc.enable()
-    n = len(out["step"])
-
-    rows = [
-        ("(a) FollowerController.step", out["step"]),
-        ("(b) OSQP update + solve (bare)", out["bare"]),
-        ("    of which OSQP's own run_time", out["osqp_run"]),
-        ("(c) reference law (eqs. 12-13)", out["reference"]),
-        ("    bounds (compute_bounds)", out["bounds"]),
-        ("    QP vectors (RhcQp._vectors)", out["vectors"]),
-    ]
+          f"{osqp.__version__}, daqp {version('daqp')}")
+    print(f"run       {args.scenario}"
+          + (f", band [{args.band[0]}, {args.band[1]}] m" if args.band
+             else ", band of the config")
+          + "; step = FollowerController.step, solve = the solver's update "
+            "+ solve inside it (same problems, same warm starts); gc off "
+            "while timing")
+    print(f"load      {loadavg()} (1, 5, 15 min) at start")
+    var = variants(args.solvers, args.forms)
     print()
-    print(f"{'':36s}{'median':>10s}{'p99':>10s}{'mean':>10s}   [us]")
-    for label, x in rows:
-        med, p99, mean = stats_us(x)
-        print(f"{label:36s}{med:10.1f}{p99:10.1f}{mean:10.1f}")
-    a, b = stats_us(out["step"]), stats_us(out["bare"])
-    print(f"{'ratio step / bare solve':36s}{a[0] / b[0]:10.2f}"
-          f"{a[1] / b[1]:10.2f}{a[2] / b[2]:10.2f}")
-    parts = sum(stats_us(out[k])[2] for k in ("bare", "reference", "bounds",
-                                               "vectors"))
-    print(f"{'remainder of step (mean a-b-c)':36s}{'':20s}"
-          f"{a[2] - parts:10.1f}   (input checks, QP data check, result)")
-    it = np.asarray(out["iterations"])
-    print()
-    print(f"OSQP iterations per step: median {np.median(it):.0f}, p99 "
-          f"{np.percentile(it, 99):.0f}, max {it.max()}")
-    print(f"bare solve reproduced the controller's iteration count in "
-          f"{agree}/{n} solves")
+    hdr = (f"{'mode':10s} {'H_p':>3s} {'solver':6s} {'form':9s} "
+           f"{'n':>5s} {'step med':>9s} {'step p99':>9s} {'solve med':>9s} "
+           f"{'solve p99':>9s} {'ratio med':>9s} {'ratio p99':>9s} "
+           f"{'step-solve':>10s} {'iter med':>8s} {'fails':>5s}")
+    print(hdr + "   [us]")
+    print("-" * len(hdr))
+    t_start = time.perf_counter()
+    for mode in args.modes:
+        for h in args.horizons:
+            s0, f0 = var[-1] if ("daqp", "condensed") not in var \
+                else ("daqp", "condensed")
+            states = collect_states(
+                config_for(mode, h, s0, f0, args.band), args.scenario)
+            cfgs = {v: config_for(mode, h, *v, args.band) for v in var}
+            out = {v: {"step": [], "solve": [], "iter": []} for v in var}
+            fails = {v: 0 for v in var}
+            for v in var:
+                one_pass(cfgs[v], states)  # warm-up: caches, allocator
+            gc_was = gc.isenabled()
+            gc.disable()
+            try:
+                for _ in range(passes_for(h, args.passes)):
+                    for v in var:
+                        fails[v] += one_pass(cfgs[v], states, out[v])
+            finally:
+                if gc_was:
+                    gc.enable()
+            for v in var:
+                o = out[v]
+                st = np.asarray(o["step"], float) / 1e3
+                so = np.asarray(o["solve"], float) / 1e3
+                sm, sp = np.median(st), np.percentile(st, 99)
+                qm, qp_ = np.median(so), np.percentile(so, 99)
+                print(f"{mode:10s} {h:3d} {v[0]:6s} {v[1]:9s} {len(st):5d} "
+                      f"{sm:9.1f} {sp:9.1f} {qm:9.1f} {qp_:9.1f} "
+                      f"{sm / qm:9.2f} {sp / qp_:9.2f} "
+                      f"{np.median(st - so):10.1f} "
+                      f"{np.median(o['iter']):8.0f} {fails[v]:5d}",
+                      flush=True)
+        print()
+    print(f"step bench: {time.perf_counter() - t_start:.0f} s; load "
+          f"{loadavg()} at end")
+    if not args.no_lockstep:
+        here = Path(__file__).resolve().parent
+        lock = here / "bench_lockstep.py"
+        if lock.is_file():
+            sys.path.insert(0, str(here))
+            import bench_lockstep
+            print()
+            bench_lockstep.main(["--repeat", str(args.lockstep_repeat)])
+        else:
+            print("lockstep: benchmarks/bench_lockstep.py not found")
     return 0
 
 
