@@ -50,6 +50,9 @@ class ConstraintRows:
     pos_lower: np.ndarray | None = None     # (N,)
     pos_upper: np.ndarray | None = None     # (N,)
     info: Any = None                        # the mode's own diagnostics
+    #: the rows without ``G`` (for the sparse QP): the linearization's
+    #: segments; ``pos_lower``/``pos_upper`` then bound ``G (U - U_bar)``
+    pos_ltv: Any = None
 
 
 class PaperMode:
@@ -72,6 +75,16 @@ class NoneMode(PaperMode):
     """The unconstrained baseline: motor limits only."""
 
     name = "none"
+
+    def __init__(self, ctrl, robot, predictor=None):
+        super().__init__(ctrl, robot, predictor)
+        # the same every step (as compute_bounds('none', ...) gives them)
+        self._rows = ConstraintRows(bounds=compute_bounds(
+            self.name, None, None, None, ctrl.d_min, ctrl.d_max, ctrl.ts,
+            ctrl.horizon, robot.v_max, robot.omega_max))
+
+    def rows(self, s: StepInputs) -> ConstraintRows:
+        return self._rows
 
 
 def make_mode(name: str, ctrl, robot, predictor):

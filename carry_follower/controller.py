@@ -100,11 +100,33 @@ class StepResult:
         }
 
 
+#: With ``qp_form: auto``, OSQP takes the sparse form from this horizon on
+#: (``benchmarks/bench_step.py``: below it the condensed form is faster).
+SPARSE_FROM_HORIZON = 20
+
+
+def qp_form(solver: str, form: str, horizon: int) -> str:
+    """The QP form ``auto`` stands for: condensed for DAQP (a dense
+    solver), for OSQP sparse from :data:`SPARSE_FROM_HORIZON` on."""
+    if form != "auto":
+        if form == "sparse" and solver != "osqp":
+            raise ValueError(f"controller.qp_form = 'sparse' and "
+                             f"controller.solver = {solver!r}: the sparse "
+                             f"form needs osqp")
+        return form
+    if solver == "osqp" and horizon >= SPARSE_FROM_HORIZON:
+        return "sparse"
+    return "condensed"
+
+
 def _as_vec(name: str, value, n: int) -> np.ndarray:
-    a = np.asarray(value, dtype=float).reshape(-1)
+    a = np.asarray(value, dtype=float)
     if a.shape != (n,):
-        raise ValueError(f"{name}: expected {n} values, got {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
+        a = a.reshape(-1)
+        if a.shape != (n,):
+            raise ValueError(f"{name}: expected {n} values, got "
+                             f"{a.shape[0]}")
+    if (a - a).any():   # inf - inf and NaN - NaN are NaN (truthy), else 0
         raise ValueError(f"{name}: non-finite value in {a.tolist()}")
     return a
 
@@ -124,12 +146,15 @@ class FollowerController:
                               self.predictor)
         steps = (np.repeat(np.arange(h), ctrl.band_points)
                  if self.mode.position_rows else None)
+        self.qp_form = qp_form(ctrl.solver, ctrl.qp_form, h)
+        if self.mode.position_rows:
+            self.mode.dense = self.qp_form == "condensed"
         self.qp = RhcQp(
             self.ad, self.bd, h, (ctrl.q_v, ctrl.q_omega),
             (ctrl.r_right, ctrl.r_left), robot.torque_min, robot.torque_max,
             ctrl.slack_weight_l1, ctrl.slack_weight_l2, ctrl.eps_abs,
             ctrl.eps_rel, ctrl.max_iter, ctrl.polish, pos_row_steps=steps,
-            solver=ctrl.solver)
+            solver=ctrl.solver, form=self.qp_form, predictor=self.predictor)
         self._plan: np.ndarray | None = None  # last good torque sequence
         # Disturbance observer: w is a constant acceleration on [v, omega];
         # over one step it adds phi(a, T_s) w to z (like a torque would).
@@ -146,6 +171,7 @@ class FollowerController:
         self._w_max = np.array([2.0 * tmax * self.model.b1,
                                 2.0 * tmax * self.model.b2])
         self.disturbance = np.zeros(2)
+        self._zref = np.empty((h, 2))   # the reference over the horizon
         self._last_applied: tuple | None = None  # (z, u) of the last step
         #: Tightening of the band on both sides [m] (from the configured
         #: input noise and delay); 0 leaves the band as configured.
@@ -197,7 +223,8 @@ class FollowerController:
         w_meas = resid / self._w_gain
         w = self.disturbance + self.ctrl.observer_gain * (
             w_meas - self.disturbance)
-        self.disturbance = np.clip(w, -self._w_max, self._w_max)
+        self.disturbance = np.minimum(np.maximum(w, -self._w_max),
+                                      self._w_max)
 
     def _nominal_plan(self, ft: np.ndarray) -> np.ndarray:
         """The previous plan shifted one step (its last input held); without
@@ -206,6 +233,8 @@ class FollowerController:
         r = self.robot
         if self._plan is not None and self._plan.shape[0] > 1:
             plan = self._plan[1:]
+            if plan.shape[0] == h - 1:
+                return np.concatenate((plan.reshape(-1), plan[-1]))
             pad = np.repeat(plan[-1:], h - plan.shape[0], axis=0)
             return np.vstack([plan, pad]).reshape(-1)
         hold = np.linalg.solve(self.bd, (np.eye(2) - self.ad) @ ft
@@ -242,10 +271,12 @@ class FollowerController:
                        else None),
             disturbance=w))
         bounds = rows.bounds
-        zref = np.tile([ref.v, ref.omega], (h, 1))
+        zref = self._zref
+        zref[:, 0] = ref.v
+        zref[:, 1] = ref.omega
         sol: QpSolution = self.qp.solve(
             ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,
-            rows.pos_lower, rows.pos_upper, free=free)
+            rows.pos_lower, rows.pos_upper, free=free, pos_ltv=rows.pos_ltv)
         if sol.success:
             torque = sol.u[0]
             source = "qp"
@@ -261,9 +292,9 @@ class FollowerController:
             self._plan = None
             source = "brake"
         # OSQP meets bounds to its tolerance only: project onto the limits.
-        torque = np.clip(np.asarray(torque, float), r.torque_min,
-                         r.torque_max)
-        if not np.all(np.isfinite(torque)):  # defensive: never publish NaN
+        torque = np.minimum(np.maximum(np.asarray(torque, float),
+                                       r.torque_min), r.torque_max)
+        if (torque - torque).any():  # defensive: never publish NaN
             torque = np.zeros(2)
             source = "brake"
         distance = math.hypot(lp[0] - fp[0], lp[1] - fp[1])

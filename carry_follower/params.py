@@ -27,6 +27,7 @@ import yaml
 CONSTRAINT_MODES = ("paper", "none", "predictive")
 REFERENCE_MODES = ("paper", "feedforward")
 SOLVERS = ("osqp", "daqp")
+QP_FORMS = ("auto", "condensed", "sparse")
 
 
 class ParameterError(ValueError):
@@ -242,6 +243,11 @@ class ControllerParams(_Group):
     solver: str = field(default="daqp", metadata=_p(
         "QP solver: 'osqp' (ADMM, sparse) or 'daqp' (dense dual "
         "active-set); both solve the same problem", choices=SOLVERS))
+    qp_form: str = field(default="auto", metadata=_p(
+        "QP formulation: 'condensed' (torques only, dense), 'sparse' "
+        "(velocities and positions as variables: cost linear in H_p; osqp "
+        "only) or 'auto' (condensed for daqp; for osqp, sparse from "
+        "H_p >= 20)", choices=QP_FORMS))
     # -- the predictive band (constraint_mode 'predictive') ------------------
     band_points: int = field(default=2, metadata=_p(
         "instants per T_s at which the predicted D is constrained (the last "
@@ -449,7 +455,8 @@ def paper_faithful_overrides() -> dict[str, Any]:
     return {"controller.constraint_mode": "paper",
             "controller.reference_mode": "paper",
             "controller.disturbance_observer": False,
-            "controller.solver": "osqp"}
+            "controller.solver": "osqp",
+            "controller.qp_form": "condensed"}
 
 
 def config_dir() -> Path:

@@ -60,6 +60,7 @@ class Linearization:
     headings: np.ndarray   # (N,) heading at the instants, nominal U
     jac_x: np.ndarray      # (N, 2H) d x_n / d U
     jac_y: np.ndarray      # (N, 2H) d y_n / d U
+    lengths: np.ndarray | None = None  # (N,) segment lengths, nominal U
 
     def positions_at(self, u: np.ndarray) -> np.ndarray:
         """The linearized positions for another torque sequence ``u``."""
@@ -143,6 +144,12 @@ class HorizonPredictor:
             to_sigma[i, 2 * i] = to_sigma[i, 2 * i + 1] = 1.0
             to_delta[i, 2 * i] = 1.0
             to_delta[i, 2 * i + 1] = -1.0
+        # per-segment constants for an LTV form of the same prediction (the
+        # sparse QP, ``qp.py``): segment s = j p + m of step j
+        self.seg_v, self.seg_u = seg_v, seg_u
+        self.ang_w_mid, self.ang_u_mid = ang_w_mid, ang_u_mid
+        self.ang_w_end, self.ang_u_end = ang_w_end, ang_u_end
+        self.b1, self.b2 = b1, b2
         self._len_z, self._len_w = len_z, len_w
         self._len_u = len_s @ to_sigma       # (N, 2H)
         self._th_z, self._th_w = th_z, th_w
@@ -157,24 +164,33 @@ class HorizonPredictor:
                  + self._th_w * w[1])
         return lengths, heads
 
-    def linearize(self, pose, z0, u_nominal, w=(0.0, 0.0)) -> Linearization:
-        """Positions and their Jacobians about ``u_nominal`` (2H,)."""
+    def linearize(self, pose, z0, u_nominal, w=(0.0, 0.0),
+                  jacobians: bool = True) -> Linearization:
+        """Positions and their Jacobians about ``u_nominal`` (2H,).
+
+        ``jacobians=False`` leaves ``jac_x``/``jac_y`` out (``None``): the
+        sparse QP builds the same linearization from ``lengths`` and the
+        headings, segment by segment."""
         pose = np.asarray(pose, float)
         z0 = np.asarray(z0, float)
         w = np.asarray(w, float)
         un = np.asarray(u_nominal, float).reshape(-1)
         lengths, heads = self._lengths_headings(pose, z0, un, w)
         c, s = np.cos(heads), np.sin(heads)
+        lc, ls = lengths * c, lengths * s
         pos = np.empty((self.n, 2))
-        pos[:, 0] = pose[0] + np.cumsum(lengths * c)
-        pos[:, 1] = pose[1] + np.cumsum(lengths * s)
-        jx = np.cumsum(c[:, None] * self._len_u
-                       - (lengths * s)[:, None] * self._th_u, axis=0)
-        jy = np.cumsum(s[:, None] * self._len_u
-                       + (lengths * c)[:, None] * self._th_u, axis=0)
-        # heading at the segment ends: the mid heading plus the second half
+        pos[:, 0] = pose[0] + np.cumsum(lc)
+        pos[:, 1] = pose[1] + np.cumsum(ls)
+        jx = jy = None
+        if jacobians:
+            # both at once: [c; s] len_u - [l s; -l c] th_u, summed over s
+            j2 = np.cumsum(np.stack((c, s))[:, :, None] * self._len_u
+                           - np.stack((ls, -lc))[:, :, None] * self._th_u,
+                           axis=1)
+            jx, jy = j2[0], j2[1]
         return Linearization(times=self.times, u_nominal=un, positions=pos,
-                             headings=heads, jac_x=jx, jac_y=jy)
+                             headings=heads, jac_x=jx, jac_y=jy,
+                             lengths=lengths)
 
     def positions(self, pose, z0, u, w=(0.0, 0.0)) -> np.ndarray:
         """The (nonlinear) predicted positions for torques ``u``."""

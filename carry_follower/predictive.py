@@ -72,23 +72,28 @@ class PredictiveMode:
         self._motor = motor_bounds(robot.v_max, robot.omega_max,
                                    ctrl.horizon)
 
+    #: ``True``: the rows as ``G U`` (condensed QP); ``False``: as
+    #: :class:`LtvRows` for the sparse QP, without forming ``G``.
+    dense = True
+
     def rows(self, s: StepInputs) -> ConstraintRows:
         c = self.ctrl
+        dense = self.dense
         lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
-                                       s.u_nominal, s.disturbance)
+                                       s.u_nominal, s.disturbance,
+                                       jacobians=dense)
         lead = leader_arc(s.leader_pose, s.leader_twist, lin.times)
         rel = lin.positions - lead
         dist = np.hypot(rel[:, 0], rel[:, 1])
-        nu = np.empty_like(rel)
         ok = dist > 1e-9
-        nu[ok] = rel[ok] / dist[ok, None]
-        if not np.all(ok):
+        if ok.all():
+            nu = rel / dist[:, None]
+        else:
+            nu = np.empty_like(rel)
+            nu[ok] = rel[ok] / dist[ok, None]
             # on top of the leader: push back along the follower's heading
             th = float(s.follower_pose[2])
             nu[~ok] = (-math.cos(th), -math.sin(th))
-        g = nu[:, :1] * lin.jac_x + nu[:, 1:] * lin.jac_y
-        # nu . (p - l) ~ g U + const
-        const = np.einsum("ij,ij->i", nu, rel) - g @ lin.u_nominal
         d0 = math.hypot(s.follower_pose[0] - s.leader_pose[0],
                         s.follower_pose[1] - s.leader_pose[1])
         a = s.d_min + c.band_geometric_margin
@@ -99,6 +104,31 @@ class PredictiveMode:
         info = PredictiveInfo(times=lin.times, leader=lead,
                               follower_nominal=lin.positions, normals=nu,
                               lower=lower, upper=upper, linearization=lin)
+        nu_rel = np.einsum("ij,ij->i", nu, rel)
+        if not dense:
+            # nu . (p - l) ~ nu . rel + nu . J (U - U_bar)
+            return ConstraintRows(
+                bounds=self._motor, pos_lower=lower - nu_rel,
+                pos_upper=upper - nu_rel, info=info,
+                pos_ltv=LtvRows(normals=nu, lengths=lin.lengths,
+                                headings=lin.headings,
+                                u_nominal=lin.u_nominal))
+        g = nu[:, :1] * lin.jac_x + nu[:, 1:] * lin.jac_y
+        # nu . (p - l) ~ g U + const
+        const = nu_rel - g @ lin.u_nominal
         return ConstraintRows(bounds=self._motor, pos_matrix=g,
                               pos_lower=lower - const,
                               pos_upper=upper - const, info=info)
+
+
+@dataclass(frozen=True)
+class LtvRows:
+    """The position rows as the linearization's segments: row ``n`` is
+    ``normals[n] . dp_n`` with ``dp`` the position change from the nominal
+    plan, ``dp_n = sum_{s <= n} [cos th_s, sin th_s] dl_s + l_s [-sin th_s,
+    cos th_s] dth_s`` (``prediction.py``)."""
+
+    normals: np.ndarray     # (N, 2)
+    lengths: np.ndarray     # (N,) nominal segment lengths
+    headings: np.ndarray    # (N,) nominal mid-segment headings
+    u_nominal: np.ndarray   # (2H,)

@@ -41,6 +41,7 @@
       max_iter: 4000
       polish: true
       solver: daqp            # osqp | daqp (same problem; see README)
+      qp_form: auto           # auto | condensed | sparse (osqp only)
       band_points: 2          # constraint instants per T_s
       band_decay: 0.4         # barrier decay gamma per T_s
       band_geometric_margin: 0.002   # m

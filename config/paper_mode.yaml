@@ -10,3 +10,4 @@
       reference_mode: paper
       disturbance_observer: false
       solver: osqp
+      qp_form: condensed

@@ -280,3 +280,85 @@ def test_daqp_and_osqp_give_the_same_torques(name, mode):
         assert tr.summary()["solver_failures"] == 0
         torques[solver] = np.asarray(tr.torque)
     assert np.max(np.abs(torques["osqp"] - torques["daqp"])) <= 1e-6
+
+
+# -- QP forms ------------------------------------------------------------------
+
+def _controllers(**over):
+    out = {}
+    for form in ("condensed", "sparse"):
+        cfg = load_config(overrides={"controller.solver": "osqp",
+                                     "controller.qp_form": form,
+                                     **{f"controller.{k}": v
+                                        for k, v in over.items()}})
+        out[form] = FollowerController.from_config(cfg)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sparse_ltv_rows_equal_the_condensed_rows(seed):
+    """The sparse form's LTV position states are the same linearization as
+    the condensed form's G: same torques, plans, velocities and position
+    slack, step after step (warm starts, nominal plans, observer), on the
+    states of a closed-loop random drive, tight band, several horizons."""
+    rng = np.random.default_rng(seed)
+    h = int(rng.choice([1, 3, 10, 17]))
+    over = dict(horizon=h, band_points=int(rng.integers(1, 4)), d_min=0.45,
+                d_max=0.55)
+    ctl = _controllers(**over)
+    cfg = load_config(overrides={f"controller.{k}": v
+                                 for k, v in over.items()})
+    tr = simulate(cfg, random_drive(seed), duration=3.0)
+    states = list(zip(tr.leader_pose, tr.leader_twist, tr.follower_pose,
+                      tr.follower_twist))
+    compared = 0
+    for lp, lt, fp, ft in states:
+        a = ctl["condensed"].step(lp, lt, fp, ft)
+        b = ctl["sparse"].step(lp, lt, fp, ft)
+        if not (a.success and b.success):
+            # OSQP hit its iteration limit (ADMM: the two forms converge
+            # differently); the fallbacks then make the histories differ
+            break
+        assert_allclose(b.torque, a.torque, atol=1e-6)
+        assert_allclose(b.u_pred, a.u_pred, atol=1e-6)
+        assert_allclose(b.z_pred, a.z_pred, atol=1e-6)
+        assert_allclose(b.slack_pos, a.slack_pos, atol=1e-6)
+        compared += 1
+    assert len(states) == 60 and compared >= 20
+
+
+def test_qp_form_auto_and_refusals():
+    from carry_follower.controller import SPARSE_FROM_HORIZON, qp_form
+    assert qp_form("daqp", "auto", 80) == "condensed"
+    assert qp_form("osqp", "auto", SPARSE_FROM_HORIZON - 1) == "condensed"
+    assert qp_form("osqp", "auto", SPARSE_FROM_HORIZON) == "sparse"
+    assert qp_form("osqp", "condensed", 80) == "condensed"
+    with pytest.raises(ValueError, match="qp_form"):
+        qp_form("daqp", "sparse", 10)
+    # paper mode's settings pin the condensed form (bit-for-bit golden)
+    assert paper_faithful_overrides()["controller.qp_form"] == "condensed"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["paper", "none", "predictive"])
+@pytest.mark.parametrize("name", PAPER_SCENARIOS + HARD_SET)
+def test_sparse_and_condensed_give_the_same_torques(name, mode):
+    if (name, TIGHT) in IMPOSSIBLE and mode == "predictive":
+        # the rows fight the physics all the way; ADMM on the sparse form
+        # then needs up to 4450 iterations once (limit 4000): one fallback
+        # step, after which the runs differ.  The wide band instead:
+        band = WIDE
+    else:
+        band = TIGHT
+    over = paper_faithful_overrides() if mode == "paper" else {}
+    torques = {}
+    for form in ("condensed", "sparse"):
+        cfg = load_config(overrides={**over, "controller.solver": "osqp",
+                                     "controller.qp_form": form,
+                                     "controller.constraint_mode": mode,
+                                     "controller.d_min": band[0],
+                                     "controller.d_max": band[1]})
+        tr = simulate(cfg, load_scenario(name))
+        assert tr.summary()["solver_failures"] == 0
+        torques[form] = np.asarray(tr.torque)
+    assert np.max(np.abs(torques["condensed"] - torques["sparse"])) <= 1e-6

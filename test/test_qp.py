@@ -200,3 +200,69 @@ def test_reset_warm_start_keeps_solving():
     b = qp.solve(*args)
     assert a.success and b.success
     assert_allclose(a.u, b.u, atol=1e-4)
+
+
+# ------------------------------------------------------ sparse form (OSQP)
+
+@pytest.mark.parametrize("seed", range(12))
+def test_sparse_form_equals_condensed(seed):
+    """The sparse form (velocities as variables, dynamics as equality rows)
+    is the same problem: same torques, velocities, slack and objective,
+    with and without a free response, on feasible and contradictory
+    bounds, over a warm-started sequence."""
+    rng = np.random.default_rng(seed)
+    h = int(rng.integers(1, 25))
+    dense = _qp(h=h)
+    sparse = _qp(h=h, form="sparse")
+    for _ in range(4):
+        z0 = rng.uniform([-1.0, -3.0], [1.0, 3.0])
+        zref = rng.uniform([-1.0, -3.0], [1.0, 3.0], size=(h, 2))
+        lo = rng.uniform([-1.0, -3.0], [0.5, 1.0], size=(h, 2))
+        hi = lo + rng.uniform(-0.2, 1.5, size=(h, 2))   # some lo > hi
+        lo[rng.random((h, 2)) < 0.2] = -INF
+        hi[rng.random((h, 2)) < 0.2] = INF
+        free = None
+        if rng.random() < 0.5:
+            phi, _ = prediction_matrices(AD, BD, h)
+            free = phi @ z0 + rng.normal(0.0, 0.05, 2 * h)
+        a = dense.solve(z0, zref, lo, hi, free=free)
+        b = sparse.solve(z0, zref, lo, hi, free=free)
+        assert a.success and b.success, (a.status, b.status)
+        assert_allclose(b.u, a.u, atol=1e-6)
+        assert_allclose(b.z, a.z, atol=1e-6)
+        assert_allclose(b.slack, a.slack, atol=1e-6)
+        assert_allclose(b.objective, a.objective, rtol=1e-6, atol=1e-6)
+
+
+def test_sparse_form_grows_linearly():
+    """Entries of the constraint matrix: the condensed form has the dense
+    Gamma (~H^2), the sparse one a fixed number per step (~H)."""
+    nnz = {h: (_qp(h=h)._a.nnz, _qp(h=h, form="sparse")._a.nnz)
+           for h in (10, 20, 40)}
+    assert nnz[40][1] - nnz[20][1] == 2 * (nnz[20][1] - nnz[10][1])
+    assert nnz[40][0] - nnz[20][0] > 3 * (nnz[20][0] - nnz[10][0])
+
+
+@pytest.mark.parametrize("bad", ["z0", "zref", "lower", "upper"])
+def test_sparse_form_rejects_non_finite_input(bad):
+    qp, fresh = _qp(form="sparse"), _qp(form="sparse")
+    good = dict(z0=np.array([0.1, -0.1]), zref=_full(0.4, 0.3),
+                lower=_full(-1.0, -3.0), upper=_full(1.0, 3.0))
+    qp.solve(**good)
+    broken = dict(good)
+    arr = np.array(broken[bad], dtype=float)
+    arr.flat[0] = math.nan
+    broken[bad] = arr
+    with pytest.raises(ValueError):
+        qp.solve(**broken)
+    after = qp.solve(**good)
+    ref = fresh.solve(**good)
+    assert after.success and ref.success
+    assert_allclose(after.u, ref.u, atol=1e-5)
+
+
+def test_sparse_form_needs_osqp():
+    with pytest.raises(ValueError, match="osqp"):
+        _qp(form="sparse", solver="daqp")
+    with pytest.raises(ValueError, match="form"):
+        _qp(form="banded")
