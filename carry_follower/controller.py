@@ -119,16 +119,33 @@ def qp_form(solver: str, form: str, horizon: int) -> str:
     return "condensed"
 
 
-def _as_vec(name: str, value, n: int) -> np.ndarray:
+def _as_vec(name: str, value, n: int, check_finite: bool = True
+            ) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.shape != (n,):
         a = a.reshape(-1)
         if a.shape != (n,):
             raise ValueError(f"{name}: expected {n} values, got "
                              f"{a.shape[0]}")
-    if (a - a).any():   # inf - inf and NaN - NaN are NaN (truthy), else 0
+    if check_finite and not np.isfinite(a).all():
         raise ValueError(f"{name}: non-finite value in {a.tolist()}")
     return a
+
+
+_STATE_NAMES = (("leader_pose", 3), ("leader_twist", 2),
+                ("follower_pose", 3), ("follower_twist", 2))
+
+
+def _as_state(values) -> tuple[np.ndarray, ...]:
+    """The four step inputs as float vectors, shapes and finiteness
+    checked (one finiteness test for all; the message names the first
+    offending input)."""
+    out = tuple(_as_vec(name, v, n, False)
+                for (name, n), v in zip(_STATE_NAMES, values))
+    if not np.isfinite(np.concatenate(out)).all():
+        for (name, n), a in zip(_STATE_NAMES, out):
+            _as_vec(name, a, n)
+    return out
 
 
 class FollowerController:
@@ -245,10 +262,8 @@ class FollowerController:
              follower_twist) -> StepResult:
         """One sample: poses ``[x, y, theta]``, twists ``[v, omega]``."""
         t0 = time.perf_counter()
-        lp = _as_vec("leader_pose", leader_pose, 3)
-        lt = _as_vec("leader_twist", leader_twist, 2)
-        fp = _as_vec("follower_pose", follower_pose, 3)
-        ft = _as_vec("follower_twist", follower_twist, 2)
+        lp, lt, fp, ft = _as_state((leader_pose, leader_twist,
+                                    follower_pose, follower_twist))
         c, r = self.ctrl, self.robot
         h = c.horizon
         if c.reference_mode == "feedforward":
@@ -294,7 +309,7 @@ class FollowerController:
         # OSQP meets bounds to its tolerance only: project onto the limits.
         torque = np.minimum(np.maximum(np.asarray(torque, float),
                                        r.torque_min), r.torque_max)
-        if (torque - torque).any():  # defensive: never publish NaN
+        if not np.isfinite(torque).all():  # defensive: never publish NaN
             torque = np.zeros(2)
             source = "brake"
         distance = math.hypot(lp[0] - fp[0], lp[1] - fp[1])

@@ -176,17 +176,21 @@ class HorizonPredictor:
         w = np.asarray(w, float)
         un = np.asarray(u_nominal, float).reshape(-1)
         lengths, heads = self._lengths_headings(pose, z0, un, w)
-        c, s = np.cos(heads), np.sin(heads)
-        lc, ls = lengths * c, lengths * s
+        cs = np.empty((2, self.n))
+        np.cos(heads, out=cs[0])
+        np.sin(heads, out=cs[1])
+        lcs = lengths * cs                   # [l cos th, l sin th]
         pos = np.empty((self.n, 2))
-        pos[:, 0] = pose[0] + np.cumsum(lc)
-        pos[:, 1] = pose[1] + np.cumsum(ls)
+        pos[:, 0] = pose[0] + np.cumsum(lcs[0])
+        pos[:, 1] = pose[1] + np.cumsum(lcs[1])
         jx = jy = None
         if jacobians:
             # both at once: [c; s] len_u - [l s; -l c] th_u, summed over s
-            j2 = np.cumsum(np.stack((c, s))[:, :, None] * self._len_u
-                           - np.stack((ls, -lc))[:, :, None] * self._th_u,
-                           axis=1)
+            lsm = np.empty((2, self.n))
+            lsm[0] = lcs[1]
+            np.negative(lcs[0], out=lsm[1])
+            j2 = np.cumsum(cs[:, :, None] * self._len_u
+                           - lsm[:, :, None] * self._th_u, axis=1)
             jx, jy = j2[0], j2[1]
         return Linearization(times=self.times, u_nominal=un, positions=pos,
                              headings=heads, jac_x=jx, jac_y=jy,
@@ -205,13 +209,18 @@ class HorizonPredictor:
 def leader_arc(pose, twist, times) -> np.ndarray:
     """Leader positions ``(N, 2)`` at ``times`` after now, holding its twist
     (the exact unicycle arc for constant ``(v, omega)``)."""
-    x, y, th = (float(a) for a in pose)
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     v, w = float(twist[0]), float(twist[1])
     t = np.asarray(times, float)
+    out = np.empty((t.shape[0], 2))
     if abs(w) < 1e-9:
         ang = th + 0.5 * w * t
-        return np.stack([x + v * t * np.cos(ang), y + v * t * np.sin(ang)],
-                        axis=1)
+        vt = v * t
+        out[:, 0] = x + vt * np.cos(ang)
+        out[:, 1] = y + vt * np.sin(ang)
+        return out
     th1 = th + w * t
-    return np.stack([x + v / w * (np.sin(th1) - math.sin(th)),
-                     y - v / w * (np.cos(th1) - math.cos(th))], axis=1)
+    r = v / w
+    out[:, 0] = x + r * (np.sin(th1) - math.sin(th))
+    out[:, 1] = y - r * (np.cos(th1) - math.cos(th))
+    return out
