@@ -15,8 +15,9 @@ The step minus the solve is the Python around it (reference, constraint
 rows, QP vectors, checks, result).
 
 Every variant of one (mode, H_p) replays the same states, interleaved pass
-by pass, so a change in the machine's load hits them alike.  Fewer passes at
-large H_p keep the run short.  At the end, the lockstep real-time factor
+by pass, so a change in the machine's load hits them alike.  Fewer passes
+(and at H_p = 40 and 80 only the first part of the drive) keep the run
+short.  At the end, the lockstep real-time factor
 with and without recording (``bench_lockstep.py``), unless ``--no-lockstep``.
 
 Prints figures, asserts nothing (timing is no pass/fail test)::
@@ -89,9 +90,9 @@ def config_for(mode: str, horizon: int, solver: str, form: str | None,
     return load_config(overrides=over)
 
 
-def collect_states(cfg, scenario_name: str):
+def collect_states(cfg, scenario_name: str, duration=None):
     """The controller inputs of a closed-loop run, as float arrays."""
-    trace = simulate(cfg, load_scenario(scenario_name))
+    trace = simulate(cfg, load_scenario(scenario_name), duration=duration)
     return [tuple(np.asarray(x, float) for x in s) for s in zip(
         trace.leader_pose, trace.leader_twist, trace.follower_pose,
         trace.follower_twist)]
@@ -117,6 +118,13 @@ def one_pass(cfg, states, out=None):
 
 def passes_for(h: int, base: int) -> int:
     return max(1, base if h <= 10 else base // 2 if h <= 20 else 1)
+
+
+def duration_for(h: int):
+    """The whole drive up to H_p = 20; the first 8 s at 40, the first 5 s
+    at 80 (the first straight and corner), where one step of the condensed
+    OSQP form takes tens of milliseconds."""
+    return None if h <= 20 else 8.0 if h <= 40 else 5.0
 
 
 def main(argv=None) -> int:
@@ -165,15 +173,17 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     for mode in args.modes:
         for h in args.horizons:
-            s0, f0 = var[-1] if ("daqp", "condensed") not in var \
-                else ("daqp", "condensed")
-            states = collect_states(
-                config_for(mode, h, s0, f0, args.band), args.scenario)
+            # the states come from one closed-loop run with the fastest
+            # variant (the others give the same torques to 1e-6)
+            s0, f0 = ("daqp", "condensed") if h <= 20 else ("osqp",
+                                                            "sparse")
+            states = collect_states(config_for(mode, h, s0, f0, args.band),
+                                    args.scenario, duration_for(h))
             cfgs = {v: config_for(mode, h, *v, args.band) for v in var}
             out = {v: {"step": [], "solve": [], "iter": []} for v in var}
             fails = {v: 0 for v in var}
-            for v in var:
-                one_pass(cfgs[v], states)  # warm-up: caches, allocator
+            for v in var:  # warm-up: caches, allocator
+                one_pass(cfgs[v], states[:40])
             gc_was = gc.isenabled()
             gc.disable()
             try:
