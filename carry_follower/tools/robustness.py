@@ -71,8 +71,7 @@ def cases() -> dict[str, tuple[dict | None, dict]]:
 
 
 def default_scenarios() -> list[str]:
-    return list(getattr(sc, "PAPER_SCENARIOS", ("straight", "circle"))) \
-        + list(getattr(sc, "HARD_SET", ()))
+    return list(sc.PAPER_SCENARIOS) + list(sc.HARD_SET)
 
 
 def run_case(job: tuple) -> dict:
