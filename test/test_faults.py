@@ -204,3 +204,12 @@ def test_delivery_queue_orders_by_time_then_send_order():
     q.push([(10, "c")])
     assert q.pop_due(15) == [(10, "b"), (10, "c")]
     assert q.next_due() == 20 and len(q) == 1
+
+
+def test_shipped_example_specs_are_valid():
+    from pathlib import Path
+    files = sorted((Path(__file__).parent.parent / "config" / "faults")
+                   .glob("*.yaml"))
+    assert len(files) >= 2
+    for f in files:
+        assert load_faults(f).active, f
