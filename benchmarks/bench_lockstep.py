@@ -2,8 +2,8 @@
 lockstep`` with and without recording, in one run.
 
 Each variant runs the real CLI in a fresh interpreter; the figure is the
-wall time of the drive itself as ``run_scenario`` prints it (node set-up
-and interpreter start excluded).  The variants are interleaved, ``--repeat``
+wall time (and process CPU time) of the drive itself as ``run_scenario``
+prints it (node set-up and interpreter start excluded).  The variants are interleaved, ``--repeat``
 rounds, so a change in the machine's load hits all of them alike; the
 median and the best round are printed, with the load average.
 
@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 LINE = re.compile(r"lockstep: (\d+) steps, ([0-9.]+) s simulated in "
-                  r"([0-9.]+) s wall")
+                  r"([0-9.]+) s wall, ([0-9.]+) s CPU")
 
 VARIANTS = [
     ("recording, sub-step states (default)", ["--record"], []),
@@ -34,7 +34,7 @@ VARIANTS = [
 
 
 def run_once(scenario: str, record: bool, extra: list[str], work: Path,
-             domain: int) -> tuple[float, float]:
+             domain: int) -> tuple[float, float, float]:
     cmd = [sys.executable, "-m", "carry_follower.tools.run_scenario",
            "--mode", "lockstep", "--scenario", scenario, "--quiet", *extra]
     if record:
@@ -48,7 +48,7 @@ def run_once(scenario: str, record: bool, extra: list[str], work: Path,
     if out.returncode != 0 or m is None:
         raise RuntimeError(f"{' '.join(cmd)} failed ({out.returncode}):\n"
                            f"{out.stderr[-2000:]}")
-    return float(m.group(2)), float(m.group(3))
+    return float(m.group(2)), float(m.group(3)), float(m.group(4))
 
 
 def main(argv=None) -> int:
@@ -59,25 +59,29 @@ def main(argv=None) -> int:
                     help="ROS_DOMAIN_ID of the runs")
     args = ap.parse_args(argv)
     walls: dict[str, list[float]] = {name: [] for name, _, _ in VARIANTS}
+    cpus: dict[str, list[float]] = {name: [] for name, _, _ in VARIANTS}
     sim_s = 0.0
     load0 = Path("/proc/loadavg").read_text().split()[:3]
     with tempfile.TemporaryDirectory(prefix="bench_lockstep_") as tmp:
         for _ in range(args.repeat):
             for name, rec, extra in VARIANTS:
-                sim_s, wall = run_once(args.scenario, bool(rec), extra,
-                                       Path(tmp), args.domain)
+                sim_s, wall, cpu = run_once(args.scenario, bool(rec), extra,
+                                            Path(tmp), args.domain)
                 walls[name].append(wall)
+                cpus[name].append(cpu)
     load1 = Path("/proc/loadavg").read_text().split()[:3]
     print(f"lockstep {args.scenario}: {sim_s:.1f} s simulated, "
           f"{args.repeat} rounds; load average {' '.join(load0)} -> "
           f"{' '.join(load1)}")
+    print("RTF = simulated / wall time; CPU = the run's process time "
+          "(what an unloaded machine's wall time would be)")
     print(f"{'variant':40s} {'wall med':>9s} {'wall min':>9s} "
-          f"{'RTF med':>8s} {'RTF max':>8s}")
+          f"{'RTF med':>8s} {'RTF max':>8s} {'CPU med':>8s} {'sim/CPU':>8s}")
     for name, _, _ in VARIANTS:
-        w = walls[name]
-        med, best = statistics.median(w), min(w)
+        w, c = walls[name], cpus[name]
+        med, best, cmed = statistics.median(w), min(w), statistics.median(c)
         print(f"{name:40s} {med:8.3f}s {best:8.3f}s {sim_s / med:7.1f}x "
-              f"{sim_s / best:7.1f}x")
+              f"{sim_s / best:7.1f}x {cmed:7.3f}s {sim_s / cmed:7.1f}x")
     return 0
 
 

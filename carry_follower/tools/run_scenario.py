@@ -202,8 +202,19 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
     from ..ros.lockstep import LockstepRunner, StageTimeout
 
     ctx = Context()
-    rclpy.init(context=ctx, signal_handler_options=(
-        rclpy.signals.SignalHandlerOptions.NO))
+    # Every node of a lockstep run lives in this process: discovery OFF
+    # keeps other ROS processes on the machine (another run on the same
+    # domain) from injecting messages into a deterministic run.
+    saved_range = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
+    try:
+        rclpy.init(context=ctx, signal_handler_options=(
+            rclpy.signals.SignalHandlerOptions.NO))
+    finally:
+        if saved_range is None:
+            del os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+        else:
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = saved_range
     runner = None
     collector = None
     recorder = None
@@ -248,14 +259,17 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
               f" s simulated", file=sys.stderr)
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.process_time()
         n = runner.run(args.duration)
         wall = time.monotonic() - t0
+        cpu = time.process_time() - c0
         runner.spin_until(lambda: collector.status_count >= n + 1, 5.0)
         sim_s = n * cfg.controller.ts
+        # CPU time beside wall time: on a shared machine it is the figure
+        # that does not depend on the others' load.
         print(f"lockstep: {n} steps, {sim_s:.2f} s simulated in "
-              f"{wall:.3f} s wall ({sim_s / wall:.1f}x real time)",
-              file=sys.stderr)
+              f"{wall:.3f} s wall, {cpu:.3f} s CPU "
+              f"({sim_s / wall:.1f}x real time)", file=sys.stderr)
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: shutting down", file=sys.stderr)
