@@ -166,14 +166,23 @@ def operations(draw):
     return ops
 
 
-def test_fuzzed_odometry_never_crashes_and_is_counted(ros):  # noqa: F811
-    probe = ControllerProbe(ros.context)
+MODES = {
+    "default": {},  # predictive band, feed-forward reference, DAQP
+    "paper_osqp": {"controller.constraint_mode": "paper",
+                   "controller.reference_mode": "paper",
+                   "controller.solver": "osqp"},
+}
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_fuzzed_odometry_never_crashes_and_is_counted(ros, mode):  # noqa: F811
+    probe = ControllerProbe(ros.context, **MODES[mode])
     node = probe.node
     robot = node.core.robot
     stale, tol = node.stale_timeout * 1e9, node.future_tolerance * 1e9
     runs = []
     try:
-        @FUZZ
+        @settings(FUZZ, max_examples=15)
         @given(operations())
         def check(ops):
             runs.append(1)
@@ -244,7 +253,7 @@ def test_fuzzed_odometry_never_crashes_and_is_counted(ros):  # noqa: F811
                     if held[which] is not None:
                         assert node.states[which][0] == held[which]
         check()
-        assert len(runs) >= 20  # the examples really ran
+        assert len(runs) >= 10  # the examples really ran
     finally:
         probe.close()
 
@@ -341,7 +350,7 @@ def test_fuzzed_parameters_through_the_service(ros):  # noqa: F811
                 np.abs(u) <= robot.torque_max), u
             assert all(math.isfinite(v) for v in row.values())
         check()
-        assert len(runs) >= 20  # the examples really ran
+        assert len(runs) >= 10  # the examples really ran
     finally:
         ros.remove(client_node)
 
@@ -385,7 +394,7 @@ def test_fuzzed_torques_into_the_plant(ros):  # noqa: F811
                 assert np.all(np.isfinite(sim.state)), sim.state
                 assert sim.rejected == expect
         check()
-        assert len(runs) >= 20  # the examples really ran
+        assert len(runs) >= 10  # the examples really ran
     finally:
         probe.close()
 

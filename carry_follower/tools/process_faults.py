@@ -288,16 +288,20 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         t_in = None
         if qp is not None:
             fig.restart_first_qp_s = (qp[0] - t_restart) * 1e-9
+            # The roll: from the kill until the follower stands, or until
+            # the restart (the new controller's torques may reach the plant
+            # before its status reaches this process).
             k0 = bisect.bisect_left(w.foll_t, t_kill)
-            k1 = bisect.bisect_left(w.foll_t, qp[1])
+            k1 = bisect.bisect_left(w.foll_t, t_restart)
+            still = next((k for k in range(k0, k1)
+                          if abs(w.foll_v[k]) < 0.01), None)
+            if still is not None:
+                fig.rolled_s = (w.foll_t[still] - t_kill) * 1e-9
+                k1 = still + 1
             path = w.foll_xy[k0:k1]
             if len(path) > 1:
                 fig.rolled_m = sum(math.dist(a, b)
                                    for a, b in zip(path, path[1:]))
-                still = next((w.foll_t[k] for k in range(k0, k1)
-                              if abs(w.foll_v[k]) < 0.01), None)
-                if still is not None:
-                    fig.rolled_s = (still - t_kill) * 1e-9
             outage = w.distance_series(t_kill, qp[1])
             if outage:
                 fig.d_max_outage_m = max(d for _, d in outage)
