@@ -12,8 +12,8 @@ moment the Twist source is enabled, straight scenario):
 1. at 1.5 s: SIGKILL ``follower_controller``.  Measured: when the plant's
    applied effort (``follower/joint_states``) becomes zero, from the last
    torque command seen and from the kill; how far the follower rolls from
-   the kill until the new controller's first torque, and when it stands
-   (|v| < 0.01 m/s).
+   the kill until it stands (|v| < 0.01 m/s) or the plant applies a torque
+   again, and when it stands.
 2. at 2.5 s: start a new ``follower_controller`` with the same arguments.
    Measured: the time to its first status record and to its first QP
    torque (re-engaged); then the band recovered: the time from the restart
@@ -239,6 +239,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                           procs=alive()):
             raise NodeFailed("not engaged within 60 s")
         fig.engaged_after_start_s = time.monotonic() - t_start
+        t_first_engaged = time.time_ns()
         set_parameters_of(node, "twist_player", {"enabled": True}, spin)
         t_drive = time.monotonic()
 
@@ -289,10 +290,13 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         if qp is not None:
             fig.restart_first_qp_s = (qp[0] - t_restart) * 1e-9
             # The roll: from the kill until the follower stands, or until
-            # the restart (the new controller's torques may reach the plant
-            # before its status reaches this process).
+            # the plant applies a torque again (the new controller's torques
+            # may reach the plant before its status reaches this process).
+            again = next((t for t, e in w.effort
+                          if zero is not None and t > zero and e != 0.0),
+                         qp[1])
             k0 = bisect.bisect_left(w.foll_t, t_kill)
-            k1 = bisect.bisect_left(w.foll_t, t_restart)
+            k1 = bisect.bisect_left(w.foll_t, again)
             still = next((k for k in range(k0, k1)
                           if abs(w.foll_v[k]) < 0.01), None)
             if still is not None:
@@ -339,13 +343,19 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         wait_for(lambda: any(s[2] == brake_code
                              for s in w.status[n_status:]), 3.0)
         pause(0.3)
-        last_lead = w.lead_t[-1] if w.lead_t else None
+        # The newest stamp (not the last arrival: a late message from
+        # elsewhere on the domain must not move it back).
+        last_lead = max(w.lead_t) if w.lead_t else None
         brake = next((s for s in w.status[n_status:]
                       if s[2] == brake_code), None)
         fig.brake_bound_s = STALE_TIMEOUT_S + cfg.controller.ts
         if last_lead is not None:
             fig.leader_silent_before_kill_s = (t_lead_kill - last_lead) * 1e-9
-            gaps = [b - a for a, b in zip(w.lead_t, w.lead_t[1:])]
+            # Stamps of this run only (the domain may carry others' traffic,
+            # e.g. a lockstep run's simulated time).
+            mine = sorted(t for t in w.lead_t
+                          if t_first_engaged <= t <= t_lead_kill)
+            gaps = [b - a for a, b in zip(mine, mine[1:])]
             fig.leader_gap_max_s = max(gaps) * 1e-9 if gaps else math.nan
         if brake is not None and last_lead is not None:
             fig.brake_after_last_leader_s = (brake[1] - last_lead) * 1e-9
