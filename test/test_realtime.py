@@ -412,3 +412,19 @@ def test_latency_summary_from_status_records():
     assert s["cycle_latency_max_ms"] == pytest.approx(30.0)
     assert s["cycle_latency_p50_ms"] == 0.0
     assert (s["late_cycles"], s["skipped_cycles"]) == (1, 2)
+
+
+@pytest.mark.slow
+def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
+    from carry_follower.ros.processes import NodeProcess, workspace_env
+    env = workspace_env(workspace)
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    procs = [NodeProcess("twist_player", "twist_player",
+                         ["-p", "enabled:=false"], env, tmp_path, nice=n)
+             for n in (0, 7)]
+    try:
+        nices = [os.getpriority(os.PRIO_PROCESS, p.proc.pid) for p in procs]
+    finally:
+        for p in procs:
+            p.stop()
+    assert nices == [base, min(19, base + 7)]

@@ -132,9 +132,11 @@ class NodeProcess:
     """One node in its own process, output to a log file."""
 
     def __init__(self, name: str, executable: str, ros_args: list[str],
-                 env: dict, log_dir: Path, wrapper: tuple[str, ...] = ()):
+                 env: dict, log_dir: Path, wrapper: tuple[str, ...] = (),
+                 nice: int = 0):
         """``wrapper``: a command that execs the node (e.g. ``nsenter -t
-        PID -n`` to run it in another network namespace)."""
+        PID -n`` to run it in another network namespace); ``nice``: this
+        many nice levels below this process."""
         self.name = name
         self.path = resolve_executable(executable, env)
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -145,6 +147,14 @@ class NodeProcess:
         self.proc = subprocess.Popen(
             self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
             stderr=subprocess.STDOUT, start_new_session=True)
+        if nice:
+            # Lower priority for what the control loop does not wait on
+            # (raising it needs privileges; lowering never does).
+            try:
+                os.setpriority(os.PRIO_PROCESS, self.proc.pid,
+                               os.getpriority(os.PRIO_PROCESS, 0) + nice)
+            except OSError:
+                pass
 
     @property
     def alive(self) -> bool:

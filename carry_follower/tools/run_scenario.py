@@ -375,7 +375,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                 ["-p", f"output:={Path(args.record).resolve()}",
                  "-p", f"topics:=[{','.join(topics)}]",
                  "-p", f"types:=[{','.join(topics.values())}]"],
-                env, log_dir))
+                env, log_dir, nice=args.nice))
         procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
             "-p", f"initial_pose:={fmt(leader_start)}",
             "-p", f"stamped:={'true' if args.stamped else 'false'}"],
@@ -405,7 +405,13 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             procs.append(NodeProcess("twist_player", "twist_player", [
                 "-p", f"csv:={csv}", "-p", "enabled:=false",
                 "-p", f"stamped:={'true' if args.stamped else 'false'}"],
-                env, log_dir))
+                env, log_dir, nice=args.nice))
+        if args.nice:
+            # This process only watches (progress, summary).
+            try:
+                os.nice(args.nice)
+            except OSError:
+                pass
         print("realtime: waiting for the nodes to come up and connect",
               file=sys.stderr)
 
@@ -509,6 +515,10 @@ def build_parser():
     ap.add_argument("--no-dds-profile", action="store_true",
                     help="(realtime) no profile: Fast DDS and rmw defaults "
                          "from the environment")
+    ap.add_argument("--nice", type=int, default=10, metavar="N",
+                    help="(realtime) run the recorder, the Twist source and "
+                         "this process N nice levels below the simulators "
+                         "and the controller (0: all alike)")
     ap.add_argument("--startup-timeout", type=float,
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "

@@ -1,0 +1,107 @@
+#!/usr/bin/env python3
+"""The realtime latency budget, before and after the package's fixes, in
+one run.
+
+Runs ``run_scenario --mode realtime`` (straight scenario, tight band) for
+``--duration`` seconds per configuration, interleaved run by run, and
+prints the summary's timing figures with the load average around each run:
+
+* ``before``: Fast DDS and rmw defaults (``--no-dds-profile``), every node
+  on the ``SingleThreadedExecutor`` (``CARRY_FOLLOWER_EXECUTOR=single``),
+  all processes at the same priority (``--nice 0``);
+* ``after``: run_scenario's defaults (the package's DDS profile, the
+  EventsExecutor for the control loop, recorder/Twist source/watcher at
+  nice +10).
+
+Asserts nothing::
+
+    python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CONFIGS = {
+    "before": (["--no-dds-profile", "--nice", "0"],
+               {"CARRY_FOLLOWER_EXECUTOR": "single",
+                "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}),
+    "after": ([], {}),
+}
+KEYS = ("steps", "violations", "step_time_median_us", "step_time_p99_us",
+        "odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
+        "state_age_leader_p99_ms", "state_age_follower_p99_ms",
+        "cycle_latency_p50_ms", "cycle_latency_p99_ms",
+        "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
+
+
+def loadavg() -> str:
+    with open("/proc/loadavg") as fh:
+        return " ".join(fh.read().split()[:3])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--configs", default="before,after")
+    ap.add_argument("--scenario", default="straight")
+    args = ap.parse_args(argv)
+    work = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    rows = []
+    k = 0
+    for i in range(args.runs):
+        for name in args.configs.split(","):
+            extra, env_over = CONFIGS[name]
+            env = dict(os.environ)
+            env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+            env.update(env_over)
+            env["ROS_DOMAIN_ID"] = str(230 - k % 20)
+            k += 1
+            out = work / f"{name}_{i}.json"
+            l0 = loadavg()
+            res = subprocess.run(
+                [sys.executable, "-m", "carry_follower.tools.run_scenario",
+                 "--mode", "realtime", "--scenario", args.scenario,
+                 "--duration", str(args.duration), "--dmin", "0.45",
+                 "--dmax", "0.55", "--quiet", "--summary-json", str(out),
+                 *extra], env=env, cwd=ROOT, capture_output=True, text=True)
+            l1 = loadavg()
+            if res.returncode != 0 or not out.is_file():
+                print(f"{name} run {i + 1} failed ({res.returncode}):\n"
+                      f"{res.stderr[-2000:]}", file=sys.stderr)
+                continue
+            s = json.loads(out.read_text())
+            rows.append((name, i + 1, s, l0, l1))
+            print(f"{name} run {i + 1} done, loadavg {l0} -> {l1}",
+                  file=sys.stderr, flush=True)
+    print(f"bench_realtime: run_scenario --mode realtime --scenario "
+          f"{args.scenario} --duration {args.duration:g} --dmin 0.45 "
+          f"--dmax 0.55")
+    w = max(len(k) for k in KEYS)
+    print(f"{'':<{w}}  " + "  ".join(f"{n + ' ' + str(i):>12}"
+                                     for n, i, *_ in rows))
+    for key in KEYS:
+        cells = []
+        for _, _, s, _, _ in rows:
+            v = s.get(key, float("nan"))
+            cells.append(f"{v:>12.4g}" if isinstance(v, float)
+                         else f"{v:>12}")
+        print(f"{key:<{w}}  " + "  ".join(cells))
+    print(f"{'loadavg before':<{w}}  "
+          + "  ".join(f"{r[3]:>12.12}" for r in rows))
+    print(f"{'loadavg after':<{w}}  "
+          + "  ".join(f"{r[4]:>12.12}" for r in rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
