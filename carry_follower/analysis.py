@@ -93,6 +93,9 @@ class RunData:
             out["follower_twist"] = np.column_stack([cols["v"],
                                                      cols["omega"]])
             out["success"] = cols["qp_success"] > 0.5
+            for k in ("d_pred_min", "d_pred_max"):
+                if k in cols:  # bags from before these fields lack them
+                    out[k] = np.where(out["success"], cols[k], np.nan)
             out["source"] = np.array([SOURCES[int(s)] for s in
                                       cols["source"]])
             out["level"] = cols["level"]

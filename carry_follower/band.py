@@ -39,6 +39,7 @@ class StepInputs:
     d_max: float
     u_nominal: np.ndarray          # (2H,)
     disturbance: np.ndarray        # (2,) acceleration estimate, or zeros
+    leader_accel: np.ndarray | None = None  # (2,) [dv/dt, domega/dt] seen
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ class StepResult:
     # what the predictions below are computed from (on demand)
     _predictor: HorizonPredictor
     _poses: tuple               # (leader_pose, leader_twist, fp, ft)
+    linearizations: int = 1     # QP solves this sample (predictive band)
 
     @property
     def slack_max(self) -> float:
@@ -151,6 +152,11 @@ def _as_state(values) -> tuple[np.ndarray, ...]:
 class FollowerController:
     """Receding-horizon follower (paper section IV)."""
 
+    #: Bounds on the leader acceleration the ramp prediction believes
+    #: (above: an odometry glitch, not a leader).
+    _leader_accel_max = 20.0
+    _leader_alpha_max = 0.0
+
     def __init__(self, robot: RobotParams, ctrl: ControllerParams):
         self.robot = robot
         self.ctrl = ctrl
@@ -189,6 +195,7 @@ class FollowerController:
                                 2.0 * tmax * self.model.b2])
         self.disturbance = np.zeros(2)
         self._zref = np.empty((h, 2))   # the reference over the horizon
+        self._last_leader_twist: np.ndarray | None = None
         self._last_applied: tuple | None = None  # (z, u) of the last step
         #: Tightening of the band on both sides [m] (from the configured
         #: input noise and delay); 0 leaves the band as configured.
@@ -279,19 +286,46 @@ class FollowerController:
             self._update_disturbance(ft)
             free = self.qp.phi @ ft + self._xi @ self.disturbance
         w = self.disturbance
-        rows = self.mode.rows(StepInputs(
-            leader_pose=lp, leader_twist=lt, follower_pose=fp,
-            follower_twist=ft, d_min=d_lo, d_max=d_hi,
-            u_nominal=(self._nominal_plan(ft) if self.mode.position_rows
-                       else None),
-            disturbance=w))
-        bounds = rows.bounds
+        la = None
+        if c.leader_ramp_s > 0.0 and self._last_leader_twist is not None:
+            lim = np.array([self._leader_accel_max, self._leader_alpha_max])
+            la = np.clip((lt - self._last_leader_twist) / c.ts, -lim, lim)
+        self._last_leader_twist = lt
         zref = self._zref
         zref[:, 0] = ref.v
         zref[:, 1] = ref.omega
-        sol: QpSolution = self.qp.solve(
-            ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,
-            rows.pos_lower, rows.pos_upper, free=free, pos_ltv=rows.pos_ltv)
+        u_nom = (self._nominal_plan(ft) if self.mode.position_rows else None)
+        self.linearizations = 0
+        good = None
+        while True:
+            rows = self.mode.rows(StepInputs(
+                leader_pose=lp, leader_twist=lt, follower_pose=fp,
+                follower_twist=ft, d_min=d_lo, d_max=d_hi,
+                u_nominal=u_nom, disturbance=w, leader_accel=la))
+            bounds = rows.bounds
+            sol: QpSolution = self.qp.solve(
+                ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,
+                rows.pos_lower, rows.pos_upper, free=free,
+                pos_ltv=rows.pos_ltv)
+            self.linearizations += 1
+            if not sol.success and good is not None:
+                # a refinement pass failed: the last pass that solved stands
+                rows, sol = good
+                break
+            if not (self.mode.position_rows and sol.success) \
+                    or self.linearizations >= c.band_iterations:
+                break
+            good = (rows, sol)
+            # The plan moved far from the one the rows were linearized
+            # about: linearize again about the new plan (one more SQP
+            # iteration within the sample).
+            lin = rows.info.linearization
+            u_new = sol.u.reshape(-1)
+            err = np.max(np.abs(self.predictor.linearized_positions(lin, u_new)
+                                - self.predictor.positions(fp, ft, u_new, w)))
+            if err <= c.band_relinearize_tol:
+                break
+            u_nom = u_new
         if sol.success:
             torque = sol.u[0]
             source = "qp"
@@ -323,4 +357,4 @@ class FollowerController:
             bounds=bounds, slack=sol.slack, z_pred=sol.z, u_pred=sol.u,
             distance=distance, disturbance=w.copy(), slack_pos=sol.slack_pos,
             constraint_info=rows.info, _predictor=self.predictor,
-            _poses=(lp, lt, fp, ft))
+            _poses=(lp, lt, fp, ft), linearizations=self.linearizations)

@@ -259,6 +259,18 @@ class ControllerParams(_Group):
     band_geometric_margin: float = field(default=0.002, metadata=_p(
         "tightening of the band for the motion between constraint instants "
         "and the linearization", "m", 0.0, 0.05))
+    band_iterations: int = field(default=3, metadata=_p(
+        "linearizations per sample at most: after a solve whose plan the "
+        "linearization predicts worse than band_relinearize_tol, the rows "
+        "are linearized again about the new plan (1: one real-time "
+        "iteration)", "", 1, 5))
+    band_relinearize_tol: float = field(default=0.001, metadata=_p(
+        "linearization error of the predicted positions that triggers "
+        "another linearization", "m", 0.0, lo_open=True))
+    leader_ramp_s: float = field(default=0.05, metadata=_p(
+        "predict the leader's twist changing at the rate seen between the "
+        "last two samples for this long, then held (0: twist held)", "s",
+        0.0, 1.0))
     # -- feed-forward reference (reference_mode 'feedforward') ---------------
     ff_cos_min: float = field(default=0.5, metadata=_p(
         "below this |cos alpha| the radial speed law v cos(alpha) = s fades "

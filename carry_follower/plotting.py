@@ -305,6 +305,13 @@ def _plot_distance(arrays, summary, path: Path) -> Path | None:
     band, d_des = _band(summary), _d_des(summary)
     fig, (ax,) = _new_figure(9.0, 4.8)
     _band_lines(ax, band, d_des)
+    pred = _pair(_float(_get(arrays, "t")), _float(_get(arrays, "d_pred_min")))
+    hi = _float(_get(arrays, "d_pred_max"))
+    if pred is not None and hi is not None and hi.shape == pred[1].shape \
+            and np.isfinite(pred[1]).any():
+        ax.fill_between(pred[0], pred[1], hi, step="post", color="0.6",
+                        alpha=0.35, lw=0,
+                        label="predicted D over the horizon (min-max)")
     n_out = _plot_distance_on(ax, t, d, band, label="D (measured)")
     if np.isfinite(d).any():
         i_lo, i_hi = int(np.nanargmin(d)), int(np.nanargmax(d))

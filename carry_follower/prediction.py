@@ -196,6 +196,17 @@ class HorizonPredictor:
                              headings=heads, jac_x=jx, jac_y=jy,
                              lengths=lengths)
 
+    def linearized_positions(self, lin: Linearization, u) -> np.ndarray:
+        """``lin``'s first-order positions for torques ``u`` (the same as
+        ``lin.positions_at(u)``, without needing its Jacobians)."""
+        du = np.asarray(u, float).reshape(-1) - lin.u_nominal
+        dl = self._len_u @ du
+        dth = self._th_u @ du
+        c, s = np.cos(lin.headings), np.sin(lin.headings)
+        ld = lin.lengths * dth
+        return lin.positions + np.stack([np.cumsum(c * dl - s * ld),
+                                         np.cumsum(s * dl + c * ld)], axis=1)
+
     def positions(self, pose, z0, u, w=(0.0, 0.0)) -> np.ndarray:
         """The (nonlinear) predicted positions for torques ``u``."""
         pose = np.asarray(pose, float)
@@ -223,4 +234,36 @@ def leader_arc(pose, twist, times) -> np.ndarray:
     r = v / w
     out[:, 0] = x + r * (np.sin(th1) - math.sin(th))
     out[:, 1] = y - r * (np.cos(th1) - math.cos(th))
+    return out
+
+
+def leader_ramp_arc(pose, twist, accel, times, ramp_s: float,
+                    steps: int = 8) -> np.ndarray:
+    """Leader positions ``(N, 2)`` at ``times`` when its twist keeps
+    changing at ``accel = [dv/dt, domega/dt]`` for ``ramp_s`` more seconds
+    and is held after that (a command step seen mid-ramp); with zero
+    ``accel`` this is :func:`leader_arc`.  The ramp is integrated in
+    ``steps`` exact constant-twist pieces, the hold on one arc."""
+    accel = np.asarray(accel, float)
+    if not np.any(accel) or ramp_s <= 0.0:
+        return leader_arc(pose, twist, times)
+    x = np.asarray(pose, float).copy()
+    tw = np.asarray(twist, float).copy()
+    h = ramp_s / steps
+    t = np.asarray(times, float)
+    out = np.empty((t.size, 2))
+    done = np.zeros(t.size, bool)
+    t0 = 0.0
+    for _ in range(steps):
+        mid = tw + 0.5 * h * accel
+        inside = (~done) & (t <= t0 + h)
+        if np.any(inside):
+            out[inside] = leader_arc(x, mid, t[inside] - t0)
+            done |= inside
+        x = np.array([*leader_arc(x, mid, [h])[0], x[2] + mid[1] * h])
+        tw = tw + h * accel
+        t0 += h
+    rest = ~done
+    if np.any(rest):
+        out[rest] = leader_arc(x, tw, t[rest] - t0)
     return out

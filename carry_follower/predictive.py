@@ -44,7 +44,7 @@ import numpy as np
 
 from .band import ConstraintRows, StepInputs
 from .constraints import motor_bounds
-from .prediction import Linearization, leader_arc
+from .prediction import Linearization, leader_arc, leader_ramp_arc
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,11 @@ class PredictiveMode:
         lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
                                        s.u_nominal, s.disturbance,
                                        jacobians=dense)
-        lead = leader_arc(s.leader_pose, s.leader_twist, lin.times)
+        if s.leader_accel is not None and c.leader_ramp_s > 0.0:
+            lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
+                                   s.leader_accel, lin.times, c.leader_ramp_s)
+        else:
+            lead = leader_arc(s.leader_pose, s.leader_twist, lin.times)
         rel = lin.positions - lead
         dist = np.hypot(rel[:, 0], rel[:, 1])
         ok = dist > 1e-9

@@ -45,6 +45,9 @@
       band_points: 2          # constraint instants per T_s
       band_decay: 0.4         # barrier decay gamma per T_s
       band_geometric_margin: 0.002   # m
+      band_iterations: 3      # linearizations per sample at most
+      band_relinearize_tol: 0.001    # m
+      leader_ramp_s: 0.05     # s: the leader's seen acceleration, one sample on
       ff_cos_min: 0.5
       disturbance_observer: true
       observer_gain: 0.5

@@ -362,3 +362,55 @@ def test_sparse_and_condensed_give_the_same_torques(name, mode):
         assert tr.summary()["solver_failures"] == 0
         torques[form] = np.asarray(tr.torque)
     assert np.max(np.abs(torques["condensed"] - torques["sparse"])) <= 1e-6
+
+
+# -- leader ramp and re-linearization ------------------------------------------
+
+def test_leader_ramp_arc():
+    from carry_follower.leader import LeaderModel
+    from carry_follower.prediction import leader_ramp_arc
+    times = np.arange(1, 21) * 0.025
+    pose, tw = np.array([0.5, -0.2, 1.0]), np.array([0.1, 0.2])
+    # no acceleration: the constant-twist arc
+    assert_allclose(leader_ramp_arc(pose, tw, [0.0, 0.0], times, 0.05),
+                    leader_arc(pose, tw, times), atol=1e-15)
+    # a leader still ramping at its limit towards a command, one sample on
+    lm = LeaderModel(LeaderParams(), pose.copy(), tw.copy())
+    pts = []
+    for _ in range(20):
+        lm.advance((0.6, 0.2), 0.025, 50)   # reaches 0.6 after 0.05 s
+        pts.append(lm.pose[:2].copy())
+    ramp = leader_ramp_arc(pose, tw, [10.0, 0.0], times, 0.05, steps=50)
+    # (the leader model's own sub-steps are first order: 1e-4 m here)
+    assert_allclose(ramp, np.array(pts), atol=3e-4)
+    held = leader_arc(pose, tw, times)
+    assert np.max(np.abs(held - np.array(pts))) > 0.1   # 0.5 m/s short
+
+
+def test_relinearization_when_the_plan_changes_course():
+    """When the leader changes course (the end of the U-turn, the stop),
+    the plan moves far from the previous one; the rows are then linearized
+    again about the new plan, until the linearized prediction of the
+    applied plan is within tolerance.  On straight motion the positions are
+    linear in the torques and one linearization is exact."""
+    cfg = load_config(overrides={"controller.d_min": 0.45,
+                                 "controller.d_max": 0.55})
+    c = cfg.controller
+    seen = []
+
+    def grab(k, n, t, res):
+        seen.append(res)
+    simulate(cfg, load_scenario("u_turn"), progress=grab)
+    counts = np.array([r.linearizations for r in seen])
+    assert counts.max() >= 2           # 3 such samples here
+    assert np.mean(counts == 1) > 0.9  # one real-time iteration otherwise
+    for r in seen:
+        if not r.success or r.linearizations == c.band_iterations:
+            continue
+        lin = r.constraint_info.linearization
+        u = r.u_pred.reshape(-1)
+        _, _, fp, ft = r._poses
+        err = np.max(np.abs(r._predictor.linearized_positions(lin, u)
+                            - r._predictor.positions(fp, ft, u,
+                                                     r.disturbance)))
+        assert err <= c.band_relinearize_tol
