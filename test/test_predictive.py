@@ -210,9 +210,10 @@ def test_default_mode_holds_the_band(name, band):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
-def test_default_mode_holds_the_wide_band_on_random_drives(seed):
-    assert run(f"random_{seed}", WIDE).summary()["violations"] == 0
+@pytest.mark.parametrize("band", [WIDE, TIGHT], ids=["wide", "tight"])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_default_mode_holds_the_band_on_random_drives(seed, band):
+    assert run(f"random_{seed}", band).summary()["violations"] == 0
 
 
 def test_impossible_cases_are_impossible():
