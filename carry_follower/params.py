@@ -236,7 +236,7 @@ class ControllerParams(_Group):
         "OSQP absolute tolerance", "", 0.0, lo_open=True))
     eps_rel: float = field(default=1.0e-6, metadata=_p(
         "OSQP relative tolerance", "", 0.0))
-    max_iter: int = field(default=4000, metadata=_p(
+    max_iter: int = field(default=10000, metadata=_p(
         "OSQP iteration limit", "", 1))
     polish: bool = field(default=True, metadata=_p(
         "OSQP solution polishing"))

@@ -38,7 +38,7 @@
       slack_weight_l2: 100.0
       eps_abs: 1.0e-6
       eps_rel: 1.0e-6
-      max_iter: 4000
+      max_iter: 10000         # OSQP; a re-linearized stop took 4575 once
       polish: true
       solver: daqp            # osqp | daqp (same problem; see README)
       qp_form: auto           # auto | condensed | sparse (osqp only)
