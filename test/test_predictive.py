@@ -304,12 +304,13 @@ def test_sparse_ltv_rows_equal_the_condensed_rows(seed):
     states of a closed-loop random drive, tight band, several horizons."""
     rng = np.random.default_rng(seed)
     h = int(rng.choice([1, 3, 10, 17]))
-    # one linearization per sample: this compares the two forms of the
-    # same rows; extra passes about ADMM-tolerance plans compound their
-    # differences in the tail of the plan (the closed-loop test below
-    # holds the torques of the full controller)
+    # one linearization per sample and OSQP's 4000-iteration limit: this
+    # compares the two forms of the same rows where ADMM converges well on
+    # both (past the limit the comparison stops, below); extra passes and
+    # slow ADMM solves leave plan tails apart at its tolerance while the
+    # torques agree (the closed-loop test below holds those)
     over = dict(horizon=h, band_points=int(rng.integers(1, 4)), d_min=0.45,
-                d_max=0.55, band_iterations=1)
+                d_max=0.55, band_iterations=1, max_iter=4000)
     ctl = _controllers(**over)
     cfg = load_config(overrides={f"controller.{k}": v
                                  for k, v in over.items()})
