@@ -15,11 +15,14 @@ same stamp and frames (:mod:`carry_follower.ros.cdr`).  Odometry the relay
 cannot read (malformed, non-finite, bad quaternion) passes unperturbed:
 rejecting it is the controller's job.
 
-``lockstep: false``: the send time is the node's clock at receipt, and a
-1 ms timer publishes what is due.  ``lockstep: true``: the send time of a
-state is its stamp, a torque's is the current tick, and the lockstep
-runner calls :meth:`FaultRelayNode.release` at each tick: the same
-deliveries, in the same order, as the core simulator's.
+``lockstep: false``: the send time is the node's clock at receipt; what is
+due is published on every arrival and by a timer every ``release_period``
+(5 ms: idle, 4 % of a core here, against 11 % with a 1 ms timer), so a
+delivery is late by at most that period, and by about 2.5 ms with both
+odometries at 200 Hz.  ``lockstep: true``: the send time of a state is its
+stamp, a torque's is the current tick, and the lockstep runner calls
+:meth:`FaultRelayNode.release` at each tick: the same deliveries, in the
+same order, as the core simulator's.
 """
 
 from __future__ import annotations
@@ -81,8 +84,11 @@ class FaultRelayNode(Node):
             self.create_subscription(
                 typ, src, lambda m, s=stream: self._on_msg(s, m), 100,
                 raw=True)
+        period = declare_plain(
+            self, "release_period", 0.005,
+            "(not lockstep) longest wait for a due message [s]", lo=0.0005)
         if not self.lockstep:
-            self.create_timer(0.001, self._on_timer)
+            self.create_timer(period, self._on_timer)
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
@@ -108,6 +114,8 @@ class FaultRelayNode(Node):
             out = ch.send(t, State(stamp, pose, twist, raw=(data, frames)),
                           stamp)
         self.queue.push([(d, (stream, m)) for d, m in out])
+        if not self.lockstep:
+            self.release(self._now_ns())
 
     def _publish(self, stream: str, m) -> None:
         if stream == TORQUE_STREAM:
