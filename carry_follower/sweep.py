@@ -270,17 +270,19 @@ def print_summary(points: Sequence[Mapping[str, Any]], names: Sequence[str],
 
 def plot_sweep(rows: Sequence[Mapping[str, Any]],
                points: Sequence[Mapping[str, Any]], names: Sequence[str],
-               band: tuple[float, float] | None, path: Path) -> Path:
-    """Min/max D of every run per grid point (one marker per drive), with
-    the band, and the RMS error per point."""
+               base: Config, path: Path) -> Path:
+    """Min/max D of every run per grid point (one bar per drive), with each
+    point's band, and the RMS error per point."""
     from . import plotting  # noqa: F401 - selects the headless backend
+    from matplotlib import colormaps
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(max(6.0, 0.6 * len(points) + 3.0), 6.0))
+    drives = list(dict.fromkeys(r["drive"] for r in rows))
+    fig = Figure(figsize=(max(7.0, 0.9 * len(points) + 4.5), 6.5))
     ax, ax2 = fig.subplots(2, 1, sharex=True)
     labels = [", ".join(f"{n.split('.')[-1]}={_fmt(p[n])}" for n in names)
               for p in points]
-    drives = list(dict.fromkeys(r["drive"] for r in rows))
+    cmap = colormaps["tab20"]
     width = 0.8 / max(1, len(drives))
     for j, drive in enumerate(drives):
         xs, lo, hi = [], [], []
@@ -289,12 +291,14 @@ def plot_sweep(rows: Sequence[Mapping[str, Any]],
                 xs.append(r["point"] - 0.4 + (j + 0.5) * width)
                 lo.append(r["d_min"])
                 hi.append(r["d_max"])
-        ax.vlines(xs, lo, hi, lw=3, color=f"C{j % 10}", label=drive)
-    if band is not None:
-        for b in band:
-            ax.axhline(b, color="k", ls="--", lw=0.8)
-    ax.set_ylabel("D range per run [m]")
-    ax.legend(fontsize="small", ncol=min(4, len(drives)))
+        ax.vlines(xs, lo, hi, lw=max(1.0, 60.0 * width / len(points) ** 0.5),
+                  color=cmap(j % 20), label=drive)
+    for i, p in enumerate(points):
+        c = base.with_overrides({n: p[n] for n in names}).controller
+        for b in (c.d_min, c.d_max):
+            ax.hlines(b, i - 0.45, i + 0.45, color="k", ls="--", lw=0.9)
+    ax.set_ylabel("D range per run [m]\n(dashed: band)")
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(True, alpha=0.3)
     ax2.bar(range(len(points)), [p["d_rms_error"] for p in points],
             color="C0")
@@ -405,10 +409,7 @@ def main(argv=None) -> int:
     summary = summarize_points(rows, names)
     write_csv(summary, out / "sweep_points.csv")
     print_summary(summary, names)
-    band = None
-    if "controller.d_min" not in grid and "controller.d_max" not in grid:
-        band = (base.controller.d_min, base.controller.d_max)
-    plot = plot_sweep(rows, summary, names, band, out / "sweep.png")
+    plot = plot_sweep(rows, summary, names, base, out / "sweep.png")
     print(f"wrote {table}, {out / 'sweep_points.csv'}, {plot}")
     return 0
 
