@@ -44,8 +44,9 @@ KEYS = ("steps", "violations", "step_time_median_us", "step_time_p99_us",
 
 
 def loadavg() -> str:
+    """The 1-minute load average."""
     with open("/proc/loadavg") as fh:
-        return " ".join(fh.read().split()[:3])
+        return fh.read().split()[0]
 
 
 def main(argv=None) -> int:
@@ -96,10 +97,10 @@ def main(argv=None) -> int:
             cells.append(f"{v:>12.4g}" if isinstance(v, float)
                          else f"{v:>12}")
         print(f"{key:<{w}}  " + "  ".join(cells))
-    print(f"{'loadavg before':<{w}}  "
-          + "  ".join(f"{r[3]:>12.12}" for r in rows))
-    print(f"{'loadavg after':<{w}}  "
-          + "  ".join(f"{r[4]:>12.12}" for r in rows))
+    print(f"{'loadavg 1 min before':<{w}}  "
+          + "  ".join(f"{r[3]:>12}" for r in rows))
+    print(f"{'loadavg 1 min after':<{w}}  "
+          + "  ".join(f"{r[4]:>12}" for r in rows))
     return 0
 
 
