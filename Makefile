@@ -47,7 +47,6 @@ evaluate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
-	$(PY) benchmarks/bench_lockstep.py
 
 process-faults: $(STAMP)
 	$(PY) -m carry_follower.tools.process_faults --runs 6
