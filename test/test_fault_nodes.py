@@ -173,6 +173,7 @@ def _status_of(bag):
     return st.decode_many(label, rows)
 
 
+@pytest.mark.slow
 def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
     f = tmp_path / "f.yaml"
     f.write_text(json.dumps(EVERYTHING))  # JSON is YAML
@@ -193,6 +194,7 @@ def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
         assert s[k] == c[k], k
 
 
+@pytest.mark.slow
 def test_run_scenario_faults_realtime(tmp_path, ws_env):
     f = tmp_path / "f.yaml"
     f.write_text("seed: 1\nleader_odom: {drop: 0.1, delay: 0.05, "
