@@ -133,7 +133,8 @@ def test_tangent_points_and_p2_p3(s):
     c, pf = s["c"], s["follower"][:2]
     d_min, d_max = s["d_min"], s["d_max"]
     d = np.linalg.norm(c - pf)
-    assert g.case == ("band" if d <= d_max else "outside_c2")
+    if abs(d - d_max) > 1e-9:  # on the circle itself rounding decides
+        assert g.case == ("band" if d <= d_max else "outside_c2")
     for p in (np.array(g.p_left), np.array(g.p_right)):
         assert_allclose(np.linalg.norm(p - c), d_min, rtol=1e-9)
         # Tangency: radius perpendicular to the line from the follower.
