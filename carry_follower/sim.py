@@ -155,6 +155,23 @@ class Trace:
         return s
 
 
+def _start(cfg: Config, scenario: Scenario, duration, plant):
+    """What every closed-loop run starts from: the plant model, the leader
+    and follower states, the step counts, the trace, and the control period
+    in integer nanoseconds (sub-steps run on that grid, exactly as the
+    simulator nodes advance in lockstep, so both give the same numbers)."""
+    c = cfg.controller
+    plant_model = DiffDriveModel.from_params(plant or cfg.robot)
+    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
+    follower = np.array([*scenario.follower_start, 0.0, 0.0])
+    duration = scenario.duration if duration is None else float(duration)
+    trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
+                  scenario=scenario.name, constraint_mode=c.constraint_mode)
+    trace.record_sub(0.0, leader.pose, follower)
+    return (plant_model, leader, follower, int(round(duration / c.ts)),
+            cfg.sim.substeps, trace, int(round(c.ts * 1e9)))
+
+
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
              faults: FaultSpec | None = None) -> Trace:
@@ -171,18 +188,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
                                 faults)
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
-    plant_model = DiffDriveModel.from_params(plant or cfg.robot)
-    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
-    follower = np.array([*scenario.follower_start, 0.0, 0.0])
-    duration = scenario.duration if duration is None else float(duration)
-    n_steps = int(round(duration / c.ts))
-    n_sub = cfg.sim.substeps
-    trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
-                  scenario=scenario.name, constraint_mode=c.constraint_mode)
-    trace.record_sub(0.0, leader.pose, follower)
-    # Sub-steps on an integer-nanosecond grid, exactly as the simulator
-    # nodes advance in lockstep, so both produce the same numbers.
-    ts_ns = int(round(c.ts * 1e9))
+    plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
+        cfg, scenario, duration, plant)
     for k in range(n_steps):
         t = k * c.ts
         cmd = scenario.profile.at(t)
@@ -216,16 +223,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     queues = {s: DeliveryQueue() for s in STREAMS}
     c = cfg.controller
     plant_params = plant or cfg.robot
-    plant_model = DiffDriveModel.from_params(plant_params)
-    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
-    follower = np.array([*scenario.follower_start, 0.0, 0.0])
-    duration = scenario.duration if duration is None else float(duration)
-    n_steps = int(round(duration / c.ts))
-    n_sub = cfg.sim.substeps
-    trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
-                  scenario=scenario.name, constraint_mode=c.constraint_mode)
-    trace.record_sub(0.0, leader.pose, follower)
-    ts_ns = int(round(c.ts * 1e9))
+    plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
+        cfg, scenario, duration, plant)
     timeout_ns = int(round(TORQUE_TIMEOUT_S * 1e9))
     plant_u = np.zeros(2)
     plant_u_ns: int | None = None
