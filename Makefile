@@ -26,7 +26,8 @@ setup: $(STAMP)
 # test/domains.py); TEST_WORKERS=0 runs them in one process.
 TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest -n $(TEST_WORKERS)
+	$(PY) -m pytest -n $(TEST_WORKERS) -m "not wallclock"
+	$(PY) -m pytest -n 0 -m wallclock
 
 demo: $(STAMP)
 	rm -rf $(OUT)/demo_bag $(OUT)/demo_plots

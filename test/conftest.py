@@ -75,3 +75,21 @@ def ws_env(workspace, domain_id):
                            dds_profile_path(workspace))
     env["ROS_DOMAIN_ID"] = str(domain_id)
     return env
+
+
+#: Modules whose every test runs node processes on wall time.
+WALLCLOCK_MODULES = {"test_realtime", "test_process_faults", "test_two_hosts"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests whose outcome depends on processes keeping wall time
+    (a realtime drive must hold its band): ``make test`` runs them alone,
+    one at a time, after the rest has run in parallel, so that another
+    worker's CPU-bound test cannot starve their 20 Hz controller (on a
+    2-core machine that gave late cycles and a broken tight band)."""
+    for item in items:
+        fixtures = set(getattr(item, "fixturenames", ()))
+        module = item.module.__name__.rpartition(".")[2] if item.module \
+            else ""
+        if fixtures & {"ws_env", "workspace"} or module in WALLCLOCK_MODULES:
+            item.add_marker(pytest.mark.wallclock)
