@@ -152,10 +152,9 @@ def _as_state(values) -> tuple[np.ndarray, ...]:
 class FollowerController:
     """Receding-horizon follower (paper section IV)."""
 
-    #: Bounds on the leader acceleration the ramp prediction believes
+    #: Bound on the leader acceleration the ramp prediction believes
     #: (above: an odometry glitch, not a leader).
     _leader_accel_max = 20.0
-    _leader_alpha_max = 0.0
 
     def __init__(self, robot: RobotParams, ctrl: ControllerParams):
         self.robot = robot
@@ -288,8 +287,11 @@ class FollowerController:
         w = self.disturbance
         la = None
         if c.leader_ramp_s > 0.0 and self._last_leader_twist is not None:
-            lim = np.array([self._leader_accel_max, self._leader_alpha_max])
-            la = np.clip((lt - self._last_leader_twist) / c.ts, -lim, lim)
+            # the speed's change only: carrying omega's on made random
+            # drives worse (README, "Leader prediction")
+            dv = (lt[0] - self._last_leader_twist[0]) / c.ts
+            la = np.array([min(max(dv, -self._leader_accel_max),
+                               self._leader_accel_max), 0.0])
         self._last_leader_twist = lt
         zref = self._zref
         zref[:, 0] = ref.v
