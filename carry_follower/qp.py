@@ -364,12 +364,8 @@ class RhcQp:
                 q, lo_z, hi_z, g, gl, gu)
             dt = time.perf_counter() - t0
         else:
-            if ax is not None:
-                self._solver.update(q=q, l=lvec, u=uvec, Ax=ax,
-                                    Ax_idx=self._g_ax_idx)
-            else:
-                self._solver.update(q=q, l=lvec, u=uvec)
-            res = self._solver.solve(raise_error=False)
+            res = self._osqp_solve(q, lvec, uvec, ax, None if ax is None
+                                   else self._g_ax_idx)
             dt = time.perf_counter() - t0
             info = res.info
             ok = info.status_val == _OSQP_SOLVED
@@ -388,6 +384,16 @@ class RhcQp:
             slack=np.maximum(x[nz:2 * nz], 0.0).reshape(h, 2),
             objective=obj_val,
             slack_pos=np.maximum(x[2 * nz:], 0.0) if npos else None)
+
+    def _osqp_solve(self, q, lvec, uvec, ax, ax_idx):
+        """OSQP's update and solve, for either form: the vectors, and the
+        changing matrix entries ``ax`` at ``ax_idx`` when there are any
+        (the data were checked before: OSQP keeps old data silently)."""
+        if ax is not None:
+            self._solver.update(q=q, l=lvec, u=uvec, Ax=ax, Ax_idx=ax_idx)
+        else:
+            self._solver.update(q=q, l=lvec, u=uvec)
+        return self._solver.solve(raise_error=False)
 
     def _failed(self, status, status_val, iters, dt) -> QpSolution:
         self.reset_warm_start()
@@ -619,12 +625,8 @@ class RhcQp:
         if bad:
             raise ValueError("QP data not finite or l > u; refusing to update")
         t0 = time.perf_counter()
-        if ax is not None:
-            self._solver.update(q=q, l=lvec, u=uvec, Ax=ax,
-                                Ax_idx=self._sp_ax_idx)
-        else:
-            self._solver.update(q=q, l=lvec, u=uvec)
-        res = self._solver.solve(raise_error=False)
+        res = self._osqp_solve(q, lvec, uvec, ax, None if ax is None
+                               else self._sp_ax_idx)
         dt = time.perf_counter() - t0
         info = res.info
         ok = info.status_val == _OSQP_SOLVED
