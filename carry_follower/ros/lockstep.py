@@ -209,12 +209,17 @@ class LockstepRunner:
                    "follower_controller step")
         self._wait(lambda: n.follower.torque_count > torques,
                    "follower_sim torque")
+        self._leader_command(t_ns)
+        self.tick += 1
+
+    def _leader_command(self, t_ns: int) -> None:
+        """The Twist source's command for ``t_k``, held by the leader."""
+        n = self.nodes
         if n.twist is not None:
             cmds = n.leader.cmd_count
             n.twist.publish_at(t_ns * 1e-9)
             self._wait(lambda: n.leader.cmd_count > cmds,
                        "leader_sim command")
-        self.tick += 1
 
     def _step_with_faults(self) -> None:
         """:meth:`step` with the relay between the nodes: the simulators'
@@ -248,11 +253,7 @@ class LockstepRunner:
         self._wait(lambda: n.follower.torque_count
                    + sum(n.follower.rejected.values())
                    == relay.published[TORQUE_STREAM], "follower_sim torque")
-        if n.twist is not None:
-            cmds = n.leader.cmd_count
-            n.twist.publish_at(t_ns * 1e-9)
-            self._wait(lambda: n.leader.cmd_count > cmds,
-                       "leader_sim command")
+        self._leader_command(t_ns)
         self.tick += 1
 
     def run(self, duration: float | None = None, progress=None) -> int:
