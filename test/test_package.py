@@ -66,13 +66,21 @@ def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
     node.create_subscription(DiagnosticArray, "/diagnostics", diags.append,
                              100)
     try:
-        seen = wait_until(lambda: odoms and diags, 20.0,
+        def with_leader():
+            # a diagnostics message sent once the controller holds leader
+            # states (discovery between the two processes takes a while)
+            return [d for d in diags if any(
+                kv.key == "received_leader" and kv.value not in ("", "0")
+                for kv in d.status[0].values)]
+        seen = wait_until(lambda: odoms and with_leader(), 20.0,
                           spin=lambda: ex.spin_once(timeout_sec=0.05),
                           procs=procs)
-        assert seen, (len(odoms), len(diags), [p.tail() for p in procs])
-        # No follower state yet: the controller waits for it (a start-up
-        # warning; losing data once engaged is an error, tested in-process).
-        last = diags[-1].status[0]
+        assert seen, (len(odoms), [d.status[0].message for d in diags],
+                      [p.tail() for p in procs])
+        # Leader data, no follower state: the controller waits for the
+        # follower (a start-up warning; losing data once engaged is an
+        # error, tested in-process).
+        last = with_leader()[-1].status[0]
         assert last.message.startswith("waiting for follower")
         assert last.level == b"\x01", (last.level, last.message,
                                        [(d.status[0].hardware_id,
