@@ -15,9 +15,11 @@ from functools import cached_property
 import numpy as np
 
 from .band import StepInputs, make_mode
+from .blocking import BlockedQp, block_lengths, blocking_matrix
 from .constraints import Bounds
 from .model import DiffDriveModel, deadbeat_brake
-from .params import Config, ControllerParams, RobotParams, check_band
+from .params import (Config, ControllerParams, ParameterError, RobotParams,
+                     check_band)
 from .prediction import HorizonPredictor, leader_arc
 from .qp import QpSolution, RhcQp
 from .reference import Reference, feedforward_reference, paper_reference
@@ -166,17 +168,50 @@ class FollowerController:
                                           ctrl.band_points)
         self.mode = make_mode(ctrl.constraint_mode, ctrl, robot,
                               self.predictor)
-        steps = (np.repeat(np.arange(h), ctrl.band_points)
-                 if self.mode.position_rows else None)
-        self.qp_form = qp_form(ctrl.solver, ctrl.qp_form, h)
-        if self.mode.position_rows:
-            self.mode.dense = self.qp_form == "condensed"
-        self.qp = RhcQp(
-            self.ad, self.bd, h, (ctrl.q_v, ctrl.q_omega),
-            (ctrl.r_right, ctrl.r_left), robot.torque_min, robot.torque_max,
-            ctrl.slack_weight_l1, ctrl.slack_weight_l2, ctrl.eps_abs,
-            ctrl.eps_rel, ctrl.max_iter, ctrl.polish, pos_row_steps=steps,
-            solver=ctrl.solver, form=self.qp_form, predictor=self.predictor)
+        #: the torque blocks (input blocking), None: one per sample
+        self.blocks = block_lengths(h, ctrl.move_blocks)
+        row_index = getattr(self.mode, "row_index", None)
+        if self.blocks is not None:
+            if ctrl.solver != "daqp":
+                raise ParameterError(
+                    f"controller.move_blocks = {ctrl.move_blocks} with "
+                    f"controller.solver = {ctrl.solver!r}: the blocked QP "
+                    f"is solved with daqp")
+            self.qp_form = "blocked"
+            if self.mode.position_rows:
+                self.predictor.set_blocking(blocking_matrix(self.blocks))
+                self.mode.blocked = True
+            self.qp = BlockedQp(
+                self.ad, self.bd, h, self.blocks, (ctrl.q_v, ctrl.q_omega),
+                (ctrl.r_right, ctrl.r_left), robot.torque_min,
+                robot.torque_max, ctrl.slack_weight_l1,
+                ctrl.slack_weight_l2, n_pos=self.mode.position_rows,
+                max_iter=ctrl.max_iter)
+        else:
+            steps = (np.repeat(np.arange(h), ctrl.band_points)
+                     if self.mode.position_rows else None)
+            if steps is not None and row_index is not None:
+                steps = steps[row_index]
+            self.qp_form = qp_form(ctrl.solver, ctrl.qp_form, h)
+            if self.mode.position_rows:
+                if row_index is not None and self.qp_form == "sparse":
+                    raise ParameterError(
+                        f"controller.band_spacing = {ctrl.band_spacing} "
+                        f"needs the condensed QP form (qp_form "
+                        f"{self.qp_form!r})")
+                self.mode.dense = self.qp_form == "condensed"
+            self.qp = RhcQp(
+                self.ad, self.bd, h, (ctrl.q_v, ctrl.q_omega),
+                (ctrl.r_right, ctrl.r_left), robot.torque_min,
+                robot.torque_max, ctrl.slack_weight_l1,
+                ctrl.slack_weight_l2, ctrl.eps_abs, ctrl.eps_rel,
+                ctrl.max_iter, ctrl.polish, pos_row_steps=steps,
+                solver=ctrl.solver, form=self.qp_form,
+                predictor=self.predictor)
+        # the observer's per-sample gain: observer_gain is per gain_period
+        g = ctrl.observer_gain
+        self._observer_gain = g if ctrl.ts == ctrl.gain_period else \
+            1.0 - (1.0 - g) ** (ctrl.ts / ctrl.gain_period)
         self._plan: np.ndarray | None = None  # last good torque sequence
         # Disturbance observer: w is a constant acceleration on [v, omega];
         # over one step it adds phi(a, T_s) w to z (like a torque would).
@@ -244,7 +279,7 @@ class FollowerController:
         z_prev, u_prev = self._last_applied
         resid = ft - (self.ad @ z_prev + self.bd @ u_prev)
         w_meas = resid / self._w_gain
-        w = self.disturbance + self.ctrl.observer_gain * (
+        w = self.disturbance + self._observer_gain * (
             w_meas - self.disturbance)
         self.disturbance = np.minimum(np.maximum(w, -self._w_max),
                                       self._w_max)

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from .feasibility import forced_excursions, forced_out_of_band
-from .params import load_config, paper_faithful_overrides
+from .params import (Config, ParameterError, load_config,
+                     paper_faithful_overrides, read_params_file)
 from .scenarios import HARD_SET, PAPER_SCENARIOS, load_scenario, random_drive
 from .sim import simulate
 
@@ -66,7 +67,9 @@ def run_case(job) -> dict:
     -> a result row."""
     variant, name, band = job[:3]
     mismatch = job[3] if len(job) > 3 else None
-    over = dict(VARIANTS[variant])
+    base = job[4] if len(job) > 4 else {}
+    over = dict(base)
+    over.update(VARIANTS[variant])
     over.update({"controller.d_min": band[0], "controller.d_max": band[1]})
     cfg = load_config(overrides=over)
     sc = _drive(name)
@@ -194,10 +197,29 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes (default: all cores)")
     ap.add_argument("--out", metavar="DIR", help="write evaluation.json")
+    ap.add_argument("--params-file", metavar="YAML", action="append",
+                    default=[],
+                    help="ros__parameters overlay(s) on the shipped "
+                         "config, applied before each variant's own "
+                         "settings (e.g. config/100hz.yaml: the whole "
+                         "evaluation at that rate); repeatable")
     args = ap.parse_args(argv)
+    base = {}
+    for f in args.params_file:
+        try:
+            base.update({k: v for k, v in read_params_file(f).items()
+                         if k.partition(".")[0] in Config.GROUPS})
+            load_config(overrides=base)
+        except (OSError, ParameterError) as exc:
+            ap.error(f"--params-file {f}: {exc}")
+    if base:
+        c = load_config(overrides=base).controller
+        print(f"config: T_s {c.ts} s, H_p {c.horizon} "
+              f"({c.ts * c.horizon:.2f} s look-ahead), overlays "
+              f"{', '.join(args.params_file)}", file=sys.stderr)
     rows: list[dict] = []
     if not args.no_ablation:
-        jobs = [(v, d, b) for v in VARIANTS
+        jobs = [(v, d, b, None, base) for v in VARIANTS
                 for d in PAPER_SCENARIOS + HARD_SET for b in BANDS]
         print(f"ablation: {len(jobs)} runs on {args.jobs} workers",
               file=sys.stderr)
@@ -212,8 +234,8 @@ def main(argv=None) -> int:
         print(ablation_table(abl))
         print()
     if args.mismatch:
-        jobs = [(v, d, (0.45, 0.55), m) for v in ("paper", "no observer",
-                                                   "default")
+        jobs = [(v, d, (0.45, 0.55), m, base)
+                for v in ("paper", "no observer", "default")
                 for d in PAPER_SCENARIOS for m in MISMATCH]
         print(f"model mismatch: {len(jobs)} runs", file=sys.stderr)
         mm = run_all(jobs, args.jobs)
@@ -234,7 +256,7 @@ def main(argv=None) -> int:
                     f"{c:>18s}" for c in cells))
         print()
     if args.random > 0:
-        jobs = [(v, f"random_{i}", b) for v in args.variants
+        jobs = [(v, f"random_{i}", b, None, base) for v in args.variants
                 for i in range(args.random) for b in BANDS]
         print(f"random drives: {len(jobs)} runs on {args.jobs} workers",
               file=sys.stderr)

@@ -253,9 +253,14 @@ class ControllerParams(_Group):
         "instants per T_s at which the predicted D is constrained (the last "
         "at the end of each step)", "", 1, 20))
     band_decay: float = field(default=0.4, metadata=_p(
-        "decay rate gamma of the barrier condition h(t+T_s) >= (1-gamma) "
-        "h(t) on h = D - D_min and h = D_max - D (1: the band alone)", "",
-        0.0, 1.0, lo_open=True))
+        "decay rate gamma of the barrier condition h(t+T) >= (1-gamma) "
+        "h(t) on h = D - D_min and h = D_max - D, per T = gain_period "
+        "(1: the band alone)", "", 0.0, 1.0, lo_open=True))
+    band_spacing: float = field(default=0.0, metadata=_p(
+        "time between the instants at which the predicted D is constrained, "
+        "chosen among the band_points-per-T_s prediction instants (the "
+        "nearest one at or after each multiple); 0: every prediction "
+        "instant", "s", 0.0, 1.0))
     band_geometric_margin: float = field(default=0.002, metadata=_p(
         "tightening of the band for the motion between constraint instants "
         "and the linearization", "m", 0.0, 0.05))
@@ -280,8 +285,19 @@ class ControllerParams(_Group):
         "estimate the unmodelled acceleration of v and omega and predict "
         "with it (offset-free tracking)"))
     observer_gain: float = field(default=0.5, metadata=_p(
-        "per-sample gain of the disturbance estimate", "", 0.0, 1.0,
-        lo_open=True))
+        "gain of the disturbance estimate per gain_period (at another T_s "
+        "the per-sample gain that gives the same time constant)", "", 0.0,
+        1.0, lo_open=True))
+    # -- rate independence and input blocking --------------------------------
+    gain_period: float = field(default=0.05, metadata=_p(
+        "the period that band_decay and observer_gain are stated for: at "
+        "any T_s they mean the same decay per second", "s", 0.0,
+        lo_open=True, hi=1.0))
+    move_blocks: int = field(default=0, metadata=_p(
+        "torque blocks over the horizon (input blocking): the first sample "
+        "free, the rest of the horizon split into move_blocks - 1 blocks of "
+        "held torques, so the QP's size does not grow with H_p; 0 (or >= "
+        "H_p): one torque pair per sample, the full problem", "", 0, 200))
 
     def __post_init__(self):
         self._validate_fields()
@@ -468,7 +484,8 @@ def paper_faithful_overrides() -> dict[str, Any]:
             "controller.reference_mode": "paper",
             "controller.disturbance_observer": False,
             "controller.solver": "osqp",
-            "controller.qp_form": "condensed"}
+            "controller.qp_form": "condensed",
+            "controller.move_blocks": 0}
 
 
 def config_dir() -> Path:

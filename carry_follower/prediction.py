@@ -61,6 +61,11 @@ class Linearization:
     jac_x: np.ndarray      # (N, 2H) d x_n / d U
     jac_y: np.ndarray      # (N, 2H) d y_n / d U
     lengths: np.ndarray | None = None  # (N,) segment lengths, nominal U
+    #: with blocking (:meth:`HorizonPredictor.linearize_blocked`): the
+    #: instants that carry rows, ``jac_x``/``jac_y`` at those rows per
+    #: blocked torque (rows x 2B), and ``J U_nominal`` at them (2, rows)
+    rows: np.ndarray | None = None
+    ju_nominal: np.ndarray | None = None
 
     def positions_at(self, u: np.ndarray) -> np.ndarray:
         """The linearized positions for another torque sequence ``u``."""
@@ -195,6 +200,49 @@ class HorizonPredictor:
         return Linearization(times=self.times, u_nominal=un, positions=pos,
                              headings=heads, jac_x=jx, jac_y=jy,
                              lengths=lengths)
+
+    def set_blocking(self, t: np.ndarray) -> None:
+        """Also keep the maps per *blocked* torque ``U_b`` (``U = T U_b``,
+        ``T`` from :func:`~carry_follower.blocking.blocking_matrix`), for
+        :meth:`linearize_blocked`."""
+        self._len_ub = self._len_u @ t       # (N, 2B)
+        self._th_ub = self._th_u @ t
+
+    def linearize_blocked(self, pose, z0, u_nominal, w, rows=None
+                          ) -> Linearization:
+        """:meth:`linearize` with the Jacobians per blocked torque, at the
+        instants ``rows`` only (all if ``None``): ``p_n(T U_b) ~ p_n(U_bar)
+        + J_n T U_b - J_n U_bar``, ``jac_x``/``jac_y`` being ``J T`` and
+        ``ju_nominal`` ``J U_bar``.  The nominal ``U_bar`` (the previous
+        plan shifted one sample) need not be blocked.  Cost ``O(N B)``
+        besides the nominal prediction."""
+        pose = np.asarray(pose, float)
+        z0 = np.asarray(z0, float)
+        w = np.asarray(w, float)
+        un = np.asarray(u_nominal, float).reshape(-1)
+        lu = self._len_u @ un
+        thu = self._th_u @ un
+        lengths = self._len_z * z0[0] + lu + self._len_w * w[0]
+        heads = pose[2] + self._th_z * z0[1] + thu + self._th_w * w[1]
+        cs = np.empty((2, self.n))
+        np.cos(heads, out=cs[0])
+        np.sin(heads, out=cs[1])
+        lcs = lengths * cs
+        pos = np.empty((self.n, 2))
+        pos[:, 0] = pose[0] + np.cumsum(lcs[0])
+        pos[:, 1] = pose[1] + np.cumsum(lcs[1])
+        lsm = np.empty((2, self.n))
+        lsm[0] = lcs[1]
+        np.negative(lcs[0], out=lsm[1])
+        j2 = np.cumsum(cs[:, :, None] * self._len_ub
+                       - lsm[:, :, None] * self._th_ub, axis=1)
+        ju = np.cumsum(cs * lu - lsm * thu, axis=1)
+        if rows is not None:
+            j2 = j2[:, rows]
+            ju = ju[:, rows]
+        return Linearization(times=self.times, u_nominal=un, positions=pos,
+                             headings=heads, jac_x=j2[0], jac_y=j2[1],
+                             lengths=lengths, rows=rows, ju_nominal=ju)
 
     def linearized_positions(self, lin: Linearization, u) -> np.ndarray:
         """``lin``'s first-order positions for torques ``u`` (the same as

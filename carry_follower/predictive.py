@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .band import ConstraintRows, StepInputs
+from .blocking import band_rows
 from .constraints import motor_bounds
 from .prediction import Linearization, leader_arc, leader_ramp_arc
 
@@ -66,17 +67,27 @@ class PredictiveMode:
     def __init__(self, ctrl, robot, predictor):
         self.ctrl, self.robot = ctrl, robot
         self.predictor = predictor
-        self.position_rows = predictor.n
-        # decay factor of the barrier envelope at each instant
-        self._rho = (1.0 - ctrl.band_decay) ** (predictor.times / ctrl.ts)
+        # the instants that carry rows (band_spacing), None: all of them
+        self.row_index = band_rows(predictor.times, ctrl.band_spacing)
+        times = (predictor.times if self.row_index is None
+                 else predictor.times[self.row_index])
+        self.position_rows = times.size
+        # decay factor of the barrier envelope at each instant: band_decay
+        # is per gain_period, whatever T_s is
+        self._rho = (1.0 - ctrl.band_decay) ** (times / ctrl.gain_period)
         self._motor = motor_bounds(robot.v_max, robot.omega_max,
                                    ctrl.horizon)
 
     #: ``True``: the rows as ``G U`` (condensed QP); ``False``: as
     #: :class:`LtvRows` for the sparse QP, without forming ``G``.
     dense = True
+    #: ``True``: the rows as ``G_b U_b`` per blocked torque (``blocking``;
+    #: the predictor has had :meth:`~HorizonPredictor.set_blocking`).
+    blocked = False
 
     def rows(self, s: StepInputs) -> ConstraintRows:
+        if self.blocked or self.row_index is not None:
+            return self._rows_at(s)
         c = self.ctrl
         dense = self.dense
         lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
@@ -120,6 +131,58 @@ class PredictiveMode:
         g = nu[:, :1] * lin.jac_x + nu[:, 1:] * lin.jac_y
         # nu . (p - l) ~ g U + const
         const = nu_rel - g @ lin.u_nominal
+        return ConstraintRows(bounds=self._motor, pos_matrix=g,
+                              pos_lower=lower - const,
+                              pos_upper=upper - const, info=info)
+
+
+    def _rows_at(self, s: StepInputs) -> ConstraintRows:
+        """The rows at the instants ``row_index`` (all if ``None``), as
+        ``G U`` or, blocked, as ``G_b U_b``: the same construction as
+        :meth:`rows` on a subset of the instants."""
+        c = self.ctrl
+        idx = self.row_index
+        if self.blocked:
+            lin = self.predictor.linearize_blocked(
+                s.follower_pose, s.follower_twist, s.u_nominal,
+                s.disturbance, idx)
+        else:
+            lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
+                                           s.u_nominal, s.disturbance)
+        times = lin.times if idx is None else lin.times[idx]
+        if s.leader_accel is not None and c.leader_ramp_s > 0.0:
+            lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
+                                   s.leader_accel, times, c.leader_ramp_s)
+        else:
+            lead = leader_arc(s.leader_pose, s.leader_twist, times)
+        fol = lin.positions if idx is None else lin.positions[idx]
+        rel = fol - lead
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        ok = dist > 1e-9
+        nu = np.empty_like(rel)
+        nu[ok] = rel[ok] / dist[ok, None]
+        th = float(s.follower_pose[2])
+        nu[~ok] = (-math.cos(th), -math.sin(th))
+        d0 = math.hypot(s.follower_pose[0] - s.leader_pose[0],
+                        s.follower_pose[1] - s.leader_pose[1])
+        a = s.d_min + c.band_geometric_margin
+        b = s.d_max - c.band_geometric_margin
+        rho = self._rho
+        lower = a + rho * (d0 - a)
+        upper = b + rho * (d0 - b)
+        info = PredictiveInfo(times=times, leader=lead, follower_nominal=fol,
+                              normals=nu, lower=lower, upper=upper,
+                              linearization=lin)
+        nu_rel = np.einsum("ij,ij->i", nu, rel)
+        if self.blocked:
+            g = nu[:, :1] * lin.jac_x + nu[:, 1:] * lin.jac_y
+            const = nu_rel - (nu[:, 0] * lin.ju_nominal[0]
+                              + nu[:, 1] * lin.ju_nominal[1])
+        else:
+            jx = lin.jac_x if idx is None else lin.jac_x[idx]
+            jy = lin.jac_y if idx is None else lin.jac_y[idx]
+            g = nu[:, :1] * jx + nu[:, 1:] * jy
+            const = nu_rel - g @ lin.u_nominal
         return ConstraintRows(bounds=self._motor, pos_matrix=g,
                               pos_lower=lower - const,
                               pos_upper=upper - const, info=info)

@@ -42,15 +42,18 @@
       polish: true
       solver: daqp            # osqp | daqp (same problem; see README)
       qp_form: auto           # auto | condensed | sparse (osqp only)
-      band_points: 2          # constraint instants per T_s
-      band_decay: 0.4         # barrier decay gamma per T_s
+      band_points: 2          # prediction instants per T_s
+      band_spacing: 0.0       # s between constrained instants (0: every one)
+      band_decay: 0.4         # barrier decay gamma per gain_period
       band_geometric_margin: 0.002   # m
       band_iterations: 3      # linearizations per sample at most
       band_relinearize_tol: 0.001    # m
-      leader_ramp_s: 0.05     # s: the leader's seen acceleration, one sample on
+      leader_ramp_s: 0.05     # s: the leader's seen acceleration carried on this long
       ff_cos_min: 0.5
       disturbance_observer: true
-      observer_gain: 0.5
+      observer_gain: 0.5      # per gain_period
+      gain_period: 0.05       # s: band_decay and observer_gain are per this period
+      move_blocks: 0          # torque blocks over the horizon (0: one per sample)
     leader:
       v_max: 1.0
       omega_max: 2.0

@@ -11,3 +11,4 @@
       disturbance_observer: false
       solver: osqp
       qp_form: condensed
+      move_blocks: 0          # one torque pair per sample, as eq. 23

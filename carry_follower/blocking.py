@@ -1,0 +1,261 @@
+"""Input blocking: a QP whose size does not grow with the horizon.
+
+At a high control rate a 0.5 s look-ahead is many samples (50 at 100 Hz).
+With one torque pair per sample, the condensed QP of ``qp.py`` has ``2 H_p``
+torques, ``2 H_p`` velocity slacks and one slack per position row, and a
+dense solver's cost grows like the cube of that.  Here the torques are
+*held over blocks of samples*: the first sample is free (it is the torque
+that is applied, so the controller can react to every sample), and the rest
+of the horizon is split into ``B - 1`` blocks, ``U = T U_b`` with ``T`` the
+``(2 H_p, 2 B)`` blocking matrix.  The prediction still runs at the control
+rate over the whole horizon; only the decision is coarser.
+
+The problem is the one of ``qp.py`` in the blocked decision:
+
+    min  (Z - Z^d)' Qbar (Z - Z^d) + U' Rbar U + w1 1'(S + S_p)
+         + w2 (S'S + S_p'S_p),      Z = free + Gamma T U_b,  U = T U_b
+    s.t. Z_K + S >= zmin_K,   Z_K - S <= zmax_K        (K: block ends)
+         lo_p <= G_b U_b + S_p,   G_b U_b - S_p <= hi_p
+         umin <= U_b <= umax,  S >= 0,  S_p >= 0
+
+The velocity bounds are kept at the block ends only: under a torque held
+constant the first-order velocity response is monotone, so its extremes
+over a block are at the block's ends (the first block's start is the
+measured state).  Its Hessian depends on the model alone and is factored
+once by DAQP; each sample writes the gradient, the bounds and the position
+rows ``G_b`` (``N x 2B``).  With ``B = H_p`` every block is one sample and
+the problem is the full one (the test compares both).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .qp import QpSolution, prediction_matrices
+
+#: DAQP's infinity (its DAQP_INF): bounds beyond are treated as absent.
+_DAQP_INF = 1e30
+
+
+def block_lengths(horizon: int, move_blocks: int) -> tuple[int, ...] | None:
+    """The blocks' lengths in samples (sum ``horizon``): the first sample
+    alone, the rest split as evenly as possible into ``move_blocks - 1``
+    blocks, the longer ones last.  ``None`` when ``move_blocks`` is 0 or at
+    least ``horizon`` (one block per sample: no blocking)."""
+    h, b = int(horizon), int(move_blocks)
+    if b <= 0 or b >= h:
+        return None
+    if b == 1:
+        return (h,)
+    rest, n = h - 1, b - 1
+    base, extra = divmod(rest, n)
+    return (1,) + tuple(base + (1 if i >= n - extra else 0)
+                        for i in range(n))
+
+
+def blocking_matrix(lengths) -> np.ndarray:
+    """``T`` (2H x 2B): sample ``j``'s torques are block ``b``'s."""
+    lengths = [int(x) for x in lengths]
+    h, b = sum(lengths), len(lengths)
+    t = np.zeros((2 * h, 2 * b))
+    j = 0
+    for k, n in enumerate(lengths):
+        for _ in range(n):
+            t[2 * j, 2 * k] = 1.0
+            t[2 * j + 1, 2 * k + 1] = 1.0
+            j += 1
+    return t
+
+
+def block_ends(lengths) -> np.ndarray:
+    """Indices into ``Z = z(k+1) .. z(k+H)`` of each block's last sample."""
+    return np.cumsum(np.asarray(lengths, int)) - 1
+
+
+def band_rows(times: np.ndarray, spacing: float) -> np.ndarray | None:
+    """Which prediction instants carry a band row when the rows are
+    ``spacing`` seconds apart: for each multiple of ``spacing`` up to the
+    horizon's end, the first instant at or after it (within a
+    microsecond), and always the last instant.  ``None`` for
+    ``spacing == 0`` (every instant)."""
+    if spacing <= 0.0:
+        return None
+    times = np.asarray(times, float)
+    end = float(times[-1])
+    marks = np.arange(1, int(math.floor(end / spacing + 1e-9)) + 1) * spacing
+    idx = np.searchsorted(times, marks - 1e-6)
+    idx = np.unique(np.concatenate([idx[idx < times.size],
+                                    [times.size - 1]]))
+    return idx
+
+
+class BlockedQp:
+    """The blocked problem, solved with DAQP (dense, dual active set):
+    set up once, then :meth:`solve` every sample, with the interface of
+    :class:`~carry_follower.qp.RhcQp` (the condensed form)."""
+
+    solver = "daqp"
+    form = "blocked"
+
+    def __init__(self, ad, bd, horizon: int, lengths, q_diag, r_diag,
+                 torque_min: float, torque_max: float, slack_l1: float,
+                 slack_l2: float, n_pos: int = 0, max_iter: int = 10000):
+        import daqp
+        self.horizon = h = int(horizon)
+        self.lengths = tuple(int(x) for x in lengths)
+        if sum(self.lengths) != h:
+            raise ValueError(f"blocks {self.lengths} do not sum to the "
+                             f"horizon {h}")
+        self.ad, self.bd = np.asarray(ad, float), np.asarray(bd, float)
+        self.phi, self.gamma = prediction_matrices(self.ad, self.bd, h)
+        self.t = blocking_matrix(self.lengths)
+        self.nb = nb = len(self.lengths)
+        self.n_pos = int(n_pos)
+        nu = 2 * nb                       # torques
+        ns = 2 * nb                       # velocity slacks (block ends)
+        npos = self.n_pos
+        self._nu, self._ns = nu, ns
+        self.n_var = nv = nu + ns + npos
+        self.ends = block_ends(self.lengths)
+        kz = np.stack([2 * self.ends, 2 * self.ends + 1], 1).reshape(-1)
+        self._kz = kz                     # rows of Z that are bounded
+        self._gb = self.gamma @ self.t    # (2H, 2B)
+        qbar = np.tile(np.asarray(q_diag, float), h)
+        rbar = np.tile(np.asarray(r_diag, float), h)
+        self._qbar = qbar
+        self.slack_l1 = float(slack_l1)
+        self.torque_min, self.torque_max = float(torque_min), float(torque_max)
+        hess = np.zeros((nv, nv))
+        hess[:nu, :nu] = 2.0 * (self._gb.T @ (qbar[:, None] * self._gb)
+                                + self.t.T @ (rbar[:, None] * self.t))
+        idx = np.arange(nu, nv)
+        hess[idx, idx] = 2.0 * float(slack_l2)
+        self._hess = hess
+        # gradient: 2 Gb' Qbar (free - zd) on U_b, w1 on the slacks
+        self._g2t = 2.0 * self._gb.T * qbar[None, :]   # (2B, 2H)
+        self._f = np.empty(nv)
+        self._f[nu:] = self.slack_l1
+        # general rows: [Gk +I; Gk -I; Gp +I; Gp -I]
+        m = 2 * ns + 2 * npos
+        a = np.zeros((m, nv))
+        gk = self._gb[kz]                                  # (2B, 2B)
+        a[:ns, :nu] = gk
+        a[:ns, nu:nu + ns] = np.eye(ns)
+        a[ns:2 * ns, :nu] = gk
+        a[ns:2 * ns, nu:nu + ns] = -np.eye(ns)
+        if npos:
+            r0 = 2 * ns
+            a[r0:r0 + npos, nu + ns:] = np.eye(npos)
+            a[r0 + npos:, nu + ns:] = -np.eye(npos)
+        self._a = a
+        # bounds, DAQP order: simple bounds on every variable, then rows
+        self._bu = np.empty(nv + m)
+        self._bl = np.empty(nv + m)
+        self._bu[:nu] = self.torque_max
+        self._bl[:nu] = self.torque_min
+        self._bu[nu:nv] = _DAQP_INF
+        self._bl[nu:nv] = 0.0
+        self._bu[nv:nv + ns] = _DAQP_INF        # Gk U + S >= lo
+        self._bl[nv + ns:nv + 2 * ns] = -_DAQP_INF  # Gk U - S <= hi
+        if npos:
+            self._bu[nv + 2 * ns:nv + 2 * ns + npos] = _DAQP_INF
+            self._bl[nv + 2 * ns + npos:] = -_DAQP_INF
+        self._daqp = daqp
+        self._max_iter = int(max_iter)
+        self._model = daqp.Model()
+        self._setup()
+
+    def _setup(self) -> None:
+        nv, ns, npos = self.n_var, self._ns, self.n_pos
+        bu, bl = self._bu.copy(), self._bl.copy()
+        # a feasible placeholder until the first solve writes real data
+        bl[nv:nv + ns] = -1.0
+        bu[nv + ns:nv + 2 * ns] = 1.0
+        if npos:
+            bl[nv + 2 * ns:nv + 2 * ns + npos] = -1.0
+            bu[nv + 2 * ns + npos:] = 1.0
+        self._model.setup(self._hess, self._f.copy(), self._a.copy(), bu, bl)
+        st = self._model.settings
+        st["iter_limit"] = self._max_iter
+        self._model.settings = st
+
+    def reset_warm_start(self) -> None:
+        self._model = self._daqp.Model()
+        self._setup()
+
+    def solve(self, z0, zref, lower, upper, pos_matrix=None, pos_lower=None,
+              pos_upper=None, free=None, pos_ltv=None) -> QpSolution:
+        """As :meth:`RhcQp.solve`; ``pos_matrix`` is ``G_b`` (N x 2B)."""
+        if pos_ltv is not None:
+            raise ValueError("the blocked QP takes the position rows as "
+                             "G_b, not as LTV rows")
+        h = self.horizon
+        nz = 2 * h
+        nu, ns, nv, npos = self._nu, self._ns, self.n_var, self.n_pos
+        free = (self.phi @ np.asarray(z0, float) if free is None
+                else np.asarray(free, float))
+        zd = np.asarray(zref, float).reshape(nz)
+        f = self._f
+        f[:nu] = self._g2t @ (free - zd)
+        kz = self._kz
+        lo = np.asarray(lower, float).reshape(nz)[kz] - free[kz]
+        hi = np.asarray(upper, float).reshape(nz)[kz] - free[kz]
+        bu, bl = self._bu, self._bl
+        np.maximum(lo, -_DAQP_INF, out=bl[nv:nv + ns])
+        np.minimum(hi, _DAQP_INF, out=bu[nv + ns:nv + 2 * ns])
+        bad = (not np.isfinite(f).all() or np.isnan(lo).any()
+               or np.isnan(hi).any())
+        if npos:
+            if pos_matrix is None:
+                raise ValueError("position rows need pos_matrix (G_b)")
+            g = np.asarray(pos_matrix, float)
+            if g.shape != (npos, nu):
+                raise ValueError(f"pos_matrix shape {g.shape}, expected "
+                                 f"{(npos, nu)}")
+            if not np.isfinite(g).all():
+                raise ValueError("position rows not finite; refusing to "
+                                 "update")
+            r0 = 2 * ns
+            a = self._a
+            a[r0:r0 + npos, :nu] = g
+            a[r0 + npos:, :nu] = g
+            gl = np.asarray(pos_lower, float)
+            gu = np.asarray(pos_upper, float)
+            bad = bad or np.isnan(gl).any() or np.isnan(gu).any()
+            np.maximum(gl, -_DAQP_INF, out=bl[nv + r0:nv + r0 + npos])
+            np.minimum(gu, _DAQP_INF, out=bu[nv + r0 + npos:])
+        if bad:
+            raise ValueError("QP data not finite; refusing to update")
+        t0 = time.perf_counter()
+        if npos:
+            self._model.update(A=self._a, f=f, bupper=bu, blower=bl)
+        else:
+            self._model.update(f=f, bupper=bu, blower=bl)
+        x, fval, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        ok = flag == 1
+        x = np.asarray(x, float) if ok else None
+        if ok and not np.isfinite(x).all():
+            ok = False
+        if not ok:
+            self.reset_warm_start()
+            nan = np.full((h, 2), math.nan)
+            return QpSolution(
+                success=False, status=f"daqp exitflag {flag}",
+                status_val=int(flag), iterations=int(info["iterations"]),
+                solve_time_s=dt, u=nan, z=nan.copy(), slack=nan.copy(),
+                objective=math.nan,
+                slack_pos=np.full(npos, math.nan) if npos else None)
+        ub = x[:nu]
+        u = self.t @ ub
+        slack = np.zeros(nz)
+        slack[kz] = np.maximum(x[nu:nu + ns], 0.0)
+        return QpSolution(
+            success=True, status="solved", status_val=int(flag),
+            iterations=int(info["iterations"]), solve_time_s=dt,
+            u=u.reshape(h, 2), z=(free + self._gb @ ub).reshape(h, 2),
+            slack=slack.reshape(h, 2), objective=float(fval),
+            slack_pos=np.maximum(x[nu + ns:], 0.0) if npos else None)
