@@ -102,7 +102,15 @@ class BlockedQp:
 
     def __init__(self, ad, bd, horizon: int, lengths, q_diag, r_diag,
                  torque_min: float, torque_max: float, slack_l1: float,
-                 slack_l2: float, n_pos: int = 0, max_iter: int = 10000):
+                 slack_l2: float, pos_row_steps=None, max_iter: int = 10000):
+        """``pos_row_steps`` (N,): the sample each position row's instant
+        lies in (``None``: no position rows).  The position rows of one
+        block share one slack (an exact penalty on their largest
+        violation), the velocity rows have one each, so the QP has ``5 B``
+        variables however many rows the horizon holds; while the rows can
+        be met the slacks are zero and the solution is that of one slack
+        per row.  (One slack for all position rows would not do: a far
+        instant that cannot be met would then excuse every near one.)"""
         import daqp
         self.horizon = h = int(horizon)
         self.lengths = tuple(int(x) for x in lengths)
@@ -113,19 +121,29 @@ class BlockedQp:
         self.phi, self.gamma = prediction_matrices(self.ad, self.bd, h)
         self.t = blocking_matrix(self.lengths)
         self.nb = nb = len(self.lengths)
-        self.n_pos = int(n_pos)
+        steps = (np.zeros(0, int) if pos_row_steps is None
+                 else np.asarray(pos_row_steps, int))
+        if np.any(steps < 0) or np.any(steps >= h):
+            raise ValueError("position rows must lie within the horizon")
+        self.n_pos = npos = steps.size
         nu = 2 * nb                       # torques
-        ns = 2 * nb                       # velocity slacks (block ends)
-        npos = self.n_pos
-        self._nu, self._ns = nu, ns
-        self.n_var = nv = nu + ns + npos
+        nr = 2 * nb                       # velocity rows (block ends)
+        # which slack variable each row has: velocity rows their own, the
+        # position rows their block's (only blocks that have rows)
+        ev = np.eye(nr)
+        block_of = np.repeat(np.arange(nb), self.lengths)[steps]
+        groups = np.unique(block_of)
+        ep = (block_of[:, None] == groups[None, :]).astype(float)
+        self._ev, self._ep = ev, ep
+        nsv, nsp = ev.shape[1], ep.shape[1]
+        self._nu, self._nr, self._nsv, self._nsp = nu, nr, nsv, nsp
+        self.n_var = nv = nu + nsv + nsp
         self.ends = block_ends(self.lengths)
         kz = np.stack([2 * self.ends, 2 * self.ends + 1], 1).reshape(-1)
         self._kz = kz                     # rows of Z that are bounded
         self._gb = self.gamma @ self.t    # (2H, 2B)
         qbar = np.tile(np.asarray(q_diag, float), h)
         rbar = np.tile(np.asarray(r_diag, float), h)
-        self._qbar = qbar
         self.slack_l1 = float(slack_l1)
         self.torque_min, self.torque_max = float(torque_min), float(torque_max)
         hess = np.zeros((nv, nv))
@@ -138,18 +156,18 @@ class BlockedQp:
         self._g2t = 2.0 * self._gb.T * qbar[None, :]   # (2B, 2H)
         self._f = np.empty(nv)
         self._f[nu:] = self.slack_l1
-        # general rows: [Gk +I; Gk -I; Gp +I; Gp -I]
-        m = 2 * ns + 2 * npos
+        # general rows: [Gk +Ev 0; Gk -Ev 0; Gp 0 +Ep; Gp 0 -Ep]
+        m = 2 * nr + 2 * npos
+        self._r0 = r0 = 2 * nr            # first position row
         a = np.zeros((m, nv))
         gk = self._gb[kz]                                  # (2B, 2B)
-        a[:ns, :nu] = gk
-        a[:ns, nu:nu + ns] = np.eye(ns)
-        a[ns:2 * ns, :nu] = gk
-        a[ns:2 * ns, nu:nu + ns] = -np.eye(ns)
+        a[:nr, :nu] = gk
+        a[:nr, nu:nu + nsv] = ev
+        a[nr:r0, :nu] = gk
+        a[nr:r0, nu:nu + nsv] = -ev
         if npos:
-            r0 = 2 * ns
-            a[r0:r0 + npos, nu + ns:] = np.eye(npos)
-            a[r0 + npos:, nu + ns:] = -np.eye(npos)
+            a[r0:r0 + npos, nu + nsv:] = ep
+            a[r0 + npos:, nu + nsv:] = -ep
         self._a = a
         # bounds, DAQP order: simple bounds on every variable, then rows
         self._bu = np.empty(nv + m)
@@ -158,25 +176,25 @@ class BlockedQp:
         self._bl[:nu] = self.torque_min
         self._bu[nu:nv] = _DAQP_INF
         self._bl[nu:nv] = 0.0
-        self._bu[nv:nv + ns] = _DAQP_INF        # Gk U + S >= lo
-        self._bl[nv + ns:nv + 2 * ns] = -_DAQP_INF  # Gk U - S <= hi
+        self._bu[nv:nv + nr] = _DAQP_INF             # Gk U + S >= lo
+        self._bl[nv + nr:nv + r0] = -_DAQP_INF       # Gk U - S <= hi
         if npos:
-            self._bu[nv + 2 * ns:nv + 2 * ns + npos] = _DAQP_INF
-            self._bl[nv + 2 * ns + npos:] = -_DAQP_INF
+            self._bu[nv + r0:nv + r0 + npos] = _DAQP_INF
+            self._bl[nv + r0 + npos:] = -_DAQP_INF
         self._daqp = daqp
         self._max_iter = int(max_iter)
         self._model = daqp.Model()
         self._setup()
 
     def _setup(self) -> None:
-        nv, ns, npos = self.n_var, self._ns, self.n_pos
+        nv, nr, r0, npos = self.n_var, self._nr, self._r0, self.n_pos
         bu, bl = self._bu.copy(), self._bl.copy()
         # a feasible placeholder until the first solve writes real data
-        bl[nv:nv + ns] = -1.0
-        bu[nv + ns:nv + 2 * ns] = 1.0
+        bl[nv:nv + nr] = -1.0
+        bu[nv + nr:nv + r0] = 1.0
         if npos:
-            bl[nv + 2 * ns:nv + 2 * ns + npos] = -1.0
-            bu[nv + 2 * ns + npos:] = 1.0
+            bl[nv + r0:nv + r0 + npos] = -1.0
+            bu[nv + r0 + npos:] = 1.0
         self._model.setup(self._hess, self._f.copy(), self._a.copy(), bu, bl)
         st = self._model.settings
         st["iter_limit"] = self._max_iter
@@ -194,7 +212,8 @@ class BlockedQp:
                              "G_b, not as LTV rows")
         h = self.horizon
         nz = 2 * h
-        nu, ns, nv, npos = self._nu, self._ns, self.n_var, self.n_pos
+        nu, nr, r0 = self._nu, self._nr, self._r0
+        nv, npos, nsv = self.n_var, self.n_pos, self._nsv
         free = (self.phi @ np.asarray(z0, float) if free is None
                 else np.asarray(free, float))
         zd = np.asarray(zref, float).reshape(nz)
@@ -204,8 +223,8 @@ class BlockedQp:
         lo = np.asarray(lower, float).reshape(nz)[kz] - free[kz]
         hi = np.asarray(upper, float).reshape(nz)[kz] - free[kz]
         bu, bl = self._bu, self._bl
-        np.maximum(lo, -_DAQP_INF, out=bl[nv:nv + ns])
-        np.minimum(hi, _DAQP_INF, out=bu[nv + ns:nv + 2 * ns])
+        np.maximum(lo, -_DAQP_INF, out=bl[nv:nv + nr])
+        np.minimum(hi, _DAQP_INF, out=bu[nv + nr:nv + r0])
         bad = (not np.isfinite(f).all() or np.isnan(lo).any()
                or np.isnan(hi).any())
         if npos:
@@ -218,7 +237,6 @@ class BlockedQp:
             if not np.isfinite(g).all():
                 raise ValueError("position rows not finite; refusing to "
                                  "update")
-            r0 = 2 * ns
             a = self._a
             a[r0:r0 + npos, :nu] = g
             a[r0 + npos:, :nu] = g
@@ -252,10 +270,11 @@ class BlockedQp:
         ub = x[:nu]
         u = self.t @ ub
         slack = np.zeros(nz)
-        slack[kz] = np.maximum(x[nu:nu + ns], 0.0)
+        slack[kz] = self._ev @ np.maximum(x[nu:nu + nsv], 0.0)
         return QpSolution(
             success=True, status="solved", status_val=int(flag),
             iterations=int(info["iterations"]), solve_time_s=dt,
             u=u.reshape(h, 2), z=(free + self._gb @ ub).reshape(h, 2),
             slack=slack.reshape(h, 2), objective=float(fval),
-            slack_pos=np.maximum(x[nu + ns:], 0.0) if npos else None)
+            slack_pos=(self._ep @ np.maximum(x[nu + nsv:], 0.0) if npos
+                       else None))

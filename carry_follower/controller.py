@@ -177,6 +177,11 @@ class FollowerController:
                     f"controller.move_blocks = {ctrl.move_blocks} with "
                     f"controller.solver = {ctrl.solver!r}: the blocked QP "
                     f"is solved with daqp")
+        steps = (np.repeat(np.arange(h), ctrl.band_points)
+                 if self.mode.position_rows else None)
+        if steps is not None and row_index is not None:
+            steps = steps[row_index]
+        if self.blocks is not None:
             self.qp_form = "blocked"
             if self.mode.position_rows:
                 self.predictor.set_blocking(blocking_matrix(self.blocks))
@@ -185,13 +190,9 @@ class FollowerController:
                 self.ad, self.bd, h, self.blocks, (ctrl.q_v, ctrl.q_omega),
                 (ctrl.r_right, ctrl.r_left), robot.torque_min,
                 robot.torque_max, ctrl.slack_weight_l1,
-                ctrl.slack_weight_l2, n_pos=self.mode.position_rows,
+                ctrl.slack_weight_l2, pos_row_steps=steps,
                 max_iter=ctrl.max_iter)
         else:
-            steps = (np.repeat(np.arange(h), ctrl.band_points)
-                     if self.mode.position_rows else None)
-            if steps is not None and row_index is not None:
-                steps = steps[row_index]
             self.qp_form = qp_form(ctrl.solver, ctrl.qp_form, h)
             if self.mode.position_rows:
                 if row_index is not None and self.qp_form == "sparse":
