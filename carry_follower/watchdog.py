@@ -50,3 +50,61 @@ class CycleWatchdog:
         elif late >= self.period_ns:
             self.skipped_cycles += late // self.period_ns
         return late
+
+
+@dataclass
+class PhaseLockedTrigger:
+    """When a control loop locked to its input states steps (ROS-free).
+
+    The loop steps as soon as *both* robots have a state stamped within
+    this period (at or after the instant it is due, less ``tolerance``, a
+    fraction of the period: the sources' timer jitter) and newer than the
+    ones its last step used:
+    so the step follows the states' arrival by its own computing time, not
+    by a free-running timer's phase against them.  The due instants keep a
+    grid of the period while the steps keep up with it; after a gap of more
+    than a period the grid restarts at the step.  Without new states the
+    caller's deadline (a timer) steps instead and calls :meth:`stepped`
+    too.  Times are integers in nanoseconds on any clock."""
+
+    period_ns: int
+    tolerance: float = 0.2
+    next_due_ns: int | None = None
+    used: tuple = (None, None)
+
+    def __post_init__(self):
+        if self.period_ns <= 0:
+            raise ValueError(f"period_ns = {self.period_ns}: must be > 0")
+        if not 0.0 <= self.tolerance < 1.0:
+            raise ValueError(f"tolerance = {self.tolerance}: must be in "
+                             f"[0, 1)")
+
+    def ready(self, now_ns: int, leader_stamp: int | None,
+              follower_stamp: int | None) -> bool:
+        """Whether a step is due now with these newest state stamps."""
+        if leader_stamp is None or follower_stamp is None:
+            return False
+        ul, uf = self.used
+        if (ul is not None and leader_stamp <= ul) or \
+                (uf is not None and follower_stamp <= uf):
+            return False
+        due = self.next_due_ns
+        if due is None:
+            return True
+        # both states of this period: stamped at or after its start
+        start = due - self.tolerance * self.period_ns
+        return (now_ns >= start and leader_stamp >= start
+                and follower_stamp >= start)
+
+    def stepped(self, now_ns: int, leader_stamp: int | None = None,
+                follower_stamp: int | None = None) -> int | None:
+        """Record a step at ``now_ns`` that used these stamps; returns the
+        instant it was due (None for the first), for the watchdog."""
+        due = self.next_due_ns
+        if due is None or now_ns - due > self.period_ns:
+            self.next_due_ns = now_ns + self.period_ns
+        else:
+            self.next_due_ns = due + self.period_ns
+        if leader_stamp is not None or follower_stamp is not None:
+            self.used = (leader_stamp, follower_stamp)
+        return due

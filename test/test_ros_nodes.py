@@ -99,6 +99,24 @@ def test_lockstep_nodes_equal_core_simulator(ros_context, substeps):
     assert all(t % ts_ns == 0 for t in stamps) != substeps
 
 
+def test_lockstep_nodes_equal_core_simulator_at_100hz(ros_context):
+    """The shipped 100 Hz overlay (input blocking, the band's 20 ms grid)
+    through the nodes in lockstep: the core simulator's numbers, bit for
+    bit."""
+    from carry_follower.params import config_dir, read_params_file
+    cfg = load_config().with_overrides(
+        read_params_file(config_dir() / "100hz.yaml"))
+    assert cfg.controller.ts == 0.01 and cfg.controller.move_blocks > 0
+    scenario = load_scenario("straight")
+    n, d_ros, u_ros = _lockstep_distances(
+        ros_context, cfg, scenario, duration=3.0,
+        sim_params={"publish_substeps": False})
+    trace = simulate(cfg, scenario, duration=3.0)
+    assert n == len(trace.distance) == 300
+    assert np.array_equal(d_ros, np.array(trace.distance))
+    assert np.array_equal(u_ros[:, ::-1], np.array(trace.torque))
+
+
 def test_lockstep_is_deterministic(ros_context):
     cfg = load_config(overrides={"controller.d_min": 0.45,
                                  "controller.d_max": 0.55})

@@ -71,10 +71,15 @@ from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
                            stamp_to_ns, torques_to_msg)
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
-from ..watchdog import CycleWatchdog
+from ..watchdog import CycleWatchdog, PhaseLockedTrigger
 from .follower_sim import declare_wheels
 
 BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
+#: Phase-locked trigger: a state may trigger the next step this fraction of
+#: T_s before a whole period has passed since the last (timer jitter), and
+#: without new states the deadline timer steps every DEADLINE_PERIODS T_s.
+PHASE_TOLERANCE = 0.2
+DEADLINE_PERIODS = 1.5
 
 
 class FollowerControllerNode(Node):
@@ -109,6 +114,16 @@ class FollowerControllerNode(Node):
             raise ParameterError(
                 f"lockstep_trigger = {self.lockstep_trigger!r}: must be one "
                 f"of ['states', 'tick']")
+        self.realtime_trigger = declare_plain(
+            self, "realtime_trigger", "states",
+            "without lockstep: 'states' (phase-locked: step when both "
+            "robots' new states are in and a period has passed since the "
+            "last step, with a timer as the deadline when they do not come) "
+            "or 'timer' (a timer every T_s, whatever the states' phase)")
+        if self.realtime_trigger not in ("states", "timer"):
+            raise ParameterError(
+                f"realtime_trigger = {self.realtime_trigger!r}: must be one "
+                f"of ['states', 'timer']")
         diag_period = declare_plain(
             self, "diagnostics_period", 0.5,
             "period of /diagnostics [s] (also sent on a level change)",
@@ -147,8 +162,15 @@ class FollowerControllerNode(Node):
         self._due_ns: int | None = None  # instant the running cycle was due
         self._next_due_ns: int | None = None
         self._timer = None
+        #: phase-locked trigger: the stamps of the states the last step
+        #: used, and how early in its period a state may trigger a step
+        self.phase_lock = PhaseLockedTrigger(self.ts_ns, PHASE_TOLERANCE)
         if not self.lockstep:
-            self._timer = self.create_timer(ctrl.ts, self._on_timer)
+            # phase-locked, the timer is the deadline: it fires only when
+            # no state has triggered a step for DEADLINE_PERIODS periods
+            period = ctrl.ts * (DEADLINE_PERIODS
+                                if self.realtime_trigger == "states" else 1)
+            self._timer = self.create_timer(period, self._on_timer)
         elif self.lockstep_trigger == "tick":
             self.create_subscription(Clock, "lockstep/tick", self._on_tick,
                                      100)
@@ -190,6 +212,21 @@ class FollowerControllerNode(Node):
         self.states[which] = (stamp, pose, twist)
         if self.lockstep and self.lockstep_trigger == "states":
             self._maybe_lockstep_step()
+        elif not self.lockstep and self.realtime_trigger == "states":
+            self._maybe_phase_locked_step(now)
+
+    def _maybe_phase_locked_step(self, now_ns: int) -> None:
+        """Step as soon as both robots' new states are in and a period has
+        passed (:class:`~carry_follower.watchdog.PhaseLockedTrigger`)."""
+        lead, foll = self.states["leader"], self.states["follower"]
+        lock = self.phase_lock
+        if not lock.ready(now_ns, lead and lead[0], foll and foll[0]):
+            return
+        due = lock.stepped(now_ns, lead[0], foll[0])
+        self.watchdog.fire(now_ns, due, None)
+        self._due_ns = now_ns       # the cycle's latency runs from here
+        self.control_step(now_ns)
+        self._timer.reset()
 
     def _maybe_lockstep_step(self) -> None:
         lead, foll = self.states["leader"], self.states["follower"]
@@ -209,6 +246,15 @@ class FollowerControllerNode(Node):
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
+        if self.realtime_trigger == "states":
+            # the deadline: no new states for DEADLINE_PERIODS periods
+            # (a late cycle once engaged; before, the states are awaited)
+            due = self.phase_lock.stepped(now)
+            if self.engaged_once:
+                self.watchdog.fire(now, due, None)
+            self._due_ns = now
+            self.control_step(now)
+            return
         until = self._timer.time_until_next_call()
         due, self._next_due_ns = self._next_due_ns, (
             None if until is None else now + until)

@@ -11,6 +11,11 @@ Two ways to advance simulated physics:
   sub-step, stamped with its exact simulated time.  Nothing depends on
   callback order or wall time, so a run is reproducible bit for bit.
 
+Free-running, the state is integrated up to the clock and published at
+``state_rate`` (200 Hz by default), in sub-steps no longer than
+``controller.ts / sim.substeps``: the publishing rate is a parameter of its
+own, so a faster control loop does not multiply the messages.
+
 ``publish_substeps`` (default true) publishes a state at every sub-step, so
 bags and the summary see D at the sub-step rate (5 ms by default).  False
 publishes only the states at the control instants ``k T_s`` (in lockstep)
@@ -65,6 +70,13 @@ class SimNodeBase(Node):
             self, "publish_substeps", True,
             "publish the state at every integration sub-step; false: only "
             "at the control instants k*controller.ts")
+        self.state_rate = declare_plain(
+            self, "state_rate", 200.0,
+            "free-running: rate at which the state is integrated up to the "
+            "clock and published [Hz], whatever T_s and sim.substeps are "
+            "(integration stays in sub-steps of controller.ts / "
+            "sim.substeps); 0: every sub-step.  Lockstep ignores it "
+            "(publish_substeps decides)", lo=0.0)
         self.ts_ns = int(round(ts * 1e9))
         self._published_period: int | None = None
         self.last_ns: int | None = None
@@ -72,7 +84,16 @@ class SimNodeBase(Node):
             self.create_subscription(Clock, "/clock", self._on_clock,
                                      CLOCK_QOS)
         else:
-            self.create_timer(self.substep_ns * 1e-9, self._on_timer)
+            period = (1.0 / self.state_rate if self.state_rate > 0.0
+                      else self.substep_ns * 1e-9)
+            self._state_period_s = period
+            # start on the clock's grid of that period, so that simulators
+            # of the same rate publish at the same instants (and a
+            # controller locked to their states sees both fresh)
+            period_ns = int(round(period * 1e9))
+            now = self.get_clock().now().nanoseconds
+            wait = (period_ns - now % period_ns) * 1e-9
+            self._align_timer = self.create_timer(wait, self._start_grid)
 
     def declare_body(self, child_frame_id: str, initial_pose) -> list:
         """``child_frame_id`` and ``initial_pose`` of the simulated robot;
@@ -116,7 +137,7 @@ class SimNodeBase(Node):
         if span <= 0:
             return
         n = max(1, min(MAX_CATCHUP_SUBSTEPS,
-                       int(round(span / self.substep_ns))))
+                       int(math.ceil(span / self.substep_ns - 1e-6))))
         start = self.last_ns
         every = self.publish_substeps
         for i in range(n):
@@ -135,6 +156,12 @@ class SimNodeBase(Node):
 
     def _on_clock(self, msg: Clock) -> None:
         self._advance_to(stamp_to_ns(msg.clock), publish_each=True)
+
+    def _start_grid(self) -> None:
+        self.destroy_timer(self._align_timer)
+        self._align_timer = None
+        self.create_timer(self._state_period_s, self._on_timer)
+        self._on_timer()
 
     def _on_timer(self) -> None:
         self._advance_to(self.get_clock().now().nanoseconds,
