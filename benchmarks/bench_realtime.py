@@ -16,6 +16,7 @@ prints the summary's timing figures with the load average around each run:
 Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
+        [--configs before,after | 20hz,100hz,100hz-timer]
 """
 
 from __future__ import annotations
@@ -35,8 +36,15 @@ CONFIGS = {
                {"CARRY_FOLLOWER_EXECUTOR": "single",
                 "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}),
     "after": ([], {}),
+    # the package's defaults at 20 Hz and at 100 Hz (config/100hz.yaml),
+    # both with the phase-locked trigger
+    "20hz": ([], {}),
+    "100hz": (["--params-file", "config/100hz.yaml"], {}),
+    # 100 Hz with the free-running timer instead of the phase lock
+    "100hz-timer": (["--params-file", "config/100hz.yaml",
+                     "--controller-param", "realtime_trigger:=timer"], {}),
 }
-KEYS = ("steps", "violations", "step_time_median_us", "step_time_p99_us",
+KEYS = ("steps", "violations", "d_min", "d_max", "controller_cpu_percent", "step_time_median_us", "step_time_p99_us",
         "odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
         "state_age_leader_p99_ms", "state_age_follower_p99_ms",
         "cycle_latency_p50_ms", "cycle_latency_p99_ms",

@@ -73,18 +73,39 @@ def variants(solvers, forms):
         for f in (forms if HAS_FORM else ("condensed",)):
             if s == "daqp" and f == "sparse":
                 continue  # see qp.py: DAQP takes the condensed form only
+            if s != "daqp" and f == "blocked":
+                continue  # blocking.py: the blocked QP is DAQP's
             out.append((s, f))
     return out
 
 
+#: (T_s, H_p) of the rate table: a 0.5 s look-ahead at 20, 50 and 100 Hz,
+#: with the band's rows every 20-25 ms (config/100hz.yaml at 100 Hz).
+RATES = ((0.05, 10), (0.02, 25), (0.01, 50))
+
+
+def rate_overrides(ts: float, horizon: int) -> dict:
+    if ts >= 0.05:
+        return {"controller.ts": ts, "controller.horizon": horizon}
+    return {"controller.ts": ts, "controller.horizon": horizon,
+            "controller.band_points": 1, "controller.band_spacing": 0.02}
+
+
 def config_for(mode: str, horizon: int, solver: str, form: str | None,
-               scenario_band):
+               scenario_band, extra=None):
     over = dict(paper_faithful_overrides()) if mode == "paper" else {}
+    over.update(extra or {})
     over.update({"controller.constraint_mode": mode,
                  "controller.horizon": horizon,
                  "controller.solver": solver})
     if form is not None and HAS_FORM:
-        over["controller.qp_form"] = form
+        if form == "blocked":
+            over["controller.qp_form"] = "condensed"
+            over.setdefault("controller.move_blocks",
+                            ControllerParams().move_blocks)
+        else:
+            over["controller.qp_form"] = form
+            over["controller.move_blocks"] = 0   # the full problem
     if scenario_band is not None:
         over["controller.d_min"], over["controller.d_max"] = scenario_band
     return load_config(overrides=over)
@@ -104,13 +125,17 @@ def one_pass(cfg, states, out=None):
     ctrl = FollowerController.from_config(cfg)
     fails = 0
     step = ctrl.step
+    cpu = time.thread_time_ns
     for lp, lt, fp, ft in states:
+        c0 = cpu()
         t0 = ns()
         res = step(lp, lt, fp, ft)
         t1 = ns()
+        c1 = cpu()
         fails += int(not res.success)
         if out is not None:
             out["step"].append(t1 - t0)
+            out["cpu"].append(c1 - c0)
             out["solve"].append(res.solve_time_s * 1e9)
             out["iter"].append(res.iterations)
     return fails
@@ -127,14 +152,60 @@ def duration_for(h: int):
     return None if h <= 20 else 8.0 if h <= 40 else 5.0
 
 
+def rate_table(args) -> None:
+    """The default mode (predictive band, DAQP; blocked above H_p = 10) at
+    each (T_s, H_p) of :data:`RATES`, on the tight band's hard drives: step
+    and solve median / p99 in wall time, and the step's median CPU time
+    (the figure a loaded machine disturbs least)."""
+    print("rate table: default mode, 0.5 s look-ahead, band [0.45, 0.55], "
+          "drives reverse + s_curve + stop")
+    hdr = (f"{'T_s':>5s} {'H_p':>3s} {'blocks':>6s} {'rows':>4s} {'n':>5s} "
+           f"{'step med':>9s} {'step p99':>9s} {'solve med':>9s} "
+           f"{'solve p99':>9s} {'cpu med':>8s} {'fails':>5s}")
+    print(hdr + "   [us]")
+    print("-" * len(hdr))
+    for ts, h in RATES:
+        over = {**rate_overrides(ts, h), "controller.d_min": 0.45,
+                "controller.d_max": 0.55}
+        cfg = load_config(overrides=over)
+        states = []
+        for name in ("reverse", "s_curve", "stop"):
+            states += collect_states(cfg, name)
+        one_pass(cfg, states[:40])
+        o = {"step": [], "solve": [], "iter": [], "cpu": []}
+        gc_was = gc.isenabled()
+        gc.disable()
+        try:
+            fails = one_pass(cfg, states, o)
+        finally:
+            if gc_was:
+                gc.enable()
+        ctrl = FollowerController.from_config(cfg)
+        st = np.asarray(o["step"], float) / 1e3
+        so = np.asarray(o["solve"], float) / 1e3
+        cp = np.asarray(o["cpu"], float) / 1e3
+        nb = len(ctrl.blocks) if ctrl.blocks else h
+        print(f"{ts:5.2f} {h:3d} {nb:6d} {ctrl.mode.position_rows:4d} "
+              f"{len(st):5d} {np.median(st):9.1f} {np.percentile(st, 99):9.1f} "
+              f"{np.median(so):9.1f} {np.percentile(so, 99):9.1f} "
+              f"{np.median(cp):8.1f} {fails:5d}", flush=True)
+    print(f"load      {loadavg()} at end of the rate table")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--horizons", type=int, nargs="+", default=HORIZONS)
     ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
     ap.add_argument("--solvers", nargs="+", default=("osqp", "daqp"),
                     choices=("osqp", "daqp"))
-    ap.add_argument("--forms", nargs="+", default=("condensed", "sparse"),
-                    choices=("condensed", "sparse"))
+    ap.add_argument("--forms", nargs="+",
+                    default=("condensed", "sparse", "blocked"),
+                    choices=("condensed", "sparse", "blocked"),
+                    help="QP forms; 'blocked': input blocking "
+                         "(controller.move_blocks, DAQP)")
+    ap.add_argument("--no-rates", action="store_true",
+                    help="skip the rate table (T_s, H_p) = "
+                         + ", ".join(f"({t}, {h})" for t, h in RATES))
     ap.add_argument("--passes", type=int, default=3,
                     help="timed passes over the run's states at H_p <= 10 "
                          "(half at 20, one above; default: %(default)s)")
@@ -180,7 +251,8 @@ def main(argv=None) -> int:
             states = collect_states(config_for(mode, h, s0, f0, args.band),
                                     args.scenario, duration_for(h))
             cfgs = {v: config_for(mode, h, *v, args.band) for v in var}
-            out = {v: {"step": [], "solve": [], "iter": []} for v in var}
+            out = {v: {"step": [], "solve": [], "iter": [], "cpu": []}
+                   for v in var}
             fails = {v: 0 for v in var}
             for v in var:  # warm-up: caches, allocator
                 one_pass(cfgs[v], states[:40])
@@ -208,6 +280,9 @@ def main(argv=None) -> int:
         print()
     print(f"step bench: {time.perf_counter() - t_start:.0f} s; load "
           f"{loadavg()} at end")
+    if not args.no_rates:
+        print()
+        rate_table(args)
     if not args.no_lockstep:
         here = Path(__file__).resolve().parent
         lock = here / "bench_lockstep.py"

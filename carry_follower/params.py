@@ -293,7 +293,7 @@ class ControllerParams(_Group):
         "the period that band_decay and observer_gain are stated for: at "
         "any T_s they mean the same decay per second", "s", 0.0,
         lo_open=True, hi=1.0))
-    move_blocks: int = field(default=0, metadata=_p(
+    move_blocks: int = field(default=10, metadata=_p(
         "torque blocks over the horizon (input blocking): the first sample "
         "free, the rest of the horizon split into move_blocks - 1 blocks of "
         "held torques, so the QP's size does not grow with H_p; 0 (or >= "

@@ -53,7 +53,7 @@
       disturbance_observer: true
       observer_gain: 0.5      # per gain_period
       gain_period: 0.05       # s: band_decay and observer_gain are per this period
-      move_blocks: 0          # torque blocks over the horizon (0: one per sample)
+      move_blocks: 10         # torque blocks over the horizon, at H_p > 10 (0: one per sample)
     leader:
       v_max: 1.0
       omega_max: 2.0

@@ -16,6 +16,7 @@ publishes on ``leader/cmd_vel`` drive the leader until Ctrl-C or
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -139,9 +140,20 @@ class Collector:
                   file=sys.stderr, flush=True)
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU time of a running process [s] (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1]
+        utime, stime = fields.split()[11:13]
+        return (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _finish(data: RunData, args, scenario_name: str, mode: str,
-            cfg: Config) -> dict:
+            cfg: Config, extra: dict | None = None) -> dict:
     summary = data.summary()
+    summary.update(extra or {})
     summary["scenario"] = scenario_name
     summary["constraint_mode"] = cfg.controller.constraint_mode
     summary["mode"] = mode
@@ -363,6 +375,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
     code = 0
     interrupted = False
+    extra: dict = {}
 
     def fmt(pose):
         return "[" + ",".join(repr(float(x)) for x in pose) + "]"
@@ -394,8 +407,12 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         procs.append(NodeProcess("follower_sim", "follower_sim",
                                  ros_args + plant_args + plant_remaps + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        ctrl_params = [a for kv in args.controller_param
+                       for a in ("-p", kv)]
         procs.append(NodeProcess("follower_controller", "follower_controller",
-                                 ros_args + ctrl_remaps, env, log_dir))
+                                 ros_args + ctrl_remaps + ctrl_params, env,
+                                 log_dir))
+        ctrl_proc = procs[-1]
         if scenario is not None:
             # The Twist source starts now, paused, and is enabled once all
             # are connected: no process joins the graph during the drive
@@ -446,9 +463,19 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                   + (f" for {duration:.0f} s" if duration else
                      " until Ctrl-C"), file=sys.stderr)
         end = time.monotonic() + duration if duration else None
-        while end is None or time.monotonic() < end:
-            check_alive(procs)
-            spin()
+        cpu_at = (time.monotonic(), process_cpu_s(ctrl_proc.proc.pid))
+        try:
+            while end is None or time.monotonic() < end:
+                check_alive(procs)
+                spin()
+        finally:
+            cpu_now = process_cpu_s(ctrl_proc.proc.pid)
+            if cpu_at[1] is not None and cpu_now is not None:
+                share = 100.0 * (cpu_now - cpu_at[1]) / max(
+                    1e-9, time.monotonic() - cpu_at[0])
+                extra["controller_cpu_percent"] = share
+                print(f"realtime: the controller used {share:.1f} % of a "
+                      f"core during the drive", file=sys.stderr)
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: shutting down", file=sys.stderr)
@@ -481,8 +508,17 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         print(f"node logs kept in {log_dir}", file=sys.stderr)
     if collector.data.follower and collector.data.status_rows:
         _finish(collector.data, args,
-                scenario.name if scenario else "teleop", "realtime", cfg)
+                scenario.name if scenario else "teleop", "realtime", cfg,
+                extra)
     return code
+
+
+def _ros_param_arg(text: str) -> str:
+    name, sep, value = text.partition(":=")
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected NAME:=VALUE (a ROS parameter assignment)")
+    return text
 
 
 def build_parser():
@@ -523,6 +559,10 @@ def build_parser():
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
                          "engaged and every node up within S seconds")
+    ap.add_argument("--controller-param", action="append", default=[],
+                    metavar="NAME:=VALUE", type=_ros_param_arg,
+                    help="(realtime) a ROS parameter of the controller node, "
+                         "e.g. realtime_trigger:=timer; repeatable")
     ap.add_argument("--compare-paper", action="store_true",
                     help="also run the paper's method on the same drive and "
                          "band (core simulator) and print both side by side")
