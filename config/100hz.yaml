@@ -16,3 +16,7 @@
       move_blocks: 10         # torque blocks: 1 sample, then 9 of 5-6
       band_points: 1          # prediction instants per T_s (10 ms)
       band_spacing: 0.02      # s between constrained instants
+    sim:
+      substeps: 2             # 5 ms sub-steps, as at 20 Hz: D is sampled
+                              # and the states are published at 200 Hz at
+                              # either rate

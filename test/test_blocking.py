@@ -20,7 +20,7 @@ from carry_follower.sim import simulate
 
 HZ100 = {"controller.ts": 0.01, "controller.horizon": 50,
          "controller.move_blocks": 10, "controller.band_points": 1,
-         "controller.band_spacing": 0.02}
+         "controller.band_spacing": 0.02, "sim.substeps": 2}
 
 
 def test_block_lengths_first_sample_free_and_cover_the_horizon():
@@ -159,7 +159,9 @@ def test_blocked_100hz_stays_close_to_the_full_100hz_problem():
     band = {"controller.d_min": 0.45, "controller.d_max": 0.55}
     full = Config().with_overrides({**band, "controller.ts": 0.01,
                                     "controller.horizon": 50,
-                                    "controller.band_points": 1})
+                                    "controller.move_blocks": 0,
+                                    "controller.band_points": 1,
+                                    "sim.substeps": 2})
     blk = Config().with_overrides({**band, **HZ100})
     a = _short(full, "reverse", 4.0)
     b = _short(blk, "reverse", 4.0)
