@@ -40,6 +40,10 @@ class StepInputs:
     u_nominal: np.ndarray          # (2H,)
     disturbance: np.ndarray        # (2,) acceleration estimate, or zeros
     leader_accel: np.ndarray | None = None  # (2,) [dv/dt, domega/dt] seen
+    #: the leader's commanded twist [v, omega] (intent) and its limits
+    #: (v_max, omega_max, accel_max, alpha_max): predict toward it
+    leader_command: np.ndarray | None = None
+    leader_limits: tuple | None = None
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,9 @@ from .band import StepInputs, make_mode
 from .blocking import BlockedQp, block_lengths, blocking_matrix
 from .constraints import Bounds
 from .model import DiffDriveModel, deadbeat_brake
-from .params import (Config, ControllerParams, ParameterError, RobotParams,
-                     check_band)
-from .prediction import HorizonPredictor, leader_arc
+from .params import (Config, ControllerParams, LeaderParams, ParameterError,
+                     RobotParams, check_band)
+from .prediction import HorizonPredictor, leader_arc, leader_command_arc
 from .qp import QpSolution, RhcQp
 from .reference import Reference, feedforward_reference, paper_reference
 
@@ -53,6 +53,8 @@ class StepResult:
     _predictor: HorizonPredictor
     _poses: tuple               # (leader_pose, leader_twist, fp, ft)
     linearizations: int = 1     # QP solves this sample (predictive band)
+    #: the leader's command the prediction used, with the leader's limits
+    _leader_command: tuple | None = None
 
     @property
     def slack_max(self) -> float:
@@ -77,8 +79,13 @@ class StepResult:
 
     @cached_property
     def leader_pred(self) -> np.ndarray:
-        """Leader positions (N, 2) predicted with its twist held."""
+        """Leader positions (N, 2) predicted with its twist held, or toward
+        its command when the step had one."""
         lp, lt, _, _ = self._poses
+        if self._leader_command is not None:
+            cmd, limits = self._leader_command
+            return leader_command_arc(lp, lt, cmd, limits,
+                                      self._predictor.times)
         return leader_arc(lp, lt, self._predictor.times)
 
     @cached_property
@@ -158,9 +165,18 @@ class FollowerController:
     #: (above: an odometry glitch, not a leader).
     _leader_accel_max = 20.0
 
-    def __init__(self, robot: RobotParams, ctrl: ControllerParams):
+    def __init__(self, robot: RobotParams, ctrl: ControllerParams,
+                 leader: LeaderParams | None = None):
         self.robot = robot
         self.ctrl = ctrl
+        lp = leader or LeaderParams()
+        #: the leader model's limits, for the prediction toward a command
+        self.leader_limits = (lp.v_max, lp.omega_max, lp.accel_max,
+                              lp.alpha_max)
+        #: commands given to :meth:`step` and not used: absurd values
+        self.intent_rejected = 0
+        #: steps whose leader prediction followed the command
+        self.intent_used = 0
         self.model = DiffDriveModel.from_params(robot)
         self.ad, self.bd = self.model.discretize(ctrl.ts)
         h = ctrl.horizon
@@ -238,7 +254,7 @@ class FollowerController:
 
     @classmethod
     def from_config(cls, cfg: Config) -> "FollowerController":
-        return cls(cfg.robot, cfg.controller)
+        return cls(cfg.robot, cfg.controller, cfg.leader)
 
     def set_band(self, d_min: float, d_des: float, d_max: float) -> None:
         """Run-time change of the band, validated as a whole."""
@@ -300,13 +316,34 @@ class FollowerController:
                                - self._w_gain * self.disturbance)
         return np.tile(np.clip(hold, r.torque_min, r.torque_max), h)
 
+    def _command(self, leader_command) -> np.ndarray | None:
+        """The leader's command as the prediction takes it, or None: not
+        given, intent off, or absurd (not two finite values within twice
+        the leader's limits; counted in ``intent_rejected``)."""
+        if leader_command is None or not self.ctrl.leader_intent:
+            return None
+        try:
+            cmd = np.asarray(leader_command, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            cmd = np.zeros(0)
+        v_max, w_max = self.leader_limits[:2]
+        if cmd.shape != (2,) or not np.isfinite(cmd).all() \
+                or abs(cmd[0]) > 2.0 * v_max or abs(cmd[1]) > 2.0 * w_max:
+            self.intent_rejected += 1
+            return None
+        self.intent_used += 1
+        return cmd
+
     def step(self, leader_pose, leader_twist, follower_pose,
-             follower_twist) -> StepResult:
-        """One sample: poses ``[x, y, theta]``, twists ``[v, omega]``."""
+             follower_twist, leader_command=None) -> StepResult:
+        """One sample: poses ``[x, y, theta]``, twists ``[v, omega]``;
+        ``leader_command``: the leader's commanded twist, fresh (the
+        caller judges its age), used with ``controller.leader_intent``."""
         t0 = time.perf_counter()
         lp, lt, fp, ft = _as_state((leader_pose, leader_twist,
                                     follower_pose, follower_twist))
         c, r = self.ctrl, self.robot
+        cmd = self._command(leader_command)
         h = c.horizon
         if c.reference_mode == "feedforward":
             ref = feedforward_reference(lp, lt, fp, c.d_des, c.k_rho,
@@ -339,7 +376,8 @@ class FollowerController:
             rows = self.mode.rows(StepInputs(
                 leader_pose=lp, leader_twist=lt, follower_pose=fp,
                 follower_twist=ft, d_min=d_lo, d_max=d_hi,
-                u_nominal=u_nom, disturbance=w, leader_accel=la))
+                u_nominal=u_nom, disturbance=w, leader_accel=la,
+                leader_command=cmd, leader_limits=self.leader_limits))
             bounds = rows.bounds
             sol: QpSolution = self.qp.solve(
                 ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,
@@ -395,4 +433,6 @@ class FollowerController:
             bounds=bounds, slack=sol.slack, z_pred=sol.z, u_pred=sol.u,
             distance=distance, disturbance=w.copy(), slack_pos=sol.slack_pos,
             constraint_info=rows.info, _predictor=self.predictor,
-            _poses=(lp, lt, fp, ft), linearizations=self.linearizations)
+            _poses=(lp, lt, fp, ft), linearizations=self.linearizations,
+            _leader_command=(None if cmd is None
+                             else (cmd, self.leader_limits)))

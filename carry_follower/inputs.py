@@ -207,14 +207,16 @@ class InputConditioner:
     # -- one control instant --------------------------------------------------
     def decide(self, ctrl, t_ns: int,
                stale_timeout_s: float = STALE_TIMEOUT_S,
-               fresh: tuple[bool, bool] | None = None) -> Decision:
+               fresh: tuple[bool, bool] | None = None,
+               leader_command=None) -> Decision:
         """The control step at ``t_ns``: the conditioned states through
         ``ctrl`` (a :class:`~carry_follower.controller.FollowerController`),
         or the defined brake when a state is stale or missing (stale
         follower: zero torque; stale leader: deadbeat brake on the
         follower's measured twist).  Records the torque as applied.
         ``fresh`` = ``(leader, follower)`` overrides the staleness test
-        (the node adds its own rules to it)."""
+        (the node adds its own rules to it).  ``leader_command``: the
+        leader's commanded twist, fresh (intent), or None."""
         limit_ns = stale_timeout_s * 1e9
         ages = (self.age_s("leader", t_ns), self.age_s("follower", t_ns))
         if fresh is None:
@@ -240,7 +242,8 @@ class InputConditioner:
             margin = self.band_margin(t_ns, c.d_min, c.d_max)
             if margin != ctrl.band_margin:
                 ctrl.set_band_margin(margin)
-            res = ctrl.step(lead[0], lead[1], foll[0], foll[1])
+            res = ctrl.step(lead[0], lead[1], foll[0], foll[1],
+                            leader_command)
             dec = Decision(res.torque, res.source, res, lead, foll, margin,
                            ages)
         self.applied(t_ns, dec.torque)

@@ -276,6 +276,10 @@ class ControllerParams(_Group):
         "predict the leader's twist changing at the rate seen between the "
         "last two samples for this long, then held (0: twist held)", "s",
         0.0, 1.0))
+    leader_intent: bool = field(default=False, metadata=_p(
+        "predict the leader toward its commanded twist (the human's command, "
+        "when the caller has it fresh) at the leader's limits, instead of "
+        "its measured twist held or ramped (predictive mode)"))
     # -- feed-forward reference (reference_mode 'feedforward') ---------------
     ff_cos_min: float = field(default=0.5, metadata=_p(
         "below this |cos alpha| the radial speed law v cos(alpha) = s fades "

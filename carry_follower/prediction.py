@@ -315,3 +315,45 @@ def leader_ramp_arc(pose, twist, accel, times, ramp_s: float,
     if np.any(rest):
         out[rest] = leader_arc(x, tw, t[rest] - t0)
     return out
+
+
+def leader_command_arc(pose, twist, command, limits, times,
+                       grid_s: float = 0.0025) -> np.ndarray:
+    """Leader positions ``(N, 2)`` at ``times`` when it executes
+    ``command = [v, omega]`` from now on, as the leader model does
+    (``leader.py``): the command clipped to ``limits = (v_max, omega_max,
+    accel_max, alpha_max)``, each speed ramping toward it at its
+    acceleration limit, then held.  The twist is exact (piecewise linear),
+    the heading its exact integral, the position integrated with the
+    midpoint rule on a ``grid_s`` grid and interpolated (errors of order
+    ``v omega grid_s^2``)."""
+    v_max, w_max, a_max, al_max = (float(x) for x in limits)
+    x0, y0, th0 = (float(p) for p in pose)
+    v0, w0 = float(twist[0]), float(twist[1])
+    vc = min(max(float(command[0]), -v_max), v_max)
+    wc = min(max(float(command[1]), -w_max), w_max)
+    t = np.asarray(times, float)
+    end = float(t[-1]) if t.size else 0.0
+    m = max(1, int(math.ceil(end / grid_s - 1e-9)))
+    tg = np.linspace(0.0, end, m + 1)
+    tm = 0.5 * (tg[1:] + tg[:-1])
+
+    def ramp(t_, s0, s1, rate):
+        """Speed and its integral for a ramp s0 -> s1 at ``rate``."""
+        d = s1 - s0
+        if d == 0.0 or rate <= 0.0:
+            return np.full_like(t_, s0), s0 * t_
+        tr = abs(d) / rate
+        sg = math.copysign(rate, d)
+        on = t_ < tr
+        speed = np.where(on, s0 + sg * t_, s1)
+        integ = np.where(on, s0 * t_ + 0.5 * sg * t_ * t_,
+                         s0 * tr + 0.5 * sg * tr * tr + s1 * (t_ - tr))
+        return speed, integ
+    v_mid, _ = ramp(tm, v0, vc, a_max)
+    _, th_int = ramp(tm, w0, wc, al_max)
+    th = th0 + th_int
+    dt = np.diff(tg)
+    xs = np.concatenate([[x0], x0 + np.cumsum(v_mid * np.cos(th) * dt)])
+    ys = np.concatenate([[y0], y0 + np.cumsum(v_mid * np.sin(th) * dt)])
+    return np.stack([np.interp(t, tg, xs), np.interp(t, tg, ys)], axis=1)

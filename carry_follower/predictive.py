@@ -45,7 +45,8 @@ import numpy as np
 from .band import ConstraintRows, StepInputs
 from .blocking import band_rows
 from .constraints import motor_bounds
-from .prediction import Linearization, leader_arc, leader_ramp_arc
+from .prediction import (Linearization, leader_arc, leader_command_arc,
+                         leader_ramp_arc)
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,11 @@ class PredictiveMode:
         lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
                                        s.u_nominal, s.disturbance,
                                        jacobians=dense)
-        if s.leader_accel is not None and c.leader_ramp_s > 0.0:
+        if s.leader_command is not None:
+            lead = leader_command_arc(s.leader_pose, s.leader_twist,
+                                      s.leader_command, s.leader_limits,
+                                      lin.times)
+        elif s.leader_accel is not None and c.leader_ramp_s > 0.0:
             lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
                                    s.leader_accel, lin.times, c.leader_ramp_s)
         else:
@@ -150,7 +155,11 @@ class PredictiveMode:
             lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
                                            s.u_nominal, s.disturbance)
         times = lin.times if idx is None else lin.times[idx]
-        if s.leader_accel is not None and c.leader_ramp_s > 0.0:
+        if s.leader_command is not None:
+            lead = leader_command_arc(s.leader_pose, s.leader_twist,
+                                      s.leader_command, s.leader_limits,
+                                      times)
+        elif s.leader_accel is not None and c.leader_ramp_s > 0.0:
             lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
                                    s.leader_accel, times, c.leader_ramp_s)
         else:

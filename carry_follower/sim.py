@@ -172,20 +172,33 @@ def _start(cfg: Config, scenario: Scenario, duration, plant):
             cfg.sim.substeps, trace, int(round(c.ts * 1e9)))
 
 
+def leader_command_at(scenario: Scenario, t: float, delay_s: float):
+    """The leader's command as the follower hears it at ``t`` with the
+    leader's intent delayed by ``delay_s`` (None before any arrived)."""
+    tc = t - delay_s
+    if tc < -1e-12:
+        return None
+    return scenario.profile.at(max(tc, 0.0))
+
+
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
-             faults: FaultSpec | None = None) -> Trace:
+             faults: FaultSpec | None = None,
+             intent_delay_s: float = 0.0) -> Trace:
     """Run ``scenario`` closed loop.
 
     ``plant`` lets the simulated robot differ from the controller's model
     (model mismatch); by default both use ``cfg.robot``.  ``faults`` runs
     the states and torques through fault channels (:mod:`.faults`) and the
     controller through the input conditioner (:mod:`.inputs`), as the
-    nodes do with a ``fault_relay`` between them.
+    nodes do with a ``fault_relay`` between them.  With
+    ``controller.leader_intent`` the controller hears the leader's command
+    ``intent_delay_s`` after the leader does.
     """
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults)
+                                faults, intent_delay_s)
+    intent = cfg.controller.leader_intent
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
     plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
@@ -196,7 +209,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         lp = odometry_roundtrip(leader.pose)
         fp = odometry_roundtrip(follower[:3])
         lt, ft = leader.twist.copy(), follower[3:].copy()
-        res = ctrl.step(lp, lt, fp, ft)
+        res = ctrl.step(lp, lt, fp, ft, leader_command_at(
+            scenario, t, intent_delay_s) if intent else None)
         trace.record_step(t, lp, lt, fp, ft, res)
         start = k * ts_ns
         for i in range(n_sub):
@@ -213,7 +227,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
 
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
-                     progress, faults: FaultSpec) -> Trace:
+                     progress, faults: FaultSpec,
+                     intent_delay_s: float = 0.0) -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels; the controller steps at every
     control instant on what was delivered by then."""
@@ -246,7 +261,9 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
         for which in ROBOTS:
             for _, m in queues[f"{which}_odom"].pop_due(t_ns):
                 deliver_state(cond, which, m)
-        dec = cond.decide(ctrl, t_ns)
+        dec = cond.decide(ctrl, t_ns, leader_command=leader_command_at(
+            scenario, t, intent_delay_s)
+            if cfg.controller.leader_intent else None)
         if dec.result is not None:
             trace.record_step(t, dec.leader[0], dec.leader[1],
                               dec.follower[0], dec.follower[1], dec.result)

@@ -49,6 +49,7 @@
       band_iterations: 3      # linearizations per sample at most
       band_relinearize_tol: 0.001    # m
       leader_ramp_s: 0.05     # s: the leader's seen acceleration carried on this long
+      leader_intent: false    # predict toward the leader's command when given
       ff_cos_min: 0.5
       disturbance_observer: true
       observer_gain: 0.5      # per gain_period
