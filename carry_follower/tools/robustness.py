@@ -77,10 +77,13 @@ def default_scenarios() -> list[str]:
 def run_case(job: tuple) -> dict:
     """One run (in a worker process)."""
     from ..sim import simulate
-    scenario, band, case, seed, params_file = job
+    scenario, band, case, seed, params_file = job[:5]
+    intent = job[5] if len(job) > 5 else None    # None: off; else delay
     fault_map, plant_factors = cases()[case]
     spec = None
     over = {"controller.d_min": band[0], "controller.d_max": band[1]}
+    if intent is not None:
+        over["controller.leader_intent"] = True
     if fault_map is not None:
         spec = spec_from_mapping({"seed": seed, **fault_map})
         over.update({k: v for k, v in input_overrides(spec).items() if v})
@@ -92,7 +95,7 @@ def run_case(job: tuple) -> dict:
                              for f, k in plant_factors.items()})
     t0 = time.perf_counter()
     trace = simulate(cfg, sc.load_scenario(scenario), plant=plant,
-                     faults=spec)
+                     faults=spec, intent_delay_s=intent or 0.0)
     s = trace.summary()
     return {"scenario": scenario, "band": list(band), "case": case,
             "seed": seed, "violations": s["violations"],
@@ -162,7 +165,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write every run here")
     ap.add_argument("--quiet", action="store_true",
                     help="the summary only, not every run")
+    ap.add_argument("--intent", action="store_true",
+                    help="the controller hears the leader's command "
+                         "(controller.leader_intent)")
+    ap.add_argument("--intent-delay", type=float, default=0.0, metavar="S",
+                    help="with --intent: the command reaches the follower "
+                         "S seconds after the leader (default: 0)")
     args = ap.parse_args(argv)
+    if not (args.intent_delay >= 0.0 and args.intent_delay < 10.0):
+        ap.error(f"--intent-delay {args.intent_delay}: must be in [0, 10) s")
     names = args.scenarios or default_scenarios()
     chosen = args.cases or list(cases())
     unknown = [c for c in chosen if c not in cases()]
@@ -177,12 +188,15 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     bands = [tuple(b) for b in args.band] if args.band else list(BANDS)
-    jobs = [(n, b, c, args.seed, args.params_file)
+    intent = args.intent_delay if args.intent else None
+    jobs = [(n, b, c, args.seed, args.params_file, intent)
             for n in names for b in bands for c in chosen]
     print(f"robustness: {len(jobs)} runs ({len(names)} scenarios x "
           f"{len(bands)} bands x {len(chosen)} cases), constraint_mode "
           f"{cfg.controller.constraint_mode}, reference_mode "
-          f"{cfg.controller.reference_mode}, {args.jobs} processes",
+          f"{cfg.controller.reference_mode}, T_s {cfg.controller.ts} s, "
+          + (f"intent (delay {args.intent_delay:g} s)" if args.intent
+             else "no intent") + f", {args.jobs} processes",
           file=sys.stderr)
     t0 = time.monotonic()
     if args.jobs > 1:
