@@ -48,6 +48,7 @@ evaluate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
+	$(PY) benchmarks/bench_realtime.py --configs 20hz,100hz --duration 60
 
 process-faults: $(STAMP)
 	$(PY) -m carry_follower.tools.process_faults --runs 6
