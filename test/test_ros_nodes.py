@@ -171,10 +171,12 @@ def test_band_changes_at_run_time_are_validated_as_a_whole(ros_context):
 # -- a controller on a hand-driven clock --------------------------------------
 
 class Harness:
-    """The controller in timer mode under use_sim_time, with a test node
-    that owns /clock, publishes both odometries and records the outputs."""
+    """The controller in timer mode under use_sim_time (``realtime_trigger``
+    'timer' unless given), with a test node that owns /clock, publishes
+    both odometries and records the outputs."""
 
     def __init__(self, ctx, **params):
+        params.setdefault("realtime_trigger", "timer")
         overrides = [Parameter("use_sim_time", value=True)]
         overrides += [Parameter(k, value=v) for k, v in params.items()]
         self.ctrl = FollowerControllerNode(context=ctx,
@@ -446,3 +448,38 @@ def test_leader_sim_limits_and_command_timeout(ros_context, stamped):
         assert sim.model.twist[0] == 0.0
     finally:
         _close(ex, io, sim)
+
+
+def test_phase_locked_trigger_steps_on_both_states_of_a_period(ros_context):
+    """realtime_trigger 'states' on a synthetic clock: a step as soon as
+    both robots' states of the period are in, none on a state of the same
+    period, and the deadline timer when the states stop."""
+    h = Harness(ros_context, realtime_trigger="states")
+    ms = 1_000_000
+    try:
+        h.clock(h.t_ns)
+        pose_l, pose_f = [1.0, 1.0, math.pi / 2], [1.0, 0.5, math.pi / 2]
+        t = h.t_ns
+        for k in range(6):
+            now = t + k * 25 * ms
+            h.clock(now)
+            h.odom("leader", now, pose_l, [0.0, 0.0])
+            h.odom("follower", now, pose_f, [0.0, 0.0])
+            assert wait_for(lambda: all(
+                h.ctrl.states[w] is not None and h.ctrl.states[w][0] == now
+                for w in ("leader", "follower")), h.ex)
+            for _ in range(3):
+                h.ex.spin_once(timeout_sec=0.005)
+        stamps = [int(round(r["stamp_s"][0] * 1e9)) for r in h.status]
+        # T_s 50 ms, states every 25 ms: steps at 0, 50 and 100 ms, each
+        # on the arrival of the second state (the clock then at its stamp)
+        assert [s_ - t for s_ in stamps] == [0, 50 * ms, 100 * ms]
+        assert all(r["state_age_leader_s"][0] == 0.0
+                   and r["state_age_follower_s"][0] == 0.0
+                   for r in h.status[1:])
+        # no states: the deadline timer (1.5 T_s) steps
+        n = len(h.status)
+        h.clock(t + 125 * ms + 80 * ms)
+        assert wait_for(lambda: len(h.status) > n, h.ex)
+    finally:
+        h.close()

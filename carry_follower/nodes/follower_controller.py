@@ -249,6 +249,10 @@ class FollowerControllerNode(Node):
         if self.realtime_trigger == "states":
             # the deadline: no new states for DEADLINE_PERIODS periods
             # (a late cycle once engaged; before, the states are awaited)
+            last = self.last_step_ns
+            if last is not None and 0 <= now - last < \
+                    (DEADLINE_PERIODS - PHASE_TOLERANCE) * self.ts_ns:
+                return      # a state-triggered step came since: not due
             due = self.phase_lock.stepped(now)
             if self.engaged_once:
                 self.watchdog.fire(now, due, None)
