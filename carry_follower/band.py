@@ -7,7 +7,8 @@ positions at the instants of a :class:`~carry_follower.prediction.
 HorizonPredictor`.  The QP (``qp.py``) consumes nothing else, so a new mode
 is one new module with a class that has ``name``, ``position_rows`` (the
 number of position rows, fixed per mode) and :meth:`rows`, registered in
-:data:`MODES`.
+``modes.py`` (the registry imports the modes; the modes import only this
+interface, so there is no import cycle).
 
 * ``paper``: eqs. 14-21 (``constraints.py``), bounds on ``z`` only;
 * ``none``: the motor limits alone (the unconstrained baseline);
@@ -90,14 +91,3 @@ class NoneMode(PaperMode):
 
     def rows(self, s: StepInputs) -> ConstraintRows:
         return self._rows
-
-
-def make_mode(name: str, ctrl, robot, predictor):
-    """The constraint mode ``name`` for these parameters."""
-    from .predictive import PredictiveMode
-    modes = {"paper": PaperMode, "none": NoneMode,
-             "predictive": PredictiveMode}
-    if name not in modes:
-        raise ValueError(f"constraint mode {name!r} unknown; known: "
-                         f"{sorted(modes)}")
-    return modes[name](ctrl, robot, predictor)

@@ -14,10 +14,11 @@ from functools import cached_property
 
 import numpy as np
 
-from .band import StepInputs, make_mode
+from .band import StepInputs
 from .blocking import BlockedQp, block_lengths, blocking_matrix
 from .constraints import Bounds
 from .model import DiffDriveModel, deadbeat_brake
+from .modes import make_mode
 from .params import (Config, ControllerParams, LeaderParams, ParameterError,
                      RobotParams, check_band)
 from .prediction import HorizonPredictor, leader_arc, leader_command_arc

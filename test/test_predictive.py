@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from carry_follower.band import StepInputs, make_mode
+from carry_follower.band import StepInputs
+from carry_follower.modes import make_mode
 from carry_follower.controller import FollowerController
 from carry_follower.feasibility import radial_step_excursion
 from carry_follower.model import DiffDriveModel, integrate_plant
