@@ -27,11 +27,16 @@ STATUS_FIELDS = (
     # and the realtime latency budget
     "readiness", "state_age_leader_s", "state_age_follower_s",
     "cycle_latency_s", "late_cycles", "skipped_cycles",
+    # lifecycle_msgs/State primary id: 1 unconfigured, 2 inactive,
+    # 3 active, 4 finalized
+    "lifecycle_state",
 )
 STATUS_LABEL = ",".join(STATUS_FIELDS)
 
 #: Where the published torque came from.
-SOURCES = ("qp", "previous_plan", "brake", "stale_brake", "stale_zero")
+SOURCES = ("qp", "previous_plan", "brake", "stale_brake", "stale_zero",
+           # deactivation: braking to standstill, then zero torque
+           "lifecycle_brake", "lifecycle_zero")
 SOURCE_CODE = {s: float(i) for i, s in enumerate(SOURCES)}
 
 #: Readiness of the controller (field ``readiness``), and its words in

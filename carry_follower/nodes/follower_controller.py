@@ -40,6 +40,31 @@ age call for (status ``band_margin``; ``discarded_states`` counts the
 duplicate and out-of-order states).  A state aged 0 without declared noise
 reaches the QP untouched.
 
+Lifecycle (a managed node, ``lifecycle_msgs`` services ``~/change_state``,
+``~/get_state``, ...): ``configure`` validates and loads the parameters
+(a bad one fails the transition with a message naming it), ``activate``
+starts the control loop, ``deactivate`` brakes the follower to standstill
+within the motors' limits (deadbeat brake on its measured twist, status
+source ``lifecycle_brake``), then publishes zero torque (source
+``lifecycle_zero``) and goes quiet; ``cleanup`` drops the configuration,
+``shutdown`` publishes zero torque and finalizes.  While configured the
+node keeps taking in both odometries, so a re-activated controller engages
+at its first step.  A transition that is not available in the current
+state is refused with the ROS error (the service answers ``success:
+false``).  ``autostart: true`` (default) configures and activates at
+start-up, as a plain node would run; a bad parameter then fails the start
+(exit code 2).  The state is in ``/diagnostics`` (key
+``lifecycle_state``) and the status field ``lifecycle_state``
+(``lifecycle_msgs/State`` primary ids: 1 unconfigured, 2 inactive,
+3 active, 4 finalized); while not active ``/diagnostics`` keeps coming
+every ``diagnostics_period``.
+
+Markers: ``visualization_msgs/MarkerArray`` on ``~/markers`` (rings at
+D_min, D^d, D_max around the leader, both predicted paths, D as text
+coloured by margin; see :mod:`carry_follower.markers`) in
+``markers_frame`` (default: ``frame_id``), at most ``markers_rate`` Hz
+(0: off).
+
 ``lockstep: true`` replaces the timer by a data trigger: a step runs when
 the leader and follower states of the same sample instant ``k T_s`` are both
 in (``lockstep_trigger: states``), or when ``lockstep/tick``
@@ -56,40 +81,62 @@ import time
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from lifecycle_msgs.msg import State
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from visualization_msgs.msg import MarkerArray
 
 from .. import status as st
 from ..controller import FollowerController
 from ..inputs import InputConditioner
+from ..markers import MarkerThrottle, step_markers
 from ..params import (ControllerParams, InputParams, ParameterError,
                       RobotParams, SimParams, check_band)
 from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
-                           stamp_to_ns, torques_to_msg)
+                           stamp_to_ns, torques_to_msg, wheel_order)
+from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
-from ..ros.params import declare_group, declare_plain
+from ..ros.params import declare_group_values, declare_plain, read_group
 from ..watchdog import CycleWatchdog
-from .follower_sim import declare_wheels
+from .follower_sim import DEFAULT_JOINTS
 
 BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
 
+#: lifecycle_msgs/State primary states (status field ``lifecycle_state``).
+UNCONFIGURED = State.PRIMARY_STATE_UNCONFIGURED
+INACTIVE = State.PRIMARY_STATE_INACTIVE
+ACTIVE = State.PRIMARY_STATE_ACTIVE
+FINALIZED = State.PRIMARY_STATE_FINALIZED
+STATE_LABELS = {UNCONFIGURED: "unconfigured", INACTIVE: "inactive",
+                ACTIVE: "active", FINALIZED: "finalized"}
 
-class FollowerControllerNode(Node):
+#: Deactivation brakes until the measured twist is this small (or the
+#: follower state goes stale, or ``BRAKE_TIMEOUT_S`` passed), then zero
+#: torque: [m/s], [rad/s], [s].
+STANDSTILL_V, STANDSTILL_OMEGA, BRAKE_TIMEOUT_S = 0.005, 0.01, 5.0
+
+
+class FollowerControllerNode(LifecycleNode):
 
     def __init__(self, **kwargs):
         super().__init__("follower_controller", **kwargs)
         self._created_s = time.monotonic()
-        robot = declare_group(self, RobotParams)
-        ctrl = declare_group(self, ControllerParams)
-        self.core = FollowerController(robot, ctrl)
-        inputs = declare_group(self, InputParams)
-        sim = declare_group(self, SimParams)
-        self.inputs = InputConditioner(robot, inputs,
-                                       ctrl.ts / sim.substeps)
-        self.joints, self.order = declare_wheels(self)
+        # Every parameter is declared now (so it can be given and seen
+        # before configure); configure validates them as groups and loads
+        # them.
+        for group in (RobotParams, ControllerParams, InputParams, SimParams):
+            declare_group_values(self, group)
+        declare_plain(self, "wheel_joints", list(DEFAULT_JOINTS),
+                      "joint names in the order of the torque message's "
+                      "values")
+        declare_plain(self, "left_wheel_joint", DEFAULT_JOINTS[0],
+                      "name of the left wheel joint")
+        declare_plain(self, "right_wheel_joint", DEFAULT_JOINTS[1],
+                      "name of the right wheel joint")
         self.frame_id = declare_plain(
             self, "frame_id", "odom", "fixed frame both odometries must use")
         self.stale_timeout = declare_plain(
@@ -101,41 +148,35 @@ class FollowerControllerNode(Node):
         self.lockstep = declare_plain(
             self, "lockstep", False,
             "step on synchronized inputs instead of a timer (simulation)")
-        self.lockstep_trigger = declare_plain(
+        declare_plain(
             self, "lockstep_trigger", "states",
             "with lockstep: 'states' (step when both states of k T_s are "
             "in) or 'tick' (step on lockstep/tick)")
-        if self.lockstep_trigger not in ("states", "tick"):
-            raise ParameterError(
-                f"lockstep_trigger = {self.lockstep_trigger!r}: must be one "
-                f"of ['states', 'tick']")
         diag_period = declare_plain(
             self, "diagnostics_period", 0.5,
             "period of /diagnostics [s] (also sent on a level change)",
             lo=0.01)
-        self.ts_ns = int(round(ctrl.ts * 1e9))
+        declare_plain(self, "markers_rate", 10.0,
+                      "publish ~/markers at most this often [Hz] (0: off)",
+                      lo=0.0)
+        declare_plain(self, "markers_frame", "",
+                      "frame of ~/markers (empty: frame_id)")
+        self.autostart = declare_plain(
+            self, "autostart", True,
+            "configure and activate at start-up (false: wait for the "
+            "lifecycle services)")
         self.diag_period_ns = int(diag_period * 1e9)
-        self.states: dict[str, tuple | None] = {"leader": None,
-                                                "follower": None}
-        self.rejected: dict[str, int] = {}
-        #: Odometry messages that reached the callback, per stream:
-        #: every one is either held or counted in ``rejected``.
-        self.received = {"leader": 0, "follower": 0}
-        self.step_errors = 0
-        self.steps = 0
-        self.last_step_ns: int | None = None
-        self.last_result = None
-        self.level = st.OK
-        self.level_msg = "waiting for leader"
-        self.readiness = st.WAITING_FOR_LEADER
-        self.engaged_once = False
-        self._last_diag_ns: int | None = None
-        self._last_level_sent = None
-        self._last_readiness_sent = None
+        self.lifecycle_state = UNCONFIGURED
+        self.configure_error = ""
+        self.core = None
+        self.inputs = None
+        self.order = (1, 0)   # zero torque is the same in any order
+        self._reset_run_state()
         self.torque_pub = self.create_publisher(
             Float64MultiArray, "follower/wheel_torques", 100)
         self.status_pub = self.create_publisher(Float64MultiArray,
                                                 "~/status", 100)
+        self.marker_pub = self.create_publisher(MarkerArray, "~/markers", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray,
                                               "/diagnostics", 10)
         self.create_subscription(Odometry, "leader/odom",
@@ -143,15 +184,228 @@ class FollowerControllerNode(Node):
         self.create_subscription(Odometry, "follower/odom",
                                  lambda m: self._on_odom("follower", m), 100)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.watchdog = CycleWatchdog(self.ts_ns)
+        # rclpy's change_state service raises (and so ends the process) on
+        # a transition the current state does not have: answer it with the
+        # ROS error instead.
+        self._rclpy_change_state = self._service_change_state.callback
+        self._service_change_state.callback = self._on_change_state
+        self._timer = None
+        self._tick_sub = None
+        # /diagnostics while not stepping (the steps send it when active).
+        self._idle_timer = self.create_timer(diag_period, self._on_idle)
+        if self.autostart:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise ParameterError(self.configure_error
+                                     or "configure failed")
+            if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                raise RuntimeError("activate failed")
+
+    def _reset_run_state(self) -> None:
+        """What a configuration starts from (and cleanup returns to)."""
+        self.states: dict[str, tuple | None] = {"leader": None,
+                                                "follower": None}
+        self.rejected: dict[str, int] = {}
+        #: Odometry messages that reached the callback while configured,
+        #: per stream: every one is either held or counted in ``rejected``.
+        self.received = {"leader": 0, "follower": 0}
+        self.step_errors = 0
+        self.steps = 0
+        self.last_step_ns: int | None = None
+        self.last_result = None
+        self.level = st.OK
+        self.level_msg = "unconfigured"
+        self.readiness = st.WAITING_FOR_LEADER
+        self.engaged_once = False
+        self._last_diag_ns: int | None = None
+        self._last_level_sent = None
+        self._last_readiness_sent = None
+        self._braking_since_ns: int | None = None
         self._due_ns: int | None = None  # instant the running cycle was due
         self._next_due_ns: int | None = None
-        self._timer = None
+
+    # -- lifecycle ------------------------------------------------------------
+    def _on_change_state(self, req, resp):
+        before = STATE_LABELS.get(self.lifecycle_state, "?")
+        what = req.transition.label or f"id {req.transition.id}"
+        try:
+            resp = self._rclpy_change_state(req, resp)
+        except _rclpy.RCLError as exc:
+            resp.success = False
+            self.get_logger().error(f"transition {what} refused in state "
+                                    f"{before}: {exc}")
+            return resp
+        if not resp.success:
+            self.get_logger().error(
+                f"transition {what} refused or failed in state {before}"
+                + (f": {self.configure_error}" if self.configure_error
+                   else ""))
+        return resp
+
+    def _load(self) -> None:
+        """Read and validate every parameter, build the core objects."""
+        robot = read_group(self, RobotParams)
+        ctrl = read_group(self, ControllerParams)
+        inputs = read_group(self, InputParams)
+        sim = read_group(self, SimParams)
+        self.joints = list(self.get_parameter("wheel_joints").value)
+        try:
+            self.order = wheel_order(
+                self.joints, self.get_parameter("left_wheel_joint").value,
+                self.get_parameter("right_wheel_joint").value)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
+        self.lockstep_trigger = self.get_parameter("lockstep_trigger").value
+        if self.lockstep_trigger not in ("states", "tick"):
+            raise ParameterError(
+                f"lockstep_trigger = {self.lockstep_trigger!r}: must be one "
+                f"of ['states', 'tick']")
+        rate = self.get_parameter("markers_rate").value
+        self.markers = MarkerThrottle(float(rate), ctrl.ts)
+        frame = self.get_parameter("markers_frame").value or self.frame_id
+        self.marker_conv = MarkerConverter(frame)
+        self.core = FollowerController(robot, ctrl)
+        self.inputs = InputConditioner(robot, inputs, ctrl.ts / sim.substeps)
+        self.ts_ns = int(round(ctrl.ts * 1e9))
+        self.watchdog = CycleWatchdog(self.ts_ns)
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        self._reset_run_state()
+        try:
+            self._load()
+        except (ParameterError, ValueError) as exc:
+            self.core = self.inputs = None
+            self.configure_error = str(exc)
+            self.get_logger().error(f"configure failed: bad parameter: "
+                                    f"{exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error = ""
+        if self.lockstep and self.lockstep_trigger == "tick":
+            self._tick_sub = self.create_subscription(
+                Clock, "lockstep/tick", self._on_tick, 100)
+        self._set_lifecycle(INACTIVE, "inactive: configured, not "
+                                      "commanding the follower")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self._braking_since_ns = None
+        self._next_due_ns = None
+        self.readiness = st.WAITING_FOR_LEADER
+        self._set_lifecycle(ACTIVE, "active: waiting for leader")
         if not self.lockstep:
-            self._timer = self.create_timer(ctrl.ts, self._on_timer)
-        elif self.lockstep_trigger == "tick":
-            self.create_subscription(Clock, "lockstep/tick", self._on_tick,
-                                     100)
+            if self._timer is None:
+                self._timer = self.create_timer(self.core.ctrl.ts,
+                                                self._on_timer)
+            else:
+                self._timer.reset()
+        self._idle_timer.cancel()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        # Brake over the next control instants (the step keeps firing
+        # until the follower is at rest), then zero torque and quiet.
+        self._braking_since_ns = self.get_clock().now().nanoseconds
+        self._set_lifecycle(INACTIVE, "inactive: braking to standstill")
+        self.get_logger().info("deactivating: braking the follower to "
+                               "standstill")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._stop_stepping()
+        if self._timer is not None:
+            # (T_s may change with the next configuration.)
+            self.destroy_timer(self._timer)
+            self._timer = None
+        self._drop_configuration()
+        self._set_lifecycle(UNCONFIGURED, "unconfigured")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        was_commanding = (self.lifecycle_state == ACTIVE
+                          or self._braking_since_ns is not None)
+        self._stop_stepping()
+        if was_commanding:
+            self.publish_zero()
+        self._drop_configuration()
+        self._set_lifecycle(FINALIZED, "finalized")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self.get_logger().error("transition raised: stopping, back to "
+                                "unconfigured")
+        self._stop_stepping()
+        self.publish_zero()
+        self._drop_configuration()
+        self._set_lifecycle(UNCONFIGURED, "unconfigured after an error")
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_stepping(self) -> None:
+        self._braking_since_ns = None
+        if self._timer is not None:
+            # Cancelled, not destroyed: this may run in its own callback.
+            self._timer.cancel()
+        if self._idle_timer.is_canceled():
+            self._idle_timer.reset()
+
+    def _drop_configuration(self) -> None:
+        if self._tick_sub is not None:
+            self.destroy_subscription(self._tick_sub)
+            self._tick_sub = None
+        self.core = self.inputs = None
+        self._reset_run_state()
+
+    def _set_lifecycle(self, state: int, msg: str) -> None:
+        self.lifecycle_state = state
+        self.level, self.level_msg = st.OK, msg
+        self.publish_diagnostics(self.get_clock().now().nanoseconds)
+
+    def _on_idle(self) -> None:
+        if self.lifecycle_state != ACTIVE and self._braking_since_ns is None:
+            self.publish_diagnostics(self.get_clock().now().nanoseconds)
+
+    def _step(self, now_ns: int) -> None:
+        """A control instant: the controller's step while active, the
+        deactivation brake while braking, nothing otherwise."""
+        if self.lifecycle_state == ACTIVE:
+            self.control_step(now_ns)
+        elif self._braking_since_ns is not None:
+            self._brake_step(now_ns)
+
+    def _brake_step(self, now_ns: int) -> None:
+        """Deactivation: deadbeat brake on the measured follower twist
+        within the torque limits until it is at rest, then zero torque,
+        one last status record and quiet."""
+        self.last_step_ns = now_ns
+        foll_ok = self._fresh("follower", now_ns)
+        ft = self.states["follower"][2] if foll_ok else None
+        at_rest = ft is not None and (abs(ft[0]) <= STANDSTILL_V
+                                      and abs(ft[1]) <= STANDSTILL_OMEGA)
+        timed_out = now_ns - self._braking_since_ns > BRAKE_TIMEOUT_S * 1e9
+        rec = {"stamp_s": now_ns * 1e-9, "lifecycle_state": INACTIVE,
+               "readiness": self.readiness}
+        c = self.core.ctrl
+        rec.update(d_min=c.d_min, d_des=c.d_des, d_max=c.d_max)
+        if ft is None or at_rest or timed_out:
+            torque = np.zeros(2)
+            source = "lifecycle_zero"
+        else:
+            torque = self.core.brake(ft)
+            source = "lifecycle_brake"
+        self.inputs.applied(now_ns, torque)
+        if ft is not None:
+            rec.update(v=ft[0], omega=ft[1])
+        rec.update(torque_right=torque[0], torque_left=torque[1],
+                   source=st.SOURCE_CODE[source], level=st.OK)
+        self.torque_pub.publish(torques_to_msg(torque, self.order))
+        self.status_pub.publish(_status_msg(st.encode(rec)))
+        if source == "lifecycle_zero":
+            self._stop_stepping()
+            self.marker_pub.publish(self.marker_conv.delete_all(now_ns))
+            why = ("follower state stale" if ft is None else
+                   "brake timed out" if timed_out else "follower at rest")
+            self.level_msg = f"inactive: {why}, zero torque"
+            self.get_logger().info(f"deactivated: {why}, zero torque "
+                                   f"published")
+            self.publish_diagnostics(now_ns)
 
     # -- inputs -------------------------------------------------------------
     def _reject(self, which: str, exc: Rejected) -> None:
@@ -161,6 +415,8 @@ class FollowerControllerNode(Node):
                                throttle_duration_sec=1.0)
 
     def _on_odom(self, which: str, msg: Odometry) -> None:
+        if self.inputs is None:
+            return  # not configured: nothing to hold them for
         self.received[which] += 1
         try:
             stamp, pose, twist = odometry_to_state(msg, self.frame_id)
@@ -200,12 +456,12 @@ class FollowerControllerNode(Node):
             return
         if self.last_step_ns is not None and stamp <= self.last_step_ns:
             return
-        self.control_step(stamp)
+        self._step(stamp)
 
     def _on_tick(self, msg: Clock) -> None:
         stamp = stamp_to_ns(msg.clock)
         if self.last_step_ns is None or stamp > self.last_step_ns:
-            self.control_step(stamp)
+            self._step(stamp)
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
@@ -214,7 +470,7 @@ class FollowerControllerNode(Node):
             None if until is None else now + until)
         self.watchdog.fire(now, due, self._next_due_ns)
         self._due_ns = due if due is not None else now
-        self.control_step(now)
+        self._step(now)
 
     def _cycle_timing(self, now_ns: int) -> dict:
         """The latency budget of the step at ``now_ns`` whose torque was
@@ -247,7 +503,7 @@ class FollowerControllerNode(Node):
         self.steps += 1
         c = self.core.ctrl
         rec = {"stamp_s": now_ns * 1e-9, "d_min": c.d_min, "d_des": c.d_des,
-               "d_max": c.d_max}
+               "d_max": c.d_max, "lifecycle_state": self.lifecycle_state}
         foll_ok = self._fresh("follower", now_ns)
         lead_ok = self._fresh("leader", now_ns)
         readiness = st.readiness_of(lead_ok, foll_ok)
@@ -321,7 +577,26 @@ class FollowerControllerNode(Node):
         self.torque_pub.publish(torques_to_msg(torque, self.order))
         rec.update(self._cycle_timing(now_ns))
         self.status_pub.publish(_status_msg(st.encode(rec)))
+        self._maybe_markers(now_ns, dec, res)
         self._maybe_diagnostics(now_ns)
+
+    def _maybe_markers(self, now_ns: int, dec, res) -> None:
+        """``~/markers`` of this step, if the throttle lets it through and
+        the step had both robots' states."""
+        if dec is None or dec.leader is None or dec.follower is None \
+                or not self.markers.due(now_ns):
+            return
+        c = self.core.ctrl
+        lp, fp = dec.leader[0], dec.follower[0]
+        if res is not None:
+            dist = res.distance
+            fpred, lpred = res.follower_pred, res.leader_pred
+        else:
+            dist = float(np.hypot(lp[0] - fp[0], lp[1] - fp[1]))
+            fpred = lpred = None
+        self.marker_pub.publish(self.marker_conv.to_msg(
+            step_markers(lp, fp, (c.d_min, c.d_des, c.d_max), dist,
+                         fpred, lpred), now_ns))
 
     def _set_readiness(self, readiness: int, now_ns: int) -> None:
         if readiness == self.readiness:
@@ -378,13 +653,20 @@ class FollowerControllerNode(Node):
                              name=f"{self.get_name()}: rhc follower",
                              message=self.level_msg,
                              hardware_id=self.get_fully_qualified_name())
+        kv = {"lifecycle_state": STATE_LABELS[self.lifecycle_state]}
+        if self.core is None:
+            s.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+            arr = DiagnosticArray(status=[s])
+            arr.header.stamp = ns_to_stamp(now_ns)
+            self.diag_pub.publish(arr)
+            return
         c = self.core.ctrl
-        kv = {"readiness": st.READINESS[self.readiness],
+        kv.update({"readiness": st.READINESS[self.readiness],
               "late_cycles": str(self.watchdog.late_cycles),
               "skipped_cycles": str(self.watchdog.skipped_cycles),
               "band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
               "steps": str(self.steps),
-              "constraint_mode": c.constraint_mode}
+              "constraint_mode": c.constraint_mode})
         r = self.last_result
         if r is not None:
             kv.update(distance=f"{r.distance:.4f}", solver_status=r.status,
@@ -408,6 +690,18 @@ class FollowerControllerNode(Node):
 
     # -- parameters -----------------------------------------------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
+        if self.core is None:
+            # Not configured: the band is checked as a whole here, every
+            # rule on configure.
+            band = {k: self.get_parameter(k).value for k in BAND_PARAMS}
+            try:
+                for p in params:
+                    if p.name in band:
+                        band[p.name] = float(p.value)
+                check_band(*(band[k] for k in BAND_PARAMS))
+            except (ParameterError, TypeError, ValueError) as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=True)
         c = self.core.ctrl
         band = {"controller.d_min": c.d_min, "controller.d_des": c.d_des,
                 "controller.d_max": c.d_max}

@@ -81,8 +81,9 @@ def declare_value(node: Node, name: str, default, descriptor):
     return value
 
 
-def declare_group(node: Node, group_cls, defaults=None):
-    """Declare every field of ``group_cls`` and return the validated group."""
+def declare_group_values(node: Node, group_cls, defaults=None) -> dict:
+    """Declare every field of ``group_cls``; return the values, not yet
+    validated as a group (a lifecycle node validates them on configure)."""
     defaults = defaults if defaults is not None else group_cls()
     values = {}
     for f in fields(group_cls):
@@ -90,6 +91,29 @@ def declare_group(node: Node, group_cls, defaults=None):
         default = getattr(defaults, f.name)
         values[f.name] = declare_value(node, name, default,
                                        _descriptor(name, f, default))
+    return values
+
+
+def declare_group(node: Node, group_cls, defaults=None):
+    """Declare every field of ``group_cls`` and return the validated group."""
+    return group_cls.from_mapping(
+        declare_group_values(node, group_cls, defaults))
+
+
+def read_group(node: Node, group_cls):
+    """The declared ``group_cls`` parameters' current values, validated as
+    the group (:class:`~carry_follower.params.ParameterError` names the
+    parameter, the value and the rule)."""
+    defaults = group_cls()
+    values = {}
+    for f in fields(group_cls):
+        default = getattr(defaults, f.name)
+        value = node.get_parameter(f"{group_cls.GROUP}.{f.name}").value
+        if isinstance(default, float) and isinstance(value, int):
+            value = float(value)
+        if isinstance(default, tuple):
+            value = tuple(value)
+        values[f.name] = value
     return group_cls.from_mapping(values)
 
 
