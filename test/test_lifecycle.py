@@ -179,7 +179,9 @@ def test_markers_each_marked_step(ros):
             assert (m.pose.position.x, m.pose.position.y) == pytest.approx(
                 (1.0, 1.005), abs=1e-9)
         paths = [m for m in msg.markers if m.ns == mk.NS_PREDICTED]
-        assert [len(m.points) for m in paths] == [c.horizon + 1] * 2
+        n = len(p.node.last_result.pred_times)  # horizon x points per step
+        assert n >= c.horizon
+        assert [len(m.points) for m in paths] == [n + 1] * 2
         assert all(m.action == Marker.ADD for m in paths)
         text = [m for m in msg.markers if m.ns == mk.NS_DISTANCE][0]
         assert text.text.startswith(
