@@ -12,6 +12,13 @@ through the ament index like ``ros2 run`` (build with ``make setup`` or
 ``colcon build`` first).  ``--scenario teleop`` (realtime) lets whatever
 publishes on ``leader/cmd_vel`` drive the leader until Ctrl-C or
 ``--duration``.
+
+The controller is a managed node: a realtime run starts it unconfigured
+and drives ``configure`` and ``activate`` over its lifecycle services once
+every node is up; ``--pause-at T --resume-at T`` deactivate it (it brakes
+the follower to rest, then zero torque) and activate it again T seconds
+into the drive.  ``--foxglove [PORT]`` serves the run's topics live on a
+Foxglove WebSocket server on 127.0.0.1 (``--foxglove-host`` to change).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ TOPICS = {
     "/follower/wheel_torques": "std_msgs/msg/Float64MultiArray",
     "/follower/joint_states": "sensor_msgs/msg/JointState",
     "/follower_controller/status": "std_msgs/msg/Float64MultiArray",
+    "/follower_controller/markers": "visualization_msgs/msg/MarkerArray",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 CLOCK_TOPIC = {"/clock": "rosgraph_msgs/msg/Clock"}
@@ -305,6 +313,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     from rclpy.node import Node
 
     from ..status import ENGAGED, READINESS
+    from ..ros.lifecycle import LifecycleClient, LifecycleError
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
                                  set_parameters_of, stop_all, wait_until,
@@ -394,8 +403,10 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         procs.append(NodeProcess("follower_sim", "follower_sim",
                                  ros_args + plant_args + plant_remaps + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        # Managed: configured and activated below, over its services.
         procs.append(NodeProcess("follower_controller", "follower_controller",
-                                 ros_args + ctrl_remaps, env, log_dir))
+                                 ros_args + ctrl_remaps
+                                 + ["-p", "autostart:=false"], env, log_dir))
         if scenario is not None:
             # The Twist source starts now, paused, and is enabled once all
             # are connected: no process joins the graph during the drive
@@ -415,17 +426,30 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         print("realtime: waiting for the nodes to come up and connect",
               file=sys.stderr)
 
+        lifecycle = LifecycleClient(node, "follower_controller", spin)
+
+        def up():
+            names = set(node.get_node_names())
+            return {p.name for p in procs} <= names and lifecycle.ready()
+
         def connected():
             # The drive starts once the controller reports itself engaged
             # (fresh leader and follower states) and every node is up.
-            names = set(node.get_node_names())
-            want = {p.name for p in procs}
-            return (want <= names
-                    and collector.last_readiness == ENGAGED
+            return (up() and collector.last_readiness == ENGAGED
                     and (scenario is None or node.count_publishers(
                         "/leader/cmd_vel") > 0))
-        if not wait_until(connected, args.startup_timeout, spin=spin,
-                          procs=procs):
+        deadline = time.monotonic() + args.startup_timeout
+        if wait_until(up, args.startup_timeout, spin=spin, procs=procs):
+            for transition in ("configure", "activate"):
+                if not lifecycle.change(transition):
+                    raise NodeFailed(
+                        f"follower_controller refused to {transition} "
+                        f"(see {log_dir / 'follower_controller.log'})")
+            print(f"realtime: controller configured and active "
+                  f"{time.monotonic() - t_start:.2f} s after start",
+                  file=sys.stderr)
+        if not wait_until(connected, max(0.0, deadline - time.monotonic()),
+                          spin=spin, procs=procs):
             seen = (READINESS[collector.last_readiness]
                     if collector.last_readiness in (0, 1, 2)
                     else "no status from the controller")
@@ -445,14 +469,29 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             print("realtime: teleop: the leader obeys leader/cmd_vel"
                   + (f" for {duration:.0f} s" if duration else
                      " until Ctrl-C"), file=sys.stderr)
-        end = time.monotonic() + duration if duration else None
+        t_drive = time.monotonic()
+        end = t_drive + duration if duration else None
+        # (when [s into the drive], transition), in order
+        plan = []
+        if args.pause_at is not None:
+            plan = [(args.pause_at, "deactivate"),
+                    (args.resume_at, "activate")]
         while end is None or time.monotonic() < end:
             check_alive(procs)
+            if plan and time.monotonic() - t_drive >= plan[0][0]:
+                _, transition = plan.pop(0)
+                ok = lifecycle.change(transition)
+                print(f"realtime: t={time.monotonic() - t_drive:.2f}s "
+                      f"{transition} the controller: "
+                      f"{'done' if ok else 'REFUSED'}", file=sys.stderr)
+                if not ok:
+                    raise NodeFailed(f"follower_controller refused to "
+                                     f"{transition}")
             spin()
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: shutting down", file=sys.stderr)
-    except NodeFailed as exc:
+    except (NodeFailed, LifecycleError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 1
     finally:
@@ -523,6 +562,13 @@ def build_parser():
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
                          "engaged and every node up within S seconds")
+    ap.add_argument("--pause-at", type=float, metavar="T",
+                    help="(realtime) deactivate the controller T seconds "
+                         "into the drive: it brakes the follower to rest, "
+                         "then publishes zero torque")
+    ap.add_argument("--resume-at", type=float, metavar="T",
+                    help="(realtime, with --pause-at) activate it again T "
+                         "seconds into the drive")
     ap.add_argument("--compare-paper", action="store_true",
                     help="also run the paper's method on the same drive and "
                          "band (core simulator) and print both side by side")
@@ -541,6 +587,7 @@ def main(argv=None) -> int:
                              "states of every sub-step (not "
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
+        _check_pause(args)
         if args.scenario == "teleop":
             if args.mode != "realtime":
                 raise ValueError("--scenario teleop needs --mode realtime")
@@ -567,6 +614,18 @@ def main(argv=None) -> int:
     if args.mode == "lockstep":
         return run_lockstep(args, cfg, scenario, leader_records, faults)
     return run_realtime(args, cfg, scenario, faults)
+
+
+def _check_pause(args) -> None:
+    if args.pause_at is None and args.resume_at is None:
+        return
+    if args.mode != "realtime":
+        raise ValueError("--pause-at/--resume-at need --mode realtime")
+    if args.pause_at is None or args.resume_at is None:
+        raise ValueError("--pause-at and --resume-at go together")
+    if not 0.0 <= args.pause_at < args.resume_at:
+        raise ValueError(f"--pause-at {args.pause_at:g} --resume-at "
+                         f"{args.resume_at:g}: need 0 <= pause < resume")
 
 
 def _scenario_from_bag(bag) -> tuple[Scenario, list]:
