@@ -197,6 +197,27 @@ def print_paper_comparison(summary: dict, args, cfg: Config) -> dict:
     return paper
 
 
+def start_live_view(node, args, stamped: bool = False):
+    """The ``--foxglove`` server for the run's topics on ``node`` (None
+    without ``--foxglove``); waits up to ``--foxglove-wait`` seconds for a
+    client to subscribe before the run goes on."""
+    if args.foxglove is None:
+        return None
+    from ..ros.live import LiveView
+    live = LiveView(node, topics_for(False, stamped), host=args.foxglove_host,
+                    port=args.foxglove)
+    print(f"foxglove: live view on {live.url} (Foxglove: Open connection -> "
+          f"Foxglove WebSocket; layout "
+          f"share/carry_follower/foxglove/carry_follower_layout.json)",
+          file=sys.stderr, flush=True)
+    if args.foxglove_wait > 0.0:
+        deadline = time.monotonic() + args.foxglove_wait
+        while time.monotonic() < deadline and not any(
+                ch.has_sinks() for ch in live.channels.values()):
+            time.sleep(0.05)
+    return live
+
+
 # -- lockstep -------------------------------------------------------------------
 
 def run_lockstep(args, cfg: Config, scenario: Scenario,
@@ -226,14 +247,16 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
     runner = None
     collector = None
     recorder = None
+    live = None
     interrupted = False
     previous = {}
     try:
         def make_collector(context):
             node = Node("run_scenario", context=context)
-            nonlocal collector
+            nonlocal collector, live
             collector = Collector(node, cfg, args.progress_period,
                                   args.quiet)
+            live = start_live_view(node, args)
             return node
 
         extra = [make_collector]
@@ -292,6 +315,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 runner.stop_controller()
                 runner.spin_until_quiet(lambda: dict(recorder.message_counts))
             runner.shutdown()
+        if live is not None:
+            live.close()
         rclpy.try_shutdown(context=ctx)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -367,6 +392,13 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         rclpy.signals.SignalHandlerOptions.NO))
     node = Node("run_scenario", context=ctx)
     collector = Collector(node, cfg, args.progress_period, args.quiet)
+    try:
+        live = start_live_view(node, args, args.stamped)
+    except RuntimeError as exc:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
@@ -509,6 +541,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                     and not interrupted:
                 print(f"warning: {p.name} exited with {p.returncode}:\n"
                       f"{p.tail()}", file=sys.stderr)
+        if live is not None:
+            live.close()
         node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
@@ -569,6 +603,17 @@ def build_parser():
     ap.add_argument("--resume-at", type=float, metavar="T",
                     help="(realtime, with --pause-at) activate it again T "
                          "seconds into the drive")
+    ap.add_argument("--foxglove", type=int, nargs="?", const=8765,
+                    metavar="PORT",
+                    help="serve the run's topics live on a Foxglove "
+                         "WebSocket server (default port 8765; 0: any free "
+                         "port, printed)")
+    ap.add_argument("--foxglove-host", default="127.0.0.1", metavar="ADDR",
+                    help="address the live view binds (default 127.0.0.1: "
+                         "this machine only)")
+    ap.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
+                    help="with --foxglove: wait up to S seconds for a "
+                         "client to subscribe before the run starts")
     ap.add_argument("--compare-paper", action="store_true",
                     help="also run the paper's method on the same drive and "
                          "band (core simulator) and print both side by side")
