@@ -179,3 +179,51 @@ def test_transitions_on_a_running_controller_process(tmp_path, ws_env):
         rclpy.try_shutdown(context=ctx)
     for p in procs:
         assert p.returncode == 0, (p.name, p.tail())
+
+
+def test_run_scenario_pauses_and_resumes_the_follower(tmp_path, ws_env):
+    import subprocess
+    import sys
+
+    from carry_follower.bag import BagReader, deserialize
+
+    csv = tmp_path / "drive.csv"
+    csv.write_text(DRIVE)
+    bag = tmp_path / "bag"
+    res = subprocess.run(
+        [sys.executable, "-m", "carry_follower.tools.run_scenario",
+         "--mode", "realtime", "--leader-twist", str(csv), "--duration",
+         "7", "--pause-at", "1.5", "--resume-at", "3.5", "--record",
+         str(bag), "--quiet"], env=ws_env, capture_output=True, text=True,
+        timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "deactivate the controller: done" in res.stderr
+    assert "activate the controller: done" in res.stderr
+    rows, torques = [], []
+    for topic, typ, t, cdr in BagReader(bag).messages(
+            ["/follower_controller/status", "/follower/wheel_torques"]):
+        m = deserialize(typ, cdr)
+        if topic == "/follower/wheel_torques":
+            torques.append((t, list(m.data)))
+        else:
+            r = st.decode_many(m.layout.dim[0].label, [m.data])
+            rows.append((t, {k: float(v[0]) for k, v in r.items()}))
+    src = [r["source"] for _, r in rows]
+    life = [r["lifecycle_state"] for _, r in rows]
+    zero = src.index(st.SOURCE_CODE["lifecycle_zero"])
+    first_off = life.index(2)
+    assert all(s == st.SOURCE_CODE["lifecycle_brake"]
+               for s in src[first_off:zero])
+    resumed = next(i for i in range(zero + 1, len(rows)) if life[i] == 3)
+    # Quiet while paused: about 2 s without a record, zero torque
+    # meanwhile.
+    gap_s = (rows[resumed][0] - rows[zero][0]) * 1e-9
+    assert 1.5 < gap_s < 2.5, gap_s
+    t_zero, t_resumed = rows[zero][0], rows[resumed][0]
+    # (each step's torque is logged just before its record)
+    margin = 25_000_000
+    paused = [u for t, u in torques
+              if t_zero - margin <= t < t_resumed - margin]
+    assert paused == [[0.0, 0.0]]  # the final zero, then nothing
+    assert src[resumed] == st.SOURCE_CODE["qp"]
+    assert rows[resumed][1]["readiness"] == st.ENGAGED
