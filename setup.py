@@ -35,6 +35,8 @@ setup(
             "analyze_bag = carry_follower.tools.analyze_bag:main",
             "replay_bag = carry_follower.tools.replay_bag:main",
             "teleop_keyboard = carry_follower.tools.teleop_keyboard:main",
+            "lifecycle = carry_follower.tools.lifecycle:main",
+            "live_view = carry_follower.tools.live_view:main",
             "reproduce = carry_follower.reproduce:main",
             "robustness = carry_follower.tools.robustness:main",
             "sweep = carry_follower.sweep:main",

@@ -174,3 +174,67 @@ def test_the_shipped_layout_loads_and_plots_topics_of_the_bag(live_run,
     installed = (Path(workspace) / "share" / "carry_follower" / "foxglove"
                  / fl.LAYOUT_FILE)
     assert json.loads(installed.read_text()) == data
+
+
+def test_lifecycle_and_live_view_tools_on_a_controller_process(tmp_path,
+                                                              ws_env):
+    """``lifecycle`` drives a managed controller process; ``live_view``
+    serves what it publishes (its /diagnostics while inactive) to a
+    Foxglove client."""
+    from rclpy.serialization import deserialize_message
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from carry_follower.ros.processes import NodeProcess, resolve_executable
+
+    ctrl = NodeProcess("follower_controller", "follower_controller", [
+        "-p", "autostart:=false", "-p", "diagnostics_period:=0.1"], ws_env,
+        tmp_path)
+    err_path = tmp_path / "live_view.stderr"
+    with open(err_path, "w") as err:
+        live = subprocess.Popen(
+            [str(resolve_executable("live_view", ws_env)), "--port", "0",
+             "--duration", "60"], env=ws_env, stdout=subprocess.DEVNULL,
+            stderr=err)
+
+    def tool(*args):
+        return subprocess.run(
+            [str(resolve_executable("lifecycle", ws_env)),
+             "/follower_controller", *args, "--timeout", "20"],
+            env=ws_env, capture_output=True, text=True, timeout=60)
+    try:
+        res = tool("get")
+        assert res.returncode == 0, res.stderr
+        assert res.stdout.strip() == "unconfigured [1]"
+        res = tool("activate")
+        assert res.returncode == 1
+        assert "refused or failed in state unconfigured" in res.stderr
+        res = tool("configure")
+        assert res.returncode == 0, res.stderr
+        assert res.stdout.strip() == "configure: done, now inactive [2]"
+        assert ctrl.alive
+        deadline = time.monotonic() + 30.0
+        url = None
+        while url is None and time.monotonic() < deadline:
+            m = re.search(r"on (ws://127\.0\.0\.1:\d+)", err_path.read_text())
+            url = m.group(1) if m else None
+            time.sleep(0.05)
+        assert url, err_path.read_text()
+        _, channels, got, _ = collect(url, ["/diagnostics"], want=3,
+                                      timeout_s=30.0)
+        assert channels["/diagnostics"]["schemaName"] == \
+            "diagnostic_msgs/msg/DiagnosticArray"
+        assert len(got["/diagnostics"]) == 3
+        for _, payload in got["/diagnostics"]:
+            msg = deserialize_message(payload, DiagnosticArray)
+            kv = {v.key: v.value for v in msg.status[0].values}
+            assert kv["lifecycle_state"] == "inactive"
+    finally:
+        live.send_signal(2)
+        try:
+            live.wait(10)
+        except subprocess.TimeoutExpired:
+            live.kill()
+            live.wait()
+        ctrl.stop()
+    assert live.returncode == 0, err_path.read_text()
+    assert ctrl.returncode == 0, ctrl.tail()
