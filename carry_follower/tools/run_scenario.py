@@ -12,6 +12,13 @@ through the ament index like ``ros2 run`` (build with ``make setup`` or
 ``colcon build`` first).  ``--scenario teleop`` (realtime) lets whatever
 publishes on ``leader/cmd_vel`` drive the leader until Ctrl-C or
 ``--duration``.
+
+The controller is a managed node: a realtime run starts it unconfigured
+and drives ``configure`` and ``activate`` over its lifecycle services once
+every node is up; ``--pause-at T --resume-at T`` deactivate it (it brakes
+the follower to rest, then zero torque) and activate it again T seconds
+into the drive.  ``--foxglove [PORT]`` serves the run's topics live on a
+Foxglove WebSocket server on 127.0.0.1 (``--foxglove-host`` to change).
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ TOPICS = {
     "/follower/wheel_torques": "std_msgs/msg/Float64MultiArray",
     "/follower/joint_states": "sensor_msgs/msg/JointState",
     "/follower_controller/status": "std_msgs/msg/Float64MultiArray",
+    "/follower_controller/markers": "visualization_msgs/msg/MarkerArray",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 CLOCK_TOPIC = {"/clock": "rosgraph_msgs/msg/Clock"}
@@ -201,6 +209,27 @@ def print_paper_comparison(summary: dict, args, cfg: Config) -> dict:
     return paper
 
 
+def start_live_view(node, args, stamped: bool = False):
+    """The ``--foxglove`` server for the run's topics on ``node`` (None
+    without ``--foxglove``); waits up to ``--foxglove-wait`` seconds for a
+    client to subscribe before the run goes on."""
+    if args.foxglove is None:
+        return None
+    from ..ros.live import LiveView
+    live = LiveView(node, topics_for(False, stamped), host=args.foxglove_host,
+                    port=args.foxglove)
+    print(f"foxglove: live view on {live.url} (Foxglove: Open connection -> "
+          f"Foxglove WebSocket; layout "
+          f"share/carry_follower/foxglove/carry_follower_layout.json)",
+          file=sys.stderr, flush=True)
+    if args.foxglove_wait > 0.0:
+        deadline = time.monotonic() + args.foxglove_wait
+        while time.monotonic() < deadline and not any(
+                ch.has_sinks() for ch in live.channels.values()):
+            time.sleep(0.05)
+    return live
+
+
 # -- lockstep -------------------------------------------------------------------
 
 def run_lockstep(args, cfg: Config, scenario: Scenario,
@@ -230,14 +259,16 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
     runner = None
     collector = None
     recorder = None
+    live = None
     interrupted = False
     previous = {}
     try:
         def make_collector(context):
             node = Node("run_scenario", context=context)
-            nonlocal collector
+            nonlocal collector, live
             collector = Collector(node, cfg, args.progress_period,
                                   args.quiet)
+            live = start_live_view(node, args)
             return node
 
         extra = [make_collector]
@@ -296,6 +327,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 runner.stop_controller()
                 runner.spin_until_quiet(lambda: dict(recorder.message_counts))
             runner.shutdown()
+        if live is not None:
+            live.close()
         rclpy.try_shutdown(context=ctx)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -317,6 +350,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     from rclpy.node import Node
 
     from ..status import ENGAGED, READINESS
+    from ..ros.lifecycle import LifecycleClient, LifecycleError
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
                                  set_parameters_of, stop_all, wait_until,
@@ -370,6 +404,13 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         rclpy.signals.SignalHandlerOptions.NO))
     node = Node("run_scenario", context=ctx)
     collector = Collector(node, cfg, args.progress_period, args.quiet)
+    try:
+        live = start_live_view(node, args, args.stamped)
+    except RuntimeError as exc:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
@@ -407,11 +448,12 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         procs.append(NodeProcess("follower_sim", "follower_sim",
                                  ros_args + plant_args + plant_remaps + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        # Managed: configured and activated below, over its services.
         ctrl_params = [a for kv in args.controller_param
                        for a in ("-p", kv)]
         procs.append(NodeProcess("follower_controller", "follower_controller",
-                                 ros_args + ctrl_remaps + ctrl_params, env,
-                                 log_dir))
+                                 ros_args + ctrl_remaps + ctrl_params
+                                 + ["-p", "autostart:=false"], env, log_dir))
         ctrl_proc = procs[-1]
         if scenario is not None:
             # The Twist source starts now, paused, and is enabled once all
@@ -432,17 +474,30 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         print("realtime: waiting for the nodes to come up and connect",
               file=sys.stderr)
 
+        lifecycle = LifecycleClient(node, "follower_controller", spin)
+
+        def up():
+            names = set(node.get_node_names())
+            return {p.name for p in procs} <= names and lifecycle.ready()
+
         def connected():
             # The drive starts once the controller reports itself engaged
             # (fresh leader and follower states) and every node is up.
-            names = set(node.get_node_names())
-            want = {p.name for p in procs}
-            return (want <= names
-                    and collector.last_readiness == ENGAGED
+            return (up() and collector.last_readiness == ENGAGED
                     and (scenario is None or node.count_publishers(
                         "/leader/cmd_vel") > 0))
-        if not wait_until(connected, args.startup_timeout, spin=spin,
-                          procs=procs):
+        deadline = time.monotonic() + args.startup_timeout
+        if wait_until(up, args.startup_timeout, spin=spin, procs=procs):
+            for transition in ("configure", "activate"):
+                if not lifecycle.change(transition):
+                    raise NodeFailed(
+                        f"follower_controller refused to {transition} "
+                        f"(see {log_dir / 'follower_controller.log'})")
+            print(f"realtime: controller configured and active "
+                  f"{time.monotonic() - t_start:.2f} s after start",
+                  file=sys.stderr)
+        if not wait_until(connected, max(0.0, deadline - time.monotonic()),
+                          spin=spin, procs=procs):
             seen = (READINESS[collector.last_readiness]
                     if collector.last_readiness in (0, 1, 2)
                     else "no status from the controller")
@@ -462,11 +517,26 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             print("realtime: teleop: the leader obeys leader/cmd_vel"
                   + (f" for {duration:.0f} s" if duration else
                      " until Ctrl-C"), file=sys.stderr)
-        end = time.monotonic() + duration if duration else None
-        cpu_at = (time.monotonic(), process_cpu_s(ctrl_proc.proc.pid))
+        t_drive = time.monotonic()
+        end = t_drive + duration if duration else None
+        # (when [s into the drive], transition), in order
+        plan = []
+        if args.pause_at is not None:
+            plan = [(args.pause_at, "deactivate"),
+                    (args.resume_at, "activate")]
+        cpu_at = (t_drive, process_cpu_s(ctrl_proc.proc.pid))
         try:
             while end is None or time.monotonic() < end:
                 check_alive(procs)
+                if plan and time.monotonic() - t_drive >= plan[0][0]:
+                    _, transition = plan.pop(0)
+                    ok = lifecycle.change(transition)
+                    print(f"realtime: t={time.monotonic() - t_drive:.2f}s "
+                          f"{transition} the controller: "
+                          f"{'done' if ok else 'REFUSED'}", file=sys.stderr)
+                    if not ok:
+                        raise NodeFailed(f"follower_controller refused to "
+                                         f"{transition}")
                 spin()
         finally:
             cpu_now = process_cpu_s(ctrl_proc.proc.pid)
@@ -479,7 +549,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: shutting down", file=sys.stderr)
-    except NodeFailed as exc:
+    except (NodeFailed, LifecycleError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 1
     finally:
@@ -497,6 +567,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                     and not interrupted:
                 print(f"warning: {p.name} exited with {p.returncode}:\n"
                       f"{p.tail()}", file=sys.stderr)
+        if live is not None:
+            live.close()
         node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
@@ -563,6 +635,24 @@ def build_parser():
                     metavar="NAME:=VALUE", type=_ros_param_arg,
                     help="(realtime) a ROS parameter of the controller node, "
                          "e.g. realtime_trigger:=timer; repeatable")
+    ap.add_argument("--pause-at", type=float, metavar="T",
+                    help="(realtime) deactivate the controller T seconds "
+                         "into the drive: it brakes the follower to rest, "
+                         "then publishes zero torque")
+    ap.add_argument("--resume-at", type=float, metavar="T",
+                    help="(realtime, with --pause-at) activate it again T "
+                         "seconds into the drive")
+    ap.add_argument("--foxglove", type=int, nargs="?", const=8765,
+                    metavar="PORT",
+                    help="serve the run's topics live on a Foxglove "
+                         "WebSocket server (default port 8765; 0: any free "
+                         "port, printed)")
+    ap.add_argument("--foxglove-host", default="127.0.0.1", metavar="ADDR",
+                    help="address the live view binds (default 127.0.0.1: "
+                         "this machine only)")
+    ap.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
+                    help="with --foxglove: wait up to S seconds for a "
+                         "client to subscribe before the run starts")
     ap.add_argument("--compare-paper", action="store_true",
                     help="also run the paper's method on the same drive and "
                          "band (core simulator) and print both side by side")
@@ -581,6 +671,7 @@ def main(argv=None) -> int:
                              "states of every sub-step (not "
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
+        _check_pause(args)
         if args.scenario == "teleop":
             if args.mode != "realtime":
                 raise ValueError("--scenario teleop needs --mode realtime")
@@ -607,6 +698,18 @@ def main(argv=None) -> int:
     if args.mode == "lockstep":
         return run_lockstep(args, cfg, scenario, leader_records, faults)
     return run_realtime(args, cfg, scenario, faults)
+
+
+def _check_pause(args) -> None:
+    if args.pause_at is None and args.resume_at is None:
+        return
+    if args.mode != "realtime":
+        raise ValueError("--pause-at/--resume-at need --mode realtime")
+    if args.pause_at is None or args.resume_at is None:
+        raise ValueError("--pause-at and --resume-at go together")
+    if not 0.0 <= args.pause_at < args.resume_at:
+        raise ValueError(f"--pause-at {args.pause_at:g} --resume-at "
+                         f"{args.resume_at:g}: need 0 <= pause < resume")
 
 
 def _scenario_from_bag(bag) -> tuple[Scenario, list]:
