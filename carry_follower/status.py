@@ -30,6 +30,8 @@ STATUS_FIELDS = (
     # lifecycle_msgs/State primary id: 1 unconfigured, 2 inactive,
     # 3 active, 4 finalized
     "lifecycle_state",
+    # the leader's command as intent: steps that used it, commands too old
+    "intent_used", "intent_stale",
 )
 STATUS_LABEL = ",".join(STATUS_FIELDS)
 

@@ -82,6 +82,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.msg import State
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -94,10 +95,11 @@ from .. import status as st
 from ..controller import FollowerController
 from ..inputs import InputConditioner
 from ..markers import MarkerThrottle, step_markers
-from ..params import (ControllerParams, InputParams, ParameterError,
-                      RobotParams, SimParams, check_band)
+from ..params import (ControllerParams, InputParams, LeaderParams,
+                      ParameterError, RobotParams, SimParams, check_band)
 from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
-                           stamp_to_ns, torques_to_msg, wheel_order)
+                           stamp_to_ns, torques_to_msg, twist_to_cmd,
+                           wheel_order)
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
 from ..ros.params import declare_group_values, declare_plain, read_group
@@ -133,7 +135,8 @@ class FollowerControllerNode(LifecycleNode):
         # Every parameter is declared now (so it can be given and seen
         # before configure); configure validates them as groups and loads
         # them.
-        for group in (RobotParams, ControllerParams, InputParams, SimParams):
+        for group in (RobotParams, ControllerParams, InputParams, SimParams,
+                      LeaderParams):
             declare_group_values(self, group)
         declare_plain(self, "wheel_joints", list(DEFAULT_JOINTS),
                       "joint names in the order of the torque message's "
@@ -172,6 +175,18 @@ class FollowerControllerNode(LifecycleNode):
                       lo=0.0)
         declare_plain(self, "markers_frame", "",
                       "frame of ~/markers (empty: frame_id)")
+        self.intent_topic = declare_plain(
+            self, "intent_topic", "leader/cmd_vel",
+            "the leader's commanded twist, heard when "
+            "controller.leader_intent is true (the human's command, at the "
+            "time the leader gets it)")
+        self.intent_stamped = declare_plain(
+            self, "intent_stamped", False,
+            "intent_topic carries geometry_msgs/TwistStamped, not Twist")
+        self.intent_timeout = declare_plain(
+            self, "intent_timeout", 0.5,
+            "a command older than this is not used (the leader's own "
+            "command timeout) [s]", lo=0.0)
         self.autostart = declare_plain(
             self, "autostart", True,
             "configure and activate at start-up (false: wait for the "
@@ -194,6 +209,12 @@ class FollowerControllerNode(LifecycleNode):
                                  lambda m: self._on_odom("leader", m), 100)
         self.create_subscription(Odometry, "follower/odom",
                                  lambda m: self._on_odom("follower", m), 100)
+        if self.intent_stamped:
+            self.create_subscription(TwistStamped, self.intent_topic,
+                                     lambda m: self._on_intent(m.twist), 100)
+        else:
+            self.create_subscription(Twist, self.intent_topic,
+                                     self._on_intent, 100)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # rclpy's change_state service raises (and so ends the process) on
         # a transition the current state does not have: answer it with the
@@ -233,6 +254,10 @@ class FollowerControllerNode(LifecycleNode):
         self._braking_since_ns: int | None = None
         self._due_ns: int | None = None  # instant the running cycle was due
         self._next_due_ns: int | None = None
+        #: the leader's newest command (arrival ns, [v, omega]) and counts
+        self.intent: tuple | None = None
+        self.intent_received = 0
+        self.intent_stale = 0
 
     # -- lifecycle ------------------------------------------------------------
     def _on_change_state(self, req, resp):
@@ -274,7 +299,8 @@ class FollowerControllerNode(LifecycleNode):
         self.markers = MarkerThrottle(float(rate), ctrl.ts)
         frame = self.get_parameter("markers_frame").value or self.frame_id
         self.marker_conv = MarkerConverter(frame)
-        self.core = FollowerController(robot, ctrl)
+        self.core = FollowerController(robot, ctrl,
+                                       read_group(self, LeaderParams))
         self.inputs = InputConditioner(robot, inputs, ctrl.ts / sim.substeps)
         self.ts_ns = int(round(ctrl.ts * 1e9))
         self.watchdog = CycleWatchdog(self.ts_ns)
@@ -472,6 +498,30 @@ class FollowerControllerNode(LifecycleNode):
         elif not self.lockstep and self.realtime_trigger == "states":
             self._maybe_phase_locked_step(now)
 
+    def _on_intent(self, msg: Twist) -> None:
+        """The leader's command: held with its arrival time (a command
+        carries no stamp of its own); non-finite ones are rejected."""
+        try:
+            v, w = twist_to_cmd(msg)
+        except Rejected as exc:
+            self._reject("intent", exc)
+            return
+        self.intent_received += 1
+        self.intent = (self.get_clock().now().nanoseconds,
+                       np.array([v, w]))
+
+    def _intent_at(self, now_ns: int):
+        """The command to predict the leader with at ``now_ns``, or None
+        (intent off, none yet, or older than intent_timeout: counted)."""
+        if self.core is None or not self.core.ctrl.leader_intent \
+                or self.intent is None:
+            return None
+        t, cmd = self.intent
+        if now_ns - t > self.intent_timeout * 1e9:
+            self.intent_stale += 1
+            return None
+        return cmd
+
     def _maybe_phase_locked_step(self, now_ns: int) -> None:
         """Step as soon as both robots' new states are in and a period has
         passed (:class:`~carry_follower.watchdog.PhaseLockedTrigger`)."""
@@ -570,7 +620,8 @@ class FollowerControllerNode(LifecycleNode):
             # The conditioned states through the QP, or the defined brake
             # (the same code as the core simulator's).
             dec = self.inputs.decide(self.core, now_ns, self.stale_timeout,
-                                     fresh=(lead_ok, foll_ok))
+                                     fresh=(lead_ok, foll_ok),
+                                     leader_command=self._intent_at(now_ns))
         except ValueError as exc:
             # Inputs passed the checks yet the core refused them (e.g.
             # QP data it cannot represent): brake, count, carry on.
@@ -579,7 +630,9 @@ class FollowerControllerNode(LifecycleNode):
             self.get_logger().error(f"controller step failed: {exc}",
                                     throttle_duration_sec=1.0)
         rec.update(band_margin=dec.margin if dec is not None else 0.0,
-                   discarded_states=self._discarded_total())
+                   discarded_states=self._discarded_total(),
+                   intent_used=self.core.intent_used,
+                   intent_stale=self.intent_stale)
         if not foll_ok:
             torque = dec.torque
             source, level = "stale_zero", lost
