@@ -143,7 +143,7 @@ class RobotParams(_Group):
     GROUP = "robot"
 
     mass: float = field(default=4.0, metadata=_p(
-        "robot mass M (not given in the paper; see README)", "kg", 0.0,
+        "robot mass M (not given in the paper; see docs/paper.md)", "kg", 0.0,
         lo_open=True))
     wheel_inertia: float = field(default=0.005, metadata=_p(
         "wheel inertia I_w (Table I)", "N m s^2/rad", 0.0, lo_open=True))
@@ -192,7 +192,7 @@ class ControllerParams(_Group):
     GROUP = "controller"
 
     ts: float = field(default=0.05, metadata=_p(
-        "sample time T_s (not given in the paper; see README)", "s", 0.0,
+        "sample time T_s (not given in the paper; see docs/paper.md)", "s", 0.0,
         lo_open=True))
     horizon: int = field(default=10, metadata=_p(
         "prediction horizon H_p (not given in the paper)", "steps", 1, 200))
