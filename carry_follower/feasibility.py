@@ -92,3 +92,35 @@ def forced_out_of_band(excursions, d_des: float, d_min: float,
     """Whether any forced excursion from ``D^d`` crosses an edge."""
     return any(d_des + e < d_min or d_des + e > d_max
                for _, e in excursions)
+
+
+#: The leader's speed steps the documentation tabulates (m/s).
+TABLE_STEPS = ((0.5, -0.5), (0.5, 0.0), (0.0, 0.5), (0.5, -0.25))
+
+
+def main(argv=None) -> int:
+    """Print the least change of D for the documented steps of the
+    leader's speed, with the shipped parameters (or ``--params-file``)."""
+    import argparse
+    from .params import ParameterError, load_config
+    ap = argparse.ArgumentParser(
+        prog="python -m carry_follower.feasibility",
+        description="The least change of D that a step of the leader's "
+                    "speed forces on any causal follower.")
+    ap.add_argument("--params-file", metavar="YAML",
+                    help="ros__parameters file (default: the shipped one)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.params_file)
+    except (ParameterError, OSError) as exc:
+        ap.error(str(exc))
+    print("step of the leader's speed [m/s]  least change of D [mm]")
+    for v0, v1 in TABLE_STEPS:
+        e = radial_step_excursion(cfg.robot, cfg.leader, cfg.controller.ts,
+                                  v0, v1)
+        print(f"{v0:5.2f} -> {v1:5.2f}                    {1e3 * e:8.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

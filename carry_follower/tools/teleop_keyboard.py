@@ -53,7 +53,17 @@ class KeyTeleop:
         return self.lin * self.speed, self.ang * self.turn
 
 
+USAGE = ("usage: teleop_keyboard [--ros-args -p stamped:=true "
+         "-p rate:=10.0 -p speed:=0.3 -p turn:=0.6]")
+
+
 def main(argv=None) -> int:
+    own = list(sys.argv[1:] if argv is None else argv)
+    if "--ros-args" in own:
+        own = own[:own.index("--ros-args")]
+    if "-h" in own or "--help" in own:
+        print(USAGE + "\n\n" + __doc__.strip())
+        return 0
     import rclpy
     from geometry_msgs.msg import Twist, TwistStamped
     from rclpy.executors import ExternalShutdownException
