@@ -1,11 +1,11 @@
-"""Named bad-input cases for the controller and the plant, and the table the
-README carries.
+"""Named bad-input cases for the controller and the plant, and the table
+docs/faults.md carries.
 
 Each case is a stimulus applied to a fresh node (in-process, on a clock the
 case sets); what the node did is *observed* (counters, the next control
 step's torque source, the torque the plant applies) and turned into the
 table's cells.  ``test_bad_input.py`` runs every case and checks the
-observation against the expected cells here, and checks that the README's
+observation against the expected cells here, and checks that the docs'
 table is :func:`render_table` of these cases, so the table cannot drift
 from what the nodes do.
 

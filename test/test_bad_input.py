@@ -2,7 +2,7 @@
 random parameter sets through its set-parameters service, and the plant
 fed wrong-length and non-finite torques.  Never a crash, never a
 non-finite or out-of-limit torque, every rejection counted; and the named
-cases of the README's table, each run and checked."""
+cases of the table in docs/faults.md, each run and checked."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from bad_input_cases import (CASES, MS, T0, ControllerProbe,  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+FAULTS_PAGE = Path(__file__).resolve().parents[1] / "docs" / "faults.md"
 FUZZ = settings(deadline=None, max_examples=40,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
                                        HealthCheck.too_slow])
@@ -37,14 +37,14 @@ def test_named_bad_input_case(ros, case):  # noqa: F811
     assert case.run(ros.context) == case.expected
 
 
-def test_readme_table_is_the_named_cases():
+def test_docs_table_is_the_named_cases():
     assert len(CASES) >= 25
-    text = README.read_text()
+    text = FAULTS_PAGE.read_text()
     m = re.search(r"<!-- bad-input-table -->\n(.*?)\n<!-- /bad-input-table"
                   r" -->", text, re.S)
-    assert m, "README lacks the bad-input table markers"
+    assert m, "docs/faults.md lacks the bad-input table markers"
     assert m.group(1) == render_table(), (
-        "README table differs from test/bad_input_cases.py; regenerate "
+        "docs/faults.md table differs from test/bad_input_cases.py; regenerate "
         "with: .venv/bin/python test/bad_input_cases.py")
 
 
@@ -112,7 +112,7 @@ def odometry(draw, now_ns):
 
 def expected_verdict(msg, which, now_ns, held, fresh) -> str:
     """What the controller must do with ``msg``: the counter it bumps, or
-    'held'.  Written from the README's rules, independently of the node."""
+    'held'.  Written from the rules in docs/faults.md, independently of the node."""
     from carry_follower.ros.convert import (MAX_ABS_POSITION, MAX_ABS_RATE,
                                             MAX_ABS_SPEED, QUAT_NORM_TOL)
     h = msg.header
