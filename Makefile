@@ -25,9 +25,14 @@ setup: $(STAMP)
 # Tests run on pytest-xdist workers (each with its own ROS domains, see
 # test/domains.py); TEST_WORKERS=0 runs them in one process.
 TEST_WORKERS ?= auto
+# The wall time printed at the end is the two passes' (set-up excluded).
 test: $(STAMP)
-	$(PY) -m pytest -n $(TEST_WORKERS) -m "not wallclock"
-	$(PY) -m pytest -n 0 -m wallclock
+	@t0=$$(date +%s.%N); \
+	$(PY) -m pytest -n $(TEST_WORKERS) -m "not wallclock" && \
+	$(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
+	t1=$$(date +%s.%N); \
+	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \
+	exit $$rc
 
 demo: $(STAMP)
 	rm -rf $(OUT)/demo_bag $(OUT)/demo_plots

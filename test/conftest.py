@@ -77,8 +77,11 @@ def ws_env(workspace, domain_id):
     return env
 
 
-#: Modules whose every test runs node processes on wall time.
-WALLCLOCK_MODULES = {"test_realtime", "test_process_faults", "test_two_hosts"}
+#: Modules whose every test runs node processes on wall time.  (The other
+#: wall-time tests are found by their fixtures; test_realtime's readiness
+#: and latency tests run on a synthetic clock and go with the parallel
+#: pass.)
+WALLCLOCK_MODULES = {"test_process_faults", "test_two_hosts"}
 
 
 def pytest_collection_modifyitems(config, items):
@@ -86,10 +89,15 @@ def pytest_collection_modifyitems(config, items):
     (a realtime drive must hold its band): ``make test`` runs them alone,
     one at a time, after the rest has run in parallel, so that another
     worker's CPU-bound test cannot starve their 20 Hz controller (on a
-    2-core machine that gave late cycles and a broken tight band)."""
+    2-core machine that gave late cycles and a broken tight band).  A test
+    that needs the workspace but whose outcome no timing decides (a
+    lockstep run, an exit code, a file) says so with
+    ``@pytest.mark.timing_independent`` and stays in the parallel pass."""
     for item in items:
         fixtures = set(getattr(item, "fixturenames", ()))
         module = item.module.__name__.rpartition(".")[2] if item.module \
             else ""
+        if item.get_closest_marker("timing_independent"):
+            continue
         if fixtures & {"ws_env", "workspace"} or module in WALLCLOCK_MODULES:
             item.add_marker(pytest.mark.wallclock)

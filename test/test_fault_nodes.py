@@ -174,6 +174,7 @@ def _status_of(bag):
 
 
 @pytest.mark.slow
+@pytest.mark.timing_independent
 def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
     f = tmp_path / "f.yaml"
     f.write_text(json.dumps(EVERYTHING))  # JSON is YAML
@@ -195,6 +196,7 @@ def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
 
 
 @pytest.mark.slow
+@pytest.mark.timing_independent
 def test_run_scenario_faults_realtime(tmp_path, ws_env):
     f = tmp_path / "f.yaml"
     f.write_text("seed: 1\nleader_odom: {drop: 0.1, delay: 0.05, "

@@ -106,19 +106,30 @@ def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id,
         assert s[k] == pytest.approx(core[k], rel=1e-9, abs=1e-12), k
 
 
+#: Wall-clock drives of the realtime test [s]: the start from rest (the
+#: largest D of every paper run, 0.14 s in) and the first manoeuvre (the
+#: straight path's first corner, 4-5.5 s; the circle's change of sense at
+#: 6.3 s).  The rest of each drive repeats these on the same timing path;
+#: the whole drives run through the same nodes in lockstep above.
+REALTIME_DRIVE_S = {"straight": 6.0, "circle": 7.0}
+
+
 @pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
 def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
                                                 dmin, dmax):
     out = tmp_path / "s.json"
+    duration = REALTIME_DRIVE_S[scenario]
+    assert duration < load_scenario(scenario).duration
     res = run_tool("run_scenario", ["--mode", "realtime", "--scenario",
                                     scenario, "--dmin", dmin, "--dmax", dmax,
+                                    "--duration", duration,
                                     "--summary-json", out, "--quiet",
                                     "--log-dir", tmp_path / "logs"],
                    env=ws_env)
     assert res.returncode == 0, res.stdout + res.stderr
     s = json.loads(out.read_text())
     assert s["mode"] == "realtime"
-    assert s["steps"] > 0.8 * load_scenario(scenario).duration / 0.05
+    assert s["steps"] > 0.8 * duration / 0.05
     assert s["violations"] == 0, s
     assert s["solver_failures"] == 0
 
@@ -259,7 +270,7 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     bag = tmp_path / "teleop"
     out = tmp_path / "s.json"
     proc = start_tool("run_scenario", [
-        "--mode", "realtime", "--scenario", "teleop", "--duration", 14,
+        "--mode", "realtime", "--scenario", "teleop", "--duration", 11,
         "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
@@ -306,6 +317,7 @@ def _pid_of_node(name: str, parent: int) -> int:
     raise AssertionError(f"no process for node {name}")
 
 
+@pytest.mark.timing_independent
 def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
                                                              ws_env):
     bag = tmp_path / "crash.mcap"
@@ -326,13 +338,14 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.timing_independent
 def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
     bag = tmp_path / "stopped"
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
                                        "circle", "--record", bag,
                                        "--progress-period", 0.5], ws_env)
     try:
-        read_until(proc, "t=   5.")  # mid-drive in both modes
+        read_until(proc, "t=   2.")  # mid-drive in both modes
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
     finally:

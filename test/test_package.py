@@ -31,6 +31,7 @@ def test_package_xml_is_valid_format_3():
             "diagnostic_msgs", "rosgraph_msgs"} <= deps
 
 
+@pytest.mark.timing_independent
 def test_colcon_installs_the_ament_layout(workspace):
     assert (workspace / "share/ament_index/resource_index/packages"
             / "carry_follower").is_file()
@@ -52,6 +53,7 @@ def _probe(ctx):
     return node, ex
 
 
+@pytest.mark.timing_independent
 def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
@@ -95,6 +97,7 @@ def test_installed_nodes_start_and_publish(workspace, ros_context, tmp_path):
     assert [p.returncode for p in procs] == [0, 0], [p.tail() for p in procs]
 
 
+@pytest.mark.timing_independent
 def test_bad_parameter_exits_with_message(workspace):
     env = workspace_env(workspace)
     exe = resolve_executable("follower_controller", env)

@@ -119,7 +119,7 @@ def test_run_scenario_does_not_drive_before_the_controller_engages(
     params.write_text("/**:\n  ros__parameters:\n    stale_timeout: 0.0\n")
     res = run_tool("run_scenario", [
         "--mode", "realtime", "--scenario", "straight", "--quiet",
-        "--params-file", params, "--startup-timeout", 15,
+        "--params-file", params, "--startup-timeout", 8,
         "--log-dir", tmp_path / "logs"], ws_env)
     out = res.stdout + res.stderr
     assert res.returncode == 1, out
@@ -140,6 +140,7 @@ def engaged_log_time(log_path) -> float:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("profile", [True, False])
+@pytest.mark.timing_independent
 def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
     from carry_follower.bag import BagReader, deserialize
     bag = tmp_path / "rt.mcap"
@@ -197,6 +198,7 @@ def _process_dds(pid: int) -> tuple[list[str], list[str]]:
     return shm, [r[1] for r in rows if r[9] in inodes]
 
 
+@pytest.mark.timing_independent
 def test_profile_is_installed_and_names_what_it_sets(workspace):
     import xml.etree.ElementTree as ET
 
@@ -229,6 +231,7 @@ def test_with_dds_profile_sets_what_rmw_needs(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timing_independent
 def test_profile_drops_shared_memory_and_stays_on_loopback(
         workspace, ros_context, tmp_path):
     """A node started with the profile maps no Fast DDS shared memory,
@@ -415,6 +418,7 @@ def test_latency_summary_from_status_records():
 
 
 @pytest.mark.slow
+@pytest.mark.timing_independent
 def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
     from carry_follower.ros.processes import NodeProcess, workspace_env
     env = workspace_env(workspace)

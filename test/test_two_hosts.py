@@ -15,6 +15,10 @@ from carry_follower.tools.two_hosts import NO_NETNS, netns_unavailable
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
+#: Wall-clock drive [s]: the start and the first corner (4-5.5 s) of the
+#: straight path; what crosses the link does not change after that.
+DRIVE_S = 6.0
+
 
 def test_straight_scenario_across_two_network_namespaces(workspace,
                                                          domain_id,
@@ -25,7 +29,8 @@ def test_straight_scenario_across_two_network_namespaces(workspace,
     out = tmp_path / "two_hosts.json"
     res = subprocess.run(
         [sys.executable, "-m", "carry_follower.tools.two_hosts",
-         "--scenario", "straight", "--prefix", str(workspace),
+         "--scenario", "straight", "--duration", str(DRIVE_S),
+         "--prefix", str(workspace),
          "--domain", str(domain_id), "--work", str(tmp_path / "work"),
          "--summary-json", str(out)],
         capture_output=True, text=True, timeout=300)
@@ -41,6 +46,6 @@ def test_straight_scenario_across_two_network_namespaces(workspace,
                     or "fastdds" in f], s[host]
     # The controller on host B followed the leader on host A: the whole
     # drive, inside the band.
-    assert s["steps"] > 0.8 * 16.0 / 0.05, s
+    assert s["steps"] > 0.8 * DRIVE_S / 0.05, s
     assert s["violations"] == 0, s
     assert s["solver_failures"] == 0, s
