@@ -83,7 +83,7 @@ def test_lockstep_nodes_equal_core_simulator(ros_context, substeps):
     d_core = np.array(trace.distance)
     assert n == len(d_core) == 320
     # Both run the same arithmetic on the same inputs: the traces agree to
-    # far better than the 1e-9 m the issue asks for.
+    # far better than 1e-9 m.
     np.testing.assert_allclose(d_ros, d_core, rtol=0, atol=1e-9)
     # Torques arrive in wheel_joints order [left, right]; core is [r, l].
     np.testing.assert_allclose(u_ros[:, ::-1], np.array(trace.torque),

@@ -89,7 +89,7 @@ def test_cli_declares_the_noise_unless_told_not_to(tmp_path):
     assert cfg.inputs.pose_noise == 0.0
 
 
-def test_robustness_cases_cover_the_issue_list():
+def test_robustness_cases_are_each_fault_alone_and_all_together():
     c = robustness.cases()
     assert {"drop", "delay", "noise", "rate", "mass+", "mass-", "friction+",
             "friction-", "inertia+", "inertia-", "all+", "all-"} <= set(c)

@@ -2,7 +2,7 @@
 paper's scenarios and the hard set, under each fault alone and all
 together, for both bands, on the core simulator (in parallel).
 
-Cases (the issue's list):
+Cases:
 
 * ``drop``: 10 % of the leader and follower odometry and of the torques lost;
 * ``delay``: leader and follower odometry 50 ms late;
