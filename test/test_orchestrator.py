@@ -270,7 +270,7 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     bag = tmp_path / "teleop"
     out = tmp_path / "s.json"
     proc = start_tool("run_scenario", [
-        "--mode", "realtime", "--scenario", "teleop", "--duration", 11,
+        "--mode", "realtime", "--scenario", "teleop", "--duration", 14,
         "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
