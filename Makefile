@@ -28,7 +28,7 @@ TEST_WORKERS ?= auto
 # The wall time printed at the end is the two passes' (set-up excluded).
 test: $(STAMP)
 	@t0=$$(date +%s.%N); \
-	$(PY) -m pytest -n $(TEST_WORKERS) -m "not wallclock" && \
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup -m "not wallclock" && \
 	$(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
 	t1=$$(date +%s.%N); \
 	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \

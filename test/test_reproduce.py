@@ -21,10 +21,17 @@ def _main(argv):
     return rc, buf.getvalue()
 
 
+#: The tests on the one reproduction run go to one xdist worker (make test
+#: passes --dist loadgroup), so it runs once.
+ON_REPRODUCTION = pytest.mark.xdist_group("reproduction")
+
+
 @pytest.fixture(scope="module")
-def table_only(tmp_path_factory):
+def reproduction(tmp_path_factory):
+    """``make reproduce``'s run, with its plots: (exit code, stdout, output
+    directory, reproduction.json)."""
     out = tmp_path_factory.mktemp("reproduction")
-    rc, stdout = _main(["--out", str(out), "--no-plots", "--quiet"])
+    rc, stdout = _main(["--out", str(out), "--quiet"])
     data = json.loads((out / "reproduction.json").read_text())
     return rc, stdout, out, data
 
@@ -36,8 +43,9 @@ def _row(data, scenario, band, mode):
 
 
 @pytest.mark.slow
-def test_json_has_the_twelve_runs(table_only):
-    rc, _, _, data = table_only
+@ON_REPRODUCTION
+def test_json_has_the_twelve_runs(reproduction):
+    rc, _, _, data = reproduction
     assert len(data["rows"]) == 12
     assert {(r["scenario"], tuple(r["band"]), r["constraint_mode"])
             for r in data["rows"]} == CASES
@@ -48,8 +56,9 @@ def test_json_has_the_twelve_runs(table_only):
 
 
 @pytest.mark.slow
-def test_paper_mode_keeps_every_band(table_only):
-    rc, stdout, _, data = table_only
+@ON_REPRODUCTION
+def test_paper_mode_keeps_every_band(reproduction):
+    rc, stdout, _, data = reproduction
     for r in data["rows"]:
         if r["constraint_mode"] != "paper":
             continue
@@ -63,8 +72,9 @@ def test_paper_mode_keeps_every_band(table_only):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", reproduce.SCENARIOS)
-def test_baseline_leaves_the_narrow_band(table_only, scenario):
-    _, _, _, data = table_only
+@ON_REPRODUCTION
+def test_baseline_leaves_the_narrow_band(reproduction, scenario):
+    _, _, _, data = reproduction
     base = _row(data, scenario, (0.45, 0.55), "none")
     paper = _row(data, scenario, (0.45, 0.55), "paper")
     assert base["violations"] > 0
@@ -74,8 +84,9 @@ def test_baseline_leaves_the_narrow_band(table_only, scenario):
 
 
 @pytest.mark.slow
-def test_paper_figures_beside_the_table(table_only):
-    _, stdout, out, data = table_only
+@ON_REPRODUCTION
+def test_paper_figures_beside_the_table(reproduction):
+    _, stdout, out, data = reproduction
     wide = _row(data, "straight", (0.4, 0.6), "paper")
     narrow = _row(data, "straight", (0.45, 0.55), "paper")
     assert wide["paper_d_range"] == [0.401, 0.554]
@@ -89,22 +100,22 @@ def test_paper_figures_beside_the_table(table_only):
     assert "[0.401, 0.554]" in body[0]
     md = (out / "reproduction.md").read_text()
     assert md.count("\n| straight |") == 6 and md.count("\n| circle |") == 6
-    assert not (out / "plots").exists()
 
 
 @pytest.mark.slow
-def test_plots_and_links(tmp_path):
-    rc, _ = _main(["--out", str(tmp_path), "--quiet"])
+@ON_REPRODUCTION
+def test_plots_and_links(reproduction):
+    rc, _, out, _ = reproduction
     assert rc == 0
-    pngs = sorted((tmp_path / "plots").glob("*.png"))
+    pngs = sorted((out / "plots").glob("*.png"))
     # 4 scenario+band cases x (5 figures of the paper run + 1 comparison)
     assert len(pngs) == 24
     for p in pngs:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    md = (tmp_path / "reproduction.md").read_text()
+    md = (out / "reproduction.md").read_text()
     links = re.findall(r"\]\((plots/[^)]+\.png)\)", md)
     assert len(links) == 24
-    assert all((tmp_path / link).is_file() for link in links)
+    assert all((out / link).is_file() for link in links)
 
 
 @pytest.mark.slow
@@ -124,6 +135,8 @@ def test_failing_paper_mode_exits_1_and_names_the_runs(tmp_path):
     assert "straight [0.40, 0.60] paper:" in stdout
     data = json.loads((tmp_path / "out" / "reproduction.json").read_text())
     assert data["passed"] is False and len(data["failures"]) >= 1
+    # --no-plots: the table and its files, no plots.
+    assert not (tmp_path / "out" / "plots").exists()
 
 
 def test_check_names_only_failing_paper_runs():
@@ -150,10 +163,11 @@ def test_bad_params_file_is_a_usage_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_default_mode_beats_the_paper_on_its_own_scenarios(table_only):
+@ON_REPRODUCTION
+def test_default_mode_beats_the_paper_on_its_own_scenarios(reproduction):
     """The shipped mode holds every band and its RMS(D - D^d) after 2 s is
     no larger than paper mode's on each of the paper's four scenarios."""
-    _, _, _, data = table_only
+    _, _, _, data = reproduction
     for s in ("straight", "circle"):
         for b in ((0.4, 0.6), (0.45, 0.55)):
             new = _row(data, s, b, "predictive")
