@@ -179,6 +179,14 @@ def field_range(meta) -> str:
     return "; ".join(parts)
 
 
+def split_unit(description: str) -> tuple[str, str]:
+    """A node option's description and its unit: the declarations write
+    the unit last, in brackets ("... for this long [s]")."""
+    import re
+    m = re.match(r"^(.*?)\s*\[([^\[\]]+)\]$", description.strip())
+    return (m.group(1), m.group(2)) if m else (description, "")
+
+
 def _cell(text: str) -> str:
     return " ".join(str(text).split()).replace("|", "\\|")
 
@@ -283,14 +291,16 @@ def render(groups=None, nodes=None) -> str:
         if used:
             out += ["Groups: " + ", ".join(f"`{g}`" for g in used) + ".", ""]
         if own:
-            out += ["| parameter | default | range | changes at run time "
-                    "| description |", "|---|---|---|---|---|"]
+            out += ["| parameter | default | unit | range "
+                    "| changes at run time | description |",
+                    "|---|---|---|---|---|---|"]
             for n, value, d in own:
+                text, unit = split_unit(d.description)
                 out.append(
-                    f"| `{n}` | {_cell(_value(value))} "
+                    f"| `{n}` | {_cell(_value(value))} | {_cell(unit)} "
                     f"| {_cell(_descriptor_range(d))} "
                     f"| {'' if d.read_only else 'yes'} "
-                    f"| {_cell(d.description)} |")
+                    f"| {_cell(text)} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"
 
