@@ -2,7 +2,7 @@
 
 Mode ``paper`` follows eqs. 14-21 of the paper.  The text leaves choices
 open; each is made here explicitly, in the direction the paper's own sentences
-state, and listed in the README ("Choices made in paper mode"):
+state, and listed in docs/paper.md ("Paper mode: the choices made"):
 
 1. *D* in eqs. 16-19 is the distance from the follower to the **predicted**
    leader position (eq. 14), as eq. 16's first line writes it.
