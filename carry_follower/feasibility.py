@@ -111,7 +111,8 @@ def forced_out_of_band(excursions, d_des: float, d_min: float,
 
 
 #: The leader steps the table of :func:`main` reports (m/s along the line).
-STEPS = (("reversal", 0.5, -0.5), ("stop", 0.5, 0.0), ("start", 0.0, 0.5))
+STEPS = (("reversal", 0.5, -0.5), ("stop", 0.5, 0.0), ("start", 0.0, 0.5),
+         ("half reversal", 0.5, -0.25))
 
 
 def main(argv=None) -> int:
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
     import argparse
     import sys
 
-    from .params import load_config
+    from .params import ParameterError, load_config
     ap = argparse.ArgumentParser(
         prog="python -m carry_follower.feasibility",
         description="What no follower can do: the least change of D a "
@@ -138,11 +139,14 @@ def main(argv=None) -> int:
             ap.error(f"{x!r}: sample times and delays must be finite, >= 0")
     if any(t <= 0.0 for t in args.ts):
         ap.error("sample times must be > 0")
-    cfg = load_config(args.params_file)
+    try:
+        cfg = load_config(args.params_file)
+    except (ParameterError, OSError) as exc:
+        ap.error(str(exc))
     print("least change of D [mm] a leader step forces (negative: the gap "
           "closes)")
     head = f"{'T_s [s]':>8s} {'delay [s]':>9s} {'command':>8s}" + "".join(
-        f" {name + f' {a:+.1f}->{b:+.1f}':>20s}" for name, a, b in STEPS)
+        f" {name + f' {a:+.2f}->{b:+.2f}':>24s}" for name, a, b in STEPS)
     print(head)
     for ts in args.ts:
         for delay in args.delay:
@@ -151,7 +155,7 @@ def main(argv=None) -> int:
                     cfg.robot, cfg.leader, ts, a, b, dt=1e-5, delay=delay,
                     command_known=known) for _, a, b in STEPS]
                 print(f"{ts:8.3f} {delay:9.3f} {'known' if known else '-':>8s}"
-                      + "".join(f" {c:20.1f}" for c in cells))
+                      + "".join(f" {c:24.1f}" for c in cells))
     sys.stdout.flush()
     return 0
 

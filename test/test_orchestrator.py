@@ -106,24 +106,40 @@ def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id,
         assert s[k] == pytest.approx(core[k], rel=1e-9, abs=1e-12), k
 
 
+#: Wall-clock drives of the realtime test [s]: the start from rest (the
+#: largest D of every paper run, 0.14 s in) and the first manoeuvre (the
+#: straight path's first corner, 4-5.5 s; the circle's change of sense at
+#: 6.3 s).  The rest of each drive repeats these on the same timing path;
+#: the whole drives run through the same nodes in lockstep above.
+REALTIME_DRIVE_S = {"straight": 6.0, "circle": 7.0}
+
+
 @pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
 def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
                                                 dmin, dmax):
     out = tmp_path / "s.json"
+    duration = REALTIME_DRIVE_S[scenario]
+    assert duration < load_scenario(scenario).duration
     res = run_tool("run_scenario", ["--mode", "realtime", "--scenario",
                                     scenario, "--dmin", dmin, "--dmax", dmax,
+                                    "--duration", duration,
                                     "--summary-json", out, "--quiet",
                                     "--log-dir", tmp_path / "logs"],
                    env=ws_env)
     assert res.returncode == 0, res.stdout + res.stderr
     s = json.loads(out.read_text())
     assert s["mode"] == "realtime"
-    assert s["steps"] > 0.8 * load_scenario(scenario).duration / 0.05
+    assert s["steps"] > 0.8 * duration / 0.05
     assert s["violations"] == 0, s
     assert s["solver_failures"] == 0
 
 
 # -- the bag ---------------------------------------------------------------------
+
+#: The tests on the recorded run go to one xdist worker (make test passes
+#: --dist loadgroup), so the run is recorded once.
+ON_LOCKSTEP_BAG = pytest.mark.xdist_group("lockstep_bag")
+
 
 @pytest.fixture(scope="module")
 def lockstep_bag(tmp_path_factory):
@@ -137,6 +153,7 @@ def lockstep_bag(tmp_path_factory):
     return d
 
 
+@ON_LOCKSTEP_BAG
 def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
     bag = lockstep_bag / "bag"
     assert (bag / "metadata.yaml").is_file()
@@ -177,6 +194,7 @@ def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
         times[-1] <= 17 * 10**9
 
 
+@ON_LOCKSTEP_BAG
 def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     out = tmp_path / "a.json"
     res = run_tool("analyze_bag", [lockstep_bag / "bag", "--summary-json",
@@ -190,6 +208,7 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     assert "bag_distance.png" in pngs and "bag_path.png" in pngs
 
 
+@ON_LOCKSTEP_BAG
 def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     other = tmp_path / "baseline.mcap"
     env = os.environ.copy()
@@ -205,6 +224,7 @@ def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     assert (tmp_path / "cmp" / "comparison.png").is_file()
 
 
+@ON_LOCKSTEP_BAG
 def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     from carry_follower.tools.analyze_bag import load_run
     env = os.environ.copy()
@@ -220,6 +240,7 @@ def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     np.testing.assert_allclose(b["d_sub"], a["d_sub"], atol=1e-9)
 
 
+@ON_LOCKSTEP_BAG
 def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
@@ -306,6 +327,7 @@ def _pid_of_node(name: str, parent: int) -> int:
     raise AssertionError(f"no process for node {name}")
 
 
+@pytest.mark.timing_independent
 def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
                                                              ws_env):
     bag = tmp_path / "crash.mcap"
@@ -326,6 +348,7 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.timing_independent
 def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
     bag = tmp_path / "stopped"
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
