@@ -377,6 +377,51 @@ class InputParams(_Group):
 
 
 @dataclass(frozen=True)
+class GuardParams(_Group):
+    """The carry guard on the leader's command (``carry_follower.guard``):
+    when it stops the leader, and how it slows it down near the band's
+    edges.  Times in seconds, so they mean the same at any control rate."""
+
+    GROUP = "guard"
+
+    status_timeout: float = field(default=0.15, metadata=_p(
+        "stop the leader when the controller's newest status record is "
+        "older than this (its heartbeat; 3 periods at 20 Hz)", "s", 0.0,
+        lo_open=True))
+    state_timeout: float = field(default=0.15, metadata=_p(
+        "stop the leader when the newest leader or follower odometry the "
+        "guard holds is older than this", "s", 0.0, lo_open=True))
+    fallback_time: float = field(default=0.25, metadata=_p(
+        "stop the leader when the controller has published torques from "
+        "anything but its QP (previous plan, brake) for longer than this",
+        "s", 0.0))
+    band_margin: float = field(default=0.02, metadata=_p(
+        "stop the leader when D (from the two odometries) is outside "
+        "[D_min, D_max] by more than this", "m", 0.0))
+    release_time: float = field(default=0.2, metadata=_p(
+        "after a stop, the pair must be healthy this long before the "
+        "human's command passes again", "s", 0.0))
+    future_tolerance: float = field(default=0.1, metadata=_p(
+        "reject status records and odometry stamped further ahead of the "
+        "guard's clock than this", "s", 0.0))
+    slowdown: bool = field(default=False, metadata=_p(
+        "slow the leader down near the band's edges (measured D and the "
+        "controller's predicted D extremes): the part of its speed that "
+        "moves D toward the near edge is scaled down"))
+    slowdown_zone: float = field(default=0.02, metadata=_p(
+        "width of the slow-down zone inside each edge of the band: at the "
+        "zone's inner border the speed is untouched, at the edge it is 0",
+        "m", 0.0, lo_open=True))
+    slowdown_accel: float = field(default=2.0, metadata=_p(
+        "inside the slow-down zone, the leader's commanded speed changes at "
+        "most this fast (accelerations and reversals)", "m/s^2", 0.0,
+        lo_open=True))
+
+    def __post_init__(self):
+        self._validate_fields()
+
+
+@dataclass(frozen=True)
 class Config:
     """Every group together, as one file of ``config/`` holds them."""
 
@@ -385,10 +430,11 @@ class Config:
     leader: LeaderParams = LeaderParams()
     sim: SimParams = SimParams()
     inputs: InputParams = InputParams()
+    guard: GuardParams = GuardParams()
 
     GROUPS = {"robot": RobotParams, "controller": ControllerParams,
               "leader": LeaderParams, "sim": SimParams,
-              "inputs": InputParams}
+              "inputs": InputParams, "guard": GuardParams}
 
     def flat(self) -> dict[str, Any]:
         """``{'robot.mass': 4.0, ...}``: the ROS parameter names and values."""

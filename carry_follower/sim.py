@@ -26,6 +26,7 @@ from .controller import FollowerController, StepResult
 from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
                      FaultSpec, State, input_overrides, load_faults)
 from .geometry import odometry_roundtrip
+from .guard import CarryGuard, guard_from_config, parse_status
 from .inputs import ROBOTS, InputConditioner
 from .leader import LeaderModel
 from .metrics import summarize
@@ -33,6 +34,7 @@ from .model import DiffDriveModel, integrate_plant
 from .params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
                      load_config, read_params_file)
 from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
+from . import status as st
 
 
 #: ``follower_sim``'s default ``torque_timeout`` [s]: then zero torque.
@@ -81,6 +83,12 @@ class Trace:
     band_margin: list = field(default_factory=list)
     discarded_states: list = field(default_factory=list)
     fault_counts: dict = field(default_factory=dict)
+    # the carry guard (runs with the guard only): the human's command and
+    # the one the leader got, at control rate
+    cmd_human: list = field(default_factory=list)
+    cmd_sent: list = field(default_factory=list)
+    guard_mode: list = field(default_factory=list)
+    guard_summary: dict = field(default_factory=dict)
 
     def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
         b = res.bounds
@@ -152,6 +160,16 @@ class Trace:
         if self.band_margin:
             s["band_margin_max"] = float(max(self.band_margin))
             s["discarded_states"] = int(self.discarded_states[-1])
+        if self.cmd_human:
+            from .guard import removed_fraction
+            h, o = np.asarray(self.cmd_human), np.asarray(self.cmd_sent)
+            s["guard_removed_v"] = removed_fraction(h[:, 0], o[:, 0], self.ts)
+            s["guard_removed_omega"] = removed_fraction(h[:, 1], o[:, 1],
+                                                        self.ts)
+            s["guard_stopped_steps"] = int(sum(m == "stop"
+                                               for m in self.guard_mode))
+            s["guard_slowed_steps"] = int(sum(m == "slow"
+                                              for m in self.guard_mode))
         return s
 
 
@@ -172,20 +190,58 @@ def _start(cfg: Config, scenario: Scenario, duration, plant):
             cfg.sim.substeps, trace, int(round(c.ts * 1e9)))
 
 
+def guard_status(t_ns: int, source: str, res: StepResult | None, cfg: Config):
+    """The status record the controller node publishes at ``t_ns``, as the
+    ``carry_guard`` node reads it (through the same encoding)."""
+    c = cfg.controller
+    engaged = source not in ("stale_zero", "stale_brake")
+    rec = {"stamp_s": t_ns * 1e-9, "d_min": c.d_min, "d_des": c.d_des,
+           "d_max": c.d_max, "source": st.SOURCE_CODE[source],
+           "readiness": st.ENGAGED if engaged else st.WAITING_FOR_FOLLOWER}
+    if res is not None and res.success and engaged:
+        rec.update(d_pred_min=float(np.min(res.d_pred)),
+                   d_pred_max=float(np.max(res.d_pred)))
+    return parse_status(st.STATUS_LABEL, st.encode(rec))
+
+
+def _guarded(guard: CarryGuard | None, trace: Trace, t_ns: int, cmd, lp, fp,
+             status) -> tuple:
+    """The leader's command for ``t_ns`` through the guard: it holds the
+    controller's status of this instant and both robots' odometry stamped
+    ``t_ns``, as the node does in lockstep."""
+    if guard is None:
+        return cmd
+    guard.on_state("leader", t_ns, t_ns, *map(float, lp), check_future=False)
+    guard.on_state("follower", t_ns, t_ns, *map(float, fp),
+                   check_future=False)
+    if status is not None:
+        guard.on_status(t_ns, status, check_future=False)
+    v, w = float(cmd[0]), float(cmd[1])
+    out = guard.command(t_ns, v, w)
+    trace.cmd_human.append((v, w))
+    trace.cmd_sent.append((out.v, out.omega))
+    trace.guard_mode.append(out.mode)
+    trace.guard_summary = guard.summary()
+    return (out.v, out.omega)
+
+
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
-             faults: FaultSpec | None = None) -> Trace:
+             faults: FaultSpec | None = None, guard: bool = False) -> Trace:
     """Run ``scenario`` closed loop.
 
     ``plant`` lets the simulated robot differ from the controller's model
     (model mismatch); by default both use ``cfg.robot``.  ``faults`` runs
     the states and torques through fault channels (:mod:`.faults`) and the
     controller through the input conditioner (:mod:`.inputs`), as the
-    nodes do with a ``fault_relay`` between them.
+    nodes do with a ``fault_relay`` between them.  ``guard`` puts the
+    carry guard (:mod:`.guard`, ``cfg.guard``) on the leader's command, as
+    ``run_scenario`` does with the ``carry_guard`` node.
     """
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults)
+                                faults, guard)
+    gd = guard_from_config(cfg) if guard else None
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
     plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
@@ -199,6 +255,9 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         res = ctrl.step(lp, lt, fp, ft)
         trace.record_step(t, lp, lt, fp, ft, res)
         start = k * ts_ns
+        if gd is not None:
+            cmd = _guarded(gd, trace, start, cmd, lp, fp,
+                           guard_status(start, res.source, res, cfg))
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
             t1 = start + ((i + 1) * ts_ns) // n_sub
@@ -213,7 +272,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
 
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
-                     progress, faults: FaultSpec) -> Trace:
+                     progress, faults: FaultSpec, guard: bool = False
+                     ) -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels; the controller steps at every
     control instant on what was delivered by then."""
@@ -228,6 +288,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     timeout_ns = int(round(TORQUE_TIMEOUT_S * 1e9))
     plant_u = np.zeros(2)
     plant_u_ns: int | None = None
+    gd = guard_from_config(cfg) if guard else None
 
     def publish_states(t_ns: int) -> None:
         for which, pose, twist in (("leader", leader.pose, leader.twist),
@@ -260,6 +321,13 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
         for _, u in queues[TORQUE_STREAM].pop_due(t_ns):
             plant_u, plant_u_ns = u, t_ns
+        if gd is not None:
+            # The guard reads the simulators' own odometry, not the
+            # controller's faulted copies.
+            cmd = _guarded(gd, trace, t_ns, cmd,
+                           odometry_roundtrip(leader.pose),
+                           odometry_roundtrip(follower[:3]),
+                           guard_status(t_ns, dec.source, dec.result, cfg))
         start = k * ts_ns
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub

@@ -68,3 +68,13 @@
       margin_sigmas: 2.0
       leader_accel: 10.0      # m/s^2 (= leader.accel_max), band margin over a state's age
       max_margin_fraction: 0.15
+    guard:                    # the carry guard on the leader's command (docs/carry_guard.md)
+      status_timeout: 0.15    # s, controller heartbeat
+      state_timeout: 0.15     # s, leader/follower odometry
+      fallback_time: 0.25     # s, controller off its QP
+      band_margin: 0.02       # m, D outside the band by more than this
+      release_time: 0.2       # s, healthy this long before release
+      future_tolerance: 0.1   # s
+      slowdown: false         # slow down near the band's edges
+      slowdown_zone: 0.02     # m
+      slowdown_accel: 2.0     # m/s^2, in the zone

@@ -9,7 +9,10 @@ and sequences each control period over the real topics:
    sub-step (stamped with exact simulated times);
 2. the controller, triggered by the two states stamped ``t_k``, runs one
    step and publishes torques (and its status);
-3. the Twist source publishes the leader command for ``t_k``;
+3. the Twist source publishes the leader command for ``t_k`` (with the
+   carry guard, on ``leader/cmd_vel_in``, once the guard holds the
+   controller's status and both states of ``t_k``: it passes or replaces
+   the command at once, so it adds no step of delay);
 4. the coordinator waits until the plant holds the torques and the leader
    holds the command, then moves to ``t_{k+1}``.
 
@@ -67,11 +70,14 @@ class LockstepNodes:
     controller: Node
     twist: Node | None
     extra: list = field(default_factory=list)
+    guard: Node | None = None
 
     def all(self) -> list[Node]:
         nodes = [self.clock, self.leader, self.follower, self.controller]
         if self.twist is not None:
             nodes.append(self.twist)
+        if self.guard is not None:
+            nodes.append(self.guard)
         return nodes + list(self.extra)
 
 
@@ -81,15 +87,19 @@ class LockstepRunner:
     def __init__(self, cfg: Config, scenario: Scenario, context: Context,
                  cli_args: list[str] | None = None,
                  node_params: dict | None = None, extra_nodes=(),
-                 leader_records=None, faults=None):
+                 leader_records=None, faults=None, guard: bool = False):
         """``leader_records`` (from ``bag_leader.recorded_leader``) replace
         the simulated leader and its Twist source by a recorded leader.
 
         ``faults`` (a :class:`~carry_follower.faults.FaultSpec`) puts a
         ``fault_relay`` between the simulators and the controller and
         between the controller and the plant; the controller then steps on
-        ``lockstep/tick``, after the relay has released what is due."""
+        ``lockstep/tick``, after the relay has released what is due.
+
+        ``guard`` puts the ``carry_guard`` node between the Twist source
+        and the leader (``leader/cmd_vel_in`` -> ``leader/cmd_vel``)."""
         from ..nodes.bag_leader import BagLeader
+        from ..nodes.carry_guard import CarryGuardNode
         from ..nodes.follower_controller import FollowerControllerNode
         from ..nodes.follower_sim import FollowerSim
         from ..nodes.leader_sim import LeaderSim
@@ -153,8 +163,18 @@ class LockstepRunner:
                 **ctrl_kw),
             twist=None if leader_records is not None else TwistPlayer(
                 profile=scenario.profile,
-                parameter_overrides=params("twist_player", {}), **kw),
+                parameter_overrides=params("twist_player", {}),
+                **(dict(kw, cli_args=list(cli_args or ["--ros-args"])
+                        + ["-r", "leader/cmd_vel:=leader/cmd_vel_in"])
+                   if guard else kw)),
         )
+        if guard:
+            if leader_records is not None:
+                raise ValueError("the guard needs the simulated leader and "
+                                 "its Twist source, not a recorded leader")
+            self.nodes.guard = CarryGuardNode(
+                parameter_overrides=params("carry_guard", {}), **kw)
+        self.controller_dead = False
         self.relay = None
         if faults is not None:
             from ..nodes.fault_relay import FaultRelayNode
@@ -193,6 +213,15 @@ class LockstepRunner:
     def publish_clock(self, t_ns: int) -> None:
         self._clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
 
+    def kill_controller(self) -> None:
+        """The controller stops dead, as under SIGKILL: it is no longer
+        spun (no torque, no status, no stop command); the coordinator
+        stops waiting for it."""
+        c = self.nodes.controller
+        if c in self.executor.get_nodes():
+            self.executor.remove_node(c)
+        self.controller_dead = True
+
     def step(self) -> None:
         """One control period: tick ``k`` at ``t_k = k T_s``."""
         if self.relay is not None:
@@ -204,22 +233,32 @@ class LockstepRunner:
         self.publish_clock(t_ns)
         self._wait(lambda: n.leader.last_ns == t_ns, "leader_sim state")
         self._wait(lambda: n.follower.last_ns == t_ns, "follower_sim state")
-        self._wait(lambda: n.controller.steps > steps
-                   and n.controller.last_step_ns == t_ns,
-                   "follower_controller step")
-        self._wait(lambda: n.follower.torque_count > torques,
-                   "follower_sim torque")
+        if not self.controller_dead:
+            self._wait(lambda: n.controller.steps > steps
+                       and n.controller.last_step_ns == t_ns,
+                       "follower_controller step")
+            self._wait(lambda: n.follower.torque_count > torques,
+                       "follower_sim torque")
         self._leader_command(t_ns)
         self.tick += 1
 
     def _leader_command(self, t_ns: int) -> None:
-        """The Twist source's command for ``t_k``, held by the leader."""
+        """The Twist source's command for ``t_k``, held by the leader
+        (through the guard, once it holds what it judges ``t_k`` by)."""
         n = self.nodes
-        if n.twist is not None:
-            cmds = n.leader.cmd_count
-            n.twist.publish_at(t_ns * 1e-9)
-            self._wait(lambda: n.leader.cmd_count > cmds,
-                       "leader_sim command")
+        if n.twist is None:
+            return
+        g = n.guard
+        if g is not None:
+            self._wait(lambda: g.state_stamp_ns["leader"] == t_ns
+                       and g.state_stamp_ns["follower"] == t_ns,
+                       "carry_guard states")
+            if not self.controller_dead:
+                self._wait(lambda: g.status_stamp_ns == t_ns,
+                           "carry_guard status")
+        cmds = n.leader.cmd_count
+        n.twist.publish_at(t_ns * 1e-9)
+        self._wait(lambda: n.leader.cmd_count > cmds, "leader_sim command")
 
     def _step_with_faults(self) -> None:
         """:meth:`step` with the relay between the nodes: the simulators'
@@ -282,6 +321,9 @@ class LockstepRunner:
         """Destroy the controller first: it publishes its zero torque while
         the other nodes (a recorder among them) still spin."""
         c = self.nodes.controller
+        if self.controller_dead and not getattr(c, "_destroyed", False):
+            c._destroyed = True
+            c.destroy_node()
         if c in self.executor.get_nodes():
             self.executor.remove_node(c)
             # The EventsExecutor still runs events queued for a removed
