@@ -29,6 +29,7 @@ setup(
             "follower_controller = carry_follower.nodes.follower_controller:main",
             "fault_relay = carry_follower.nodes.fault_relay:main",
             "twist_player = carry_follower.nodes.twist_player:main",
+            "carry_guard = carry_follower.nodes.carry_guard:main",
             "recorder = carry_follower.nodes.recorder:main",
             "run_scenario = carry_follower.tools.run_scenario:main",
             "analyze_bag = carry_follower.tools.analyze_bag:main",

@@ -401,6 +401,13 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
     ap.add_argument("--undeclared-noise", action="store_true",
                     help="with --faults: do not declare the noise to the "
                          "controller (no filter, no noise margin)")
+    ap.add_argument("--no-guard", action="store_true",
+                    help="no carry guard on the leader's command (the "
+                         "leader obeys the drive whatever the follower "
+                         "does; see docs/carry_guard.md)")
+    ap.add_argument("--slowdown", choices=["on", "off"],
+                    help="the guard's slow-down near the band's edges "
+                         "(default: guard.slowdown of the parameters)")
     ap.add_argument("--summary-json", metavar="PATH",
                     help="write the run summary as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
@@ -419,6 +426,8 @@ def config_from_args(args) -> Config:
     mode = "none" if args.baseline else args.constraint_mode
     if mode is not None:
         over["controller.constraint_mode"] = mode
+    if getattr(args, "slowdown", None) is not None:
+        over["guard.slowdown"] = args.slowdown == "on"
     spec = faults_from_args(args)
     if spec is not None and not getattr(args, "undeclared_noise", False):
         declared = {k: v for k, v in input_overrides(spec).items() if v}
@@ -492,12 +501,13 @@ def main(argv=None) -> int:
         return 2
     trace = simulate(cfg, scenario, args.duration, plant=plant,
                      progress=None if args.quiet else _progress_printer(),
-                     faults=faults)
+                     faults=faults, guard=not args.no_guard)
     summary = trace.summary()
     print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "
           f"{cfg.controller.d_max}], constraints "
           f"{cfg.controller.constraint_mode}"
-          + (f", faults {args.faults}" if faults else "") + ":")
+          + (f", faults {args.faults}" if faults else "")
+          + (", no guard" if args.no_guard else "") + ":")
     print_summary(summary)
     if faults is not None:
         print_fault_counts(trace.fault_counts)

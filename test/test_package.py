@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 EXECUTABLES = ["leader_sim", "follower_sim", "follower_controller",
                "twist_player", "recorder", "run_scenario", "analyze_bag",
-               "replay_bag", "teleop_keyboard", "reproduce"]
+               "replay_bag", "teleop_keyboard", "reproduce", "carry_guard"]
 
 
 def test_package_xml_is_valid_format_3():

@@ -1,7 +1,8 @@
 """``run_scenario``: the orchestrator (in place of a launch file).
 
 Starts the leader, the follower plant, the controller, a Twist source for
-the leader and the recorder; waits until every node is up and connected;
+the leader, the carry guard between the two (``--no-guard``: without) and
+the recorder; waits until every node is up and connected;
 runs; shuts everything down cleanly (zero torque, a complete bag); prints
 the summary table; exits non-zero naming the node when one dies.
 
@@ -37,6 +38,7 @@ from ..sim import (build_arg_parser, config_from_args, faults_from_args,
 #: The run's topics and types: what the recorder writes.
 TOPICS = {
     "/leader/cmd_vel": "geometry_msgs/msg/Twist",
+    "/leader/cmd_vel_in": "geometry_msgs/msg/Twist",
     "/leader/odom": "nav_msgs/msg/Odometry",
     "/leader/twist": "geometry_msgs/msg/Twist",
     "/follower/odom": "nav_msgs/msg/Odometry",
@@ -55,6 +57,7 @@ def topics_for(lockstep: bool, stamped: bool = False) -> dict[str, str]:
     t = dict(TOPICS)
     if stamped:
         t["/leader/cmd_vel"] = "geometry_msgs/msg/TwistStamped"
+        t["/leader/cmd_vel_in"] = "geometry_msgs/msg/TwistStamped"
     if lockstep:
         t.update(CLOCK_TOPIC)
     return t
@@ -254,7 +257,9 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 f"robot.{k}": v for k, v in plant.to_mapping().items()})
         runner = LockstepRunner(cfg, scenario, ctx, cli_args=cli,
                                 extra_nodes=extra, node_params=node_params,
-                                leader_records=leader_records, faults=faults)
+                                leader_records=leader_records, faults=faults,
+                                guard=not args.no_guard
+                                and leader_records is None)
         previous = {sig: signal.signal(sig, runner.interrupt)
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
@@ -396,6 +401,14 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
         procs.append(NodeProcess("follower_controller", "follower_controller",
                                  ros_args + ctrl_remaps, env, log_dir))
+        stamped = ["-p", f"stamped:={'true' if args.stamped else 'false'}"]
+        source_remap = []
+        if not args.no_guard:
+            # Between the human's command (the Twist source, or teleop on
+            # leader/cmd_vel_in) and the leader.
+            procs.append(NodeProcess("carry_guard", "carry_guard",
+                                     ros_args + stamped, env, log_dir))
+            source_remap = ["-r", "leader/cmd_vel:=leader/cmd_vel_in"]
         if scenario is not None:
             # The Twist source starts now, paused, and is enabled once all
             # are connected: no process joins the graph during the drive
@@ -403,9 +416,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             csv = work / "leader_twist.csv"
             scenario.profile.to_csv(csv)
             procs.append(NodeProcess("twist_player", "twist_player", [
-                "-p", f"csv:={csv}", "-p", "enabled:=false",
-                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
-                env, log_dir, nice=args.nice))
+                "-p", f"csv:={csv}", "-p", "enabled:=false", *stamped,
+                *source_remap], env, log_dir, nice=args.nice))
         if args.nice:
             # This process only watches (progress, summary).
             try:
@@ -423,6 +435,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             return (want <= names
                     and collector.last_readiness == ENGAGED
                     and (scenario is None or node.count_publishers(
+                        "/leader/cmd_vel_in" if not args.no_guard
+                        else "/leader/cmd_vel") > 0)
+                    and (args.no_guard or node.count_publishers(
                         "/leader/cmd_vel") > 0))
         if not wait_until(connected, args.startup_timeout, spin=spin,
                           procs=procs):
@@ -442,7 +457,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                   f"{duration:.1f} s)", file=sys.stderr)
         else:
             duration = args.duration
-            print("realtime: teleop: the leader obeys leader/cmd_vel"
+            print("realtime: teleop: the leader obeys "
+                  + ("leader/cmd_vel" if args.no_guard else
+                     "leader/cmd_vel_in, through the carry guard")
                   + (f" for {duration:.0f} s" if duration else
                      " until Ctrl-C"), file=sys.stderr)
         end = time.monotonic() + duration if duration else None
