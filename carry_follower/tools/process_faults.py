@@ -27,6 +27,28 @@ moment the Twist source is enabled, straight scenario):
    odometry stamp to the controller's first ``stale_brake`` step (bound:
    ``stale_timeout + T_s``).
 
+With the carry guard (the default; ``--no-guard`` runs without it, and
+``--compare`` runs both) the Twist source drives ``leader/cmd_vel_in`` and
+the guard passes or stops it.  Per fault, the largest D while the follower
+is disabled and when the leader came to rest:
+
+* after step 1 (controller down): from the kill to the new controller's
+  first QP torque; with the guard, when it released the leader after the
+  restart, against the new controller's first QP step;
+* between steps 2 and 3, **stale follower state**: ``follower_sim`` is
+  frozen (SIGSTOP) for ``FREEZE_S`` and continued (SIGCONT): its odometry
+  stops and the follower stands where it was; D from the leader's
+  odometry against the follower's last pose, until the controller is on
+  its QP again;
+* with the guard, before step 3, **the guard killed** (SIGKILL): nothing
+  commands the leader any more, so ``leader_sim``'s own ``cmd_timeout``
+  (0.5 s, as diff_drive_controller's) brakes it; measured, when the leader
+  stands after the kill and the largest D in the ``GUARD_KILL_WATCH_S``
+  after it.
+
+The drive is the straight scenario played twice (32 s), so the leader is
+still driving at every fault.
+
 ``python -m carry_follower.tools.process_faults --runs 5`` prints the
 figures of each run and the counts over all runs (``--json`` writes them).
 """
@@ -46,6 +68,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from ..params import load_config
 from ..scenarios import load_scenario
 
@@ -58,6 +82,16 @@ HOLD_S = 2.0
 RECOVER_TIMEOUT_S = 12.0
 #: The controller's default stale_timeout [s] (the runs use the defaults).
 STALE_TIMEOUT_S = 0.5
+#: leader_sim's default cmd_timeout [s]: no command for this long, it brakes.
+LEADER_CMD_TIMEOUT_S = 0.5
+#: How long follower_sim is frozen (SIGSTOP) for the stale-follower fault.
+FREEZE_S = 1.0
+#: After the follower is continued: the band must hold this long again.
+HOLD_AFTER_FREEZE_S = 1.5
+#: After the guard is killed: D is watched this long.
+GUARD_KILL_WATCH_S = 2.0
+#: The leader is at rest below this speed [m/s].
+AT_REST = 0.01
 
 
 @dataclass
@@ -89,6 +123,15 @@ class RunFigures:
     leader_silent_before_kill_s: float = math.nan
     leader_gap_max_s: float = math.nan
     brake_bound_s: float = math.nan
+    # the carry guard (guard runs only, except the D figures)
+    guard: bool = False
+    kill_leader_rest_s: float = math.nan
+    restart_release_after_qp_s: float = math.nan
+    freeze_d_max_m: float = math.nan
+    freeze_leader_rest_s: float = math.nan
+    freeze_band_recovered: bool | None = None
+    guard_kill_leader_rest_s: float = math.nan
+    guard_kill_d_max_m: float = math.nan
     notes: list = field(default_factory=list)
 
 
@@ -111,6 +154,7 @@ class Watcher:
         from std_msgs.msg import Float64MultiArray
         self.lead_t: list[int] = []
         self.lead_xy: list[tuple] = []
+        self.lead_v: list[float] = []
         self.foll_t: list[int] = []
         self.foll_xy: list[tuple] = []
         self.foll_v: list[float] = []
@@ -128,6 +172,8 @@ class Watcher:
                               + m.header.stamp.nanosec)
                 p = m.pose.pose.position
                 xy.append((p.x, p.y))
+                if which == "leader":
+                    self.lead_v.append(m.twist.twist.linear.x)
                 if which == "follower":
                     self.foll_v.append(m.twist.twist.linear.x)
             return cb
@@ -156,6 +202,43 @@ class Watcher:
         self.status.append((time.time_ns(), int(round(m.data[i] * 1e9)),
                             int(m.data[j]), int(m.data[k])))
 
+    def leader_rest_after(self, t0: int, t1: int | None = None):
+        """The first leader stamp after ``t0`` (before ``t1``) from which
+        it stands (|v| < AT_REST) at every sample up to ``t1``."""
+        lo = bisect.bisect_left(self.lead_t, t0)
+        hi = len(self.lead_t) if t1 is None else \
+            bisect.bisect_right(self.lead_t, t1)
+        rest = None
+        for k in range(lo, hi):
+            if abs(self.lead_v[k]) < AT_REST:
+                if rest is None:
+                    rest = self.lead_t[k]
+            else:
+                rest = None
+        return rest
+
+    def leader_moves_after(self, t0: int):
+        lo = bisect.bisect_left(self.lead_t, t0)
+        return next((self.lead_t[k] for k in range(lo, len(self.lead_t))
+                     if abs(self.lead_v[k]) >= AT_REST), None)
+
+    def distance_by_leader(self, t0: int, t1: int):
+        """(stamp, D) for leader samples in [t0, t1], each against the
+        follower's newest pose at or before it (a frozen follower stands
+        where it last was)."""
+        out = []
+        lo = bisect.bisect_left(self.lead_t, t0)
+        for n in range(lo, len(self.lead_t)):
+            t = self.lead_t[n]
+            if t > t1:
+                break
+            j = bisect.bisect_right(self.foll_t, t) - 1
+            if j < 0:
+                continue
+            (fx, fy), (lx, ly) = self.foll_xy[j], self.lead_xy[n]
+            out.append((t, math.hypot(lx - fx, ly - fy)))
+        return out
+
     def distance_series(self, t0: int, t1: int):
         """(stamp, D) for follower samples in [t0, t1], paired with the
         latest leader sample at or before each."""
@@ -173,9 +256,18 @@ class Watcher:
         return out
 
 
+def _twice(profile):
+    from ..scenarios import TwistProfile
+    return TwistProfile(
+        t=np.concatenate([profile.t, profile.t + profile.end]),
+        v=np.concatenate([profile.v, profile.v]),
+        omega=np.concatenate([profile.omega, profile.omega]),
+        end=2 * profile.end)
+
+
 def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
-            scenario_name: str = "straight", quiet: bool = True
-            ) -> RunFigures:
+            scenario_name: str = "straight", quiet: bool = True,
+            guard: bool = True) -> RunFigures:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -186,7 +278,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                                  set_parameters_of, stop_all, wait_until)
     from .run_scenario import topics_for, write_params_file
 
-    fig = RunFigures()
+    fig = RunFigures(guard=guard)
     cfg = load_config()
     scenario = load_scenario(scenario_name)
     env = _env_for(prefix, domain, dds_profile)
@@ -195,7 +287,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
     params = write_params_file(cfg, work / "params.yaml")
     ros_args = ["--params-file", str(params)]
     csv = work / "leader_twist.csv"
-    scenario.profile.to_csv(csv)
+    _twice(scenario.profile).to_csv(csv)
     bag = work / "bag"
     topics = topics_for(False)
 
@@ -210,9 +302,12 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         "follower_sim": ("follower_sim", ros_args + [
             "-p", f"initial_pose:={fmt(scenario.follower_start)}"]),
         "follower_controller": ("follower_controller", ros_args),
-        "twist_player": ("twist_player", ["-p", f"csv:={csv}",
-                                          "-p", "enabled:=false"]),
     }
+    source = ["-p", f"csv:={csv}", "-p", "enabled:=false"]
+    if guard:
+        specs["carry_guard"] = ("carry_guard", ros_args)
+        source += ["-r", "leader/cmd_vel:=leader/cmd_vel_in"]
+    specs["twist_player"] = ("twist_player", source)
     saved = os.environ.copy()
     os.environ.clear()
     os.environ.update(env)  # this process's participant: the same DDS setup
@@ -233,10 +328,11 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         for name, (exe, args) in specs.items():
             procs[name] = NodeProcess(name, exe, args, env, logs)
         alive = lambda: [p for p in procs.values()]  # noqa: E731
+        want = {"twist_player", "recorder"} | (
+            {"carry_guard"} if guard else set())
         if not wait_until(lambda: w.status and w.status[-1][3] == st.ENGAGED
-                          and {"twist_player", "recorder"} <= set(
-                              node.get_node_names()), 60.0, spin=spin,
-                          procs=alive()):
+                          and want <= set(node.get_node_names()), 60.0,
+                          spin=spin, procs=alive()):
             raise NodeFailed("not engaged within 60 s")
         fig.engaged_after_start_s = time.monotonic() - t_start
         t_first_engaged = time.time_ns()
@@ -327,6 +423,62 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                     t_in, time.time_ns())]
                 fig.d_min_after_recovery_m = min(inside)
                 fig.d_max_after_recovery_m = max(inside)
+        rest = w.leader_rest_after(t_kill, t_restart)
+        if rest is not None:
+            fig.kill_leader_rest_s = (rest - t_kill) * 1e-9
+        if guard and qp is not None:
+            moved = w.leader_moves_after(t_restart)
+            if moved is not None:
+                fig.restart_release_after_qp_s = (moved - qp[1]) * 1e-9
+        # stale follower state: the follower's simulator frozen
+        fsim = procs["follower_sim"].proc
+        n_status = len(w.status)
+        t_freeze = time.time_ns()
+        fsim.send_signal(signal.SIGSTOP)
+        try:
+            pause(FREEZE_S)
+        finally:
+            fsim.send_signal(signal.SIGCONT)
+        t_cont = time.time_ns()
+        wait_for(lambda: any(s[2] == qp_code and s[1] > t_cont
+                             for s in w.status[n_status:]), 10.0)
+        back = next((s for s in w.status[n_status:]
+                     if s[2] == qp_code and s[1] > t_cont), None)
+        t_back = back[1] if back is not None else time.time_ns()
+        frozen = w.distance_by_leader(t_freeze, t_back)
+        if frozen:
+            fig.freeze_d_max_m = max(d for _, d in frozen)
+        rest = w.leader_rest_after(t_freeze, t_cont)
+        if rest is not None:
+            fig.freeze_leader_rest_s = (rest - t_freeze) * 1e-9
+        t_in = None
+
+        def held_again():
+            nonlocal t_in
+            series = w.distance_series(t_back, time.time_ns())
+            if not series:
+                return False
+            last_out = max((t for t, d in series if not lo <= d <= hi),
+                           default=None)
+            t_in = series[0][0] if last_out is None else next(
+                (t for t, _ in series if t > last_out), None)
+            return t_in is not None and \
+                series[-1][0] - t_in >= HOLD_AFTER_FREEZE_S * 1e9
+        fig.freeze_band_recovered = wait_for(held_again, RECOVER_TIMEOUT_S)
+        # the guard killed: the leader's own command timeout decides
+        if guard:
+            t_gkill = time.time_ns()
+            procs["carry_guard"].proc.send_signal(signal.SIGKILL)
+            procs["carry_guard"].proc.wait(5)
+            procs.pop("carry_guard").stop()
+            pause(GUARD_KILL_WATCH_S)
+            t_end = t_gkill + int(GUARD_KILL_WATCH_S * 1e9)
+            rest = w.leader_rest_after(t_gkill, t_end)
+            if rest is not None:
+                fig.guard_kill_leader_rest_s = (rest - t_gkill) * 1e-9
+            after = w.distance_series(t_gkill, t_end)
+            if after:
+                fig.guard_kill_d_max_m = max(d for _, d in after)
         # 3. recorder killed
         t_rec_kill = time.time_ns()
         procs["recorder"].proc.send_signal(signal.SIGKILL)
@@ -398,11 +550,21 @@ FIGURE_LINES = [
     ("controller killed: follower rolled", "rolled_m", "m"),
     ("controller killed: follower stood after", "rolled_s", "s"),
     ("controller killed: max D during the outage", "d_max_outage_m", "m"),
+    ("controller killed: leader at rest after the kill",
+     "kill_leader_rest_s", "s"),
+    ("restart: leader released after the first QP step",
+     "restart_release_after_qp_s", "s"),
     ("restart: first status after", "restart_first_status_s", "s"),
     ("restart: first QP torque after", "restart_first_qp_s", "s"),
     ("restart: band recovered after", "band_recovered_s", "s"),
     ("after recovery: min D", "d_min_after_recovery_m", "m"),
     ("after recovery: max D", "d_max_after_recovery_m", "m"),
+    ("follower frozen: max D until the QP again", "freeze_d_max_m", "m"),
+    ("follower frozen: leader at rest after the freeze",
+     "freeze_leader_rest_s", "s"),
+    ("guard killed: leader at rest after the kill",
+     "guard_kill_leader_rest_s", "s"),
+    ("guard killed: max D in the 2 s after", "guard_kill_d_max_m", "m"),
     ("recorder killed: bag time lost", "bag_lost_s", "s"),
     ("recorder killed: bag messages read", "bag_messages", ""),
     ("leader killed: brake after last leader state",
@@ -426,7 +588,15 @@ def main(argv=None) -> int:
                     help="ROS_DOMAIN_ID (default: from the process id)")
     ap.add_argument("--no-dds-profile", action="store_true")
     ap.add_argument("--json", metavar="PATH")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--no-guard", action="store_true",
+                      help="run without the carry guard (the leader obeys "
+                           "the drive whatever the follower does)")
+    mode.add_argument("--compare", action="store_true",
+                      help="each run twice: with the guard and without")
     args = ap.parse_args(argv)
+    if args.runs < 1:
+        ap.error("--runs must be >= 1")
     from ..ros.processes import default_prefix
     prefix = default_prefix()
     if prefix is None:
@@ -435,19 +605,33 @@ def main(argv=None) -> int:
         return 2
     domain = args.domain if args.domain is not None else \
         1 + (os.getpid() * 13) % 100
-    runs = []
+    modes = [True, False] if args.compare else [not args.no_guard]
+    all_runs = []
     for k in range(args.runs):
-        with tempfile.TemporaryDirectory(prefix="process_faults_") as d:
-            fig = one_run(prefix, Path(d), domain,
-                          dds_profile=not args.no_dds_profile)
-        runs.append(fig)
-        print(f"run {k + 1}: " + ", ".join(
-            f"{key}={_fmt(getattr(fig, key))}" for _, key, _ in
-            FIGURE_LINES) + (f" notes={fig.notes}" if fig.notes else ""),
-            flush=True)
+        for guard in modes:
+            with tempfile.TemporaryDirectory(prefix="process_faults_") as d:
+                fig = one_run(prefix, Path(d), domain,
+                              dds_profile=not args.no_dds_profile,
+                              guard=guard)
+            all_runs.append(fig)
+            print(f"run {k + 1} ({'guard' if guard else 'no guard'}): "
+                  + ", ".join(f"{key}={_fmt(getattr(fig, key))}"
+                              for _, key, _ in FIGURE_LINES)
+                  + (f" notes={fig.notes}" if fig.notes else ""),
+                  flush=True)
+    for guard in modes:
+        _report([r for r in all_runs if r.guard == guard], guard)
+    if args.json:
+        Path(args.json).write_text(json.dumps([asdict(r) for r in all_runs],
+                                              indent=2))
+    return 0
+
+
+def _report(runs, guard: bool) -> None:
     cfg = load_config()
+    print(f"\n{'with' if guard else 'without'} the carry guard:", end="")
     bound_brake = STALE_TIMEOUT_S + cfg.controller.ts  # = 0.5 + T_s too
-    print(f"\n{len(runs)} runs, load average "
+    print(f" {len(runs)} runs, load average "
           f"{open('/proc/loadavg').read().split()[:3]}")
     for label, key, unit in FIGURE_LINES:
         vals = [getattr(r, key) for r in runs]
@@ -473,10 +657,24 @@ def main(argv=None) -> int:
           f"{sum(r.analyze_bag_exit == 0 and bool(r.analyze_bag_warned) for r in runs)}/{n}")
     print(f"  brake within stale_timeout + T_s = {bound_brake:.2f} s: "
           f"{sum(r.brake_after_last_leader_s <= bound_brake for r in runs)}/{n}")
-    if args.json:
-        Path(args.json).write_text(json.dumps([asdict(r) for r in runs],
-                                              indent=2))
-    return 0
+    d_max = cfg.controller.d_max
+    print(f"  D <= D_max = {d_max} while the controller was down: "
+          f"{sum(r.d_max_outage_m <= d_max for r in runs)}/{n}")
+    print(f"  D <= D_max while the follower was frozen: "
+          f"{sum(r.freeze_d_max_m <= d_max for r in runs)}/{n}")
+    if guard:
+        g = cfg.guard
+        brake = 0.5 / cfg.leader.accel_max
+        bound = g.status_timeout + cfg.controller.ts + brake
+        print(f"  leader at rest within status_timeout + T_s + braking = "
+              f"{bound:.2f} s of the controller kill: "
+              f"{sum(r.kill_leader_rest_s <= bound for r in runs)}/{n}")
+        print(f"  released only after the new controller's first QP step: "
+              f"{sum(r.restart_release_after_qp_s > 0 for r in runs)}/{n}")
+        gk = LEADER_CMD_TIMEOUT_S + cfg.controller.ts + brake
+        print(f"  guard killed: leader at rest within cmd_timeout + T_s + "
+              f"braking = {gk:.2f} s: "
+              f"{sum(r.guard_kill_leader_rest_s <= gk for r in runs)}/{n}")
 
 
 if __name__ == "__main__":
