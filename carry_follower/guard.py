@@ -149,7 +149,7 @@ class CarryGuard:
     d_min: float
     d_max: float
     status: ControllerStatus | None = None
-    #: (stamp_ns, x, y, yaw) of each robot's newest odometry.
+    #: (stamp_ns, x, y, yaw, v) of each robot's newest odometry.
     states: dict = field(default_factory=lambda: {"leader": None,
                                                   "follower": None})
     #: Commands replaced, per reason that held at the time.
@@ -201,10 +201,11 @@ class CarryGuard:
         return True
 
     def on_state(self, which: str, now_ns: int, stamp_ns: int, x: float,
-                 y: float, yaw: float, check_future: bool = True) -> bool:
-        """Hold a robot's odometry (already checked for finite values);
-        False (counted) if refused."""
-        if not all(math.isfinite(v) for v in (x, y, yaw)):
+                 y: float, yaw: float, v: float = 0.0,
+                 check_future: bool = True) -> bool:
+        """Hold a robot's odometry (pose and forward speed); False
+        (counted) if refused."""
+        if not all(math.isfinite(a) for a in (x, y, yaw, v)):
             self.reject(which, "non_finite")
             return False
         tol = self.params.future_tolerance * 1e9
@@ -216,7 +217,7 @@ class CarryGuard:
                 and now_ns - held[0] <= self.params.state_timeout * 1e9:
             self.reject(which, "out_of_order")
             return False
-        self.states[which] = (stamp_ns, x, y, yaw)
+        self.states[which] = (stamp_ns, x, y, yaw, v)
         return True
 
     # -- health ---------------------------------------------------------------
@@ -295,16 +296,49 @@ class CarryGuard:
         return self.command(now_ns, last_v, last_w)
 
     def _stop(self, now_ns, v, omega, reasons) -> GuardOutput:
-        """Toward rest at the leader's limits from the last command sent;
-        a human command nearer to zero in the same sense is taken."""
+        """Toward rest at the leader's limits from the last command sent
+        (a human command nearer to zero in the same sense is taken); with
+        ``match_follower`` and both odometries fresh, toward the speed that
+        keeps D where it is while the follower moves (a follower rolling on
+        after its controller died is not run into)."""
         if self._last is None:
             return GuardOutput(0.0, 0.0, STOP, reasons)
         t0, v0, w0 = self._last
         dt = max(0, now_ns - t0) * 1e-9
-        rv = _toward(v0, 0.0, self.leader.accel_max * dt)
         rw = _toward(w0, 0.0, self.leader.alpha_max * dt)
-        return GuardOutput(_nearer_zero(rv, v), _nearer_zero(rw, omega),
-                           STOP, reasons)
+        target = None
+        if self.params.match_follower and not (
+                "leader_stale" in reasons or "follower_stale" in reasons):
+            target = self._matching_speed()
+        if target is None:
+            rv = _toward(v0, 0.0, self.leader.accel_max * dt)
+            return GuardOutput(_nearer_zero(rv, v), _nearer_zero(rw, omega),
+                               STOP, reasons)
+        rv = _toward(v0, target, self.leader.accel_max * dt)
+        return GuardOutput(rv, _nearer_zero(rw, omega), STOP, reasons)
+
+    def _matching_speed(self) -> float | None:
+        """The leader speed for which D changes only to come back inside
+        the band's inner half: the follower's radial speed over the
+        leader's, plus ``match_gain`` times the distance outside
+        [D_min + w/4, D_max - w/4] (w the band's width); None when the
+        leader faces across the line between the two (its speed hardly
+        changes D)."""
+        p = self.params
+        lead, foll = self.states["leader"], self.states["follower"]
+        d = self.distance()
+        if d is None or d <= 1e-9:
+            return None
+        bearing = math.atan2(lead[2] - foll[2], lead[1] - foll[1])
+        c_l = math.cos(lead[3] - bearing)
+        if abs(c_l) < 0.3:
+            return None
+        quarter = 0.25 * (self.d_max - self.d_min)
+        lo, hi = self.d_min + quarter, self.d_max - quarter
+        err = d - hi if d > hi else (d - lo if d < lo else 0.0)
+        radial = foll[4] * math.cos(foll[3] - bearing) - p.match_gain * err
+        v = radial / c_l
+        return max(-p.match_speed_max, min(p.match_speed_max, v))
 
     def _slow(self, now_ns, v, omega) -> GuardOutput:
         p = self.params

@@ -404,6 +404,16 @@ class GuardParams(_Group):
     future_tolerance: float = field(default=0.1, metadata=_p(
         "reject status records and odometry stamped further ahead of the "
         "guard's clock than this", "s", 0.0))
+    match_follower: bool = field(default=True, metadata=_p(
+        "while the leader is held and both odometries are fresh, the leader "
+        "moves with the follower (its radial speed) instead of stopping "
+        "dead, so a follower rolling on after its controller died does not "
+        "close in below D_min; false: a plain stop"))
+    match_gain: float = field(default=1.0, metadata=_p(
+        "while matching: rate at which D outside the band's inner half "
+        "is brought back", "1/s", 0.0))
+    match_speed_max: float = field(default=0.5, metadata=_p(
+        "while matching: the largest |v| the guard commands", "m/s", 0.0))
     slowdown: bool = field(default=False, metadata=_p(
         "slow the leader down near the band's edges (measured D and the "
         "controller's predicted D extremes): the part of its speed that "

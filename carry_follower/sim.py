@@ -204,15 +204,16 @@ def guard_status(t_ns: int, source: str, res: StepResult | None, cfg: Config):
     return parse_status(st.STATUS_LABEL, st.encode(rec))
 
 
-def _guarded(guard: CarryGuard | None, trace: Trace, t_ns: int, cmd, lp, fp,
-             status) -> tuple:
+def _guarded(guard: CarryGuard | None, trace: Trace, t_ns: int, cmd, lp, lv,
+             fp, fv, status) -> tuple:
     """The leader's command for ``t_ns`` through the guard: it holds the
     controller's status of this instant and both robots' odometry stamped
     ``t_ns``, as the node does in lockstep."""
     if guard is None:
         return cmd
-    guard.on_state("leader", t_ns, t_ns, *map(float, lp), check_future=False)
-    guard.on_state("follower", t_ns, t_ns, *map(float, fp),
+    guard.on_state("leader", t_ns, t_ns, *map(float, lp), float(lv),
+                   check_future=False)
+    guard.on_state("follower", t_ns, t_ns, *map(float, fp), float(fv),
                    check_future=False)
     if status is not None:
         guard.on_status(t_ns, status, check_future=False)
@@ -256,7 +257,7 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         trace.record_step(t, lp, lt, fp, ft, res)
         start = k * ts_ns
         if gd is not None:
-            cmd = _guarded(gd, trace, start, cmd, lp, fp,
+            cmd = _guarded(gd, trace, start, cmd, lp, lt[0], fp, ft[0],
                            guard_status(start, res.source, res, cfg))
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
@@ -325,8 +326,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             # The guard reads the simulators' own odometry, not the
             # controller's faulted copies.
             cmd = _guarded(gd, trace, t_ns, cmd,
-                           odometry_roundtrip(leader.pose),
-                           odometry_roundtrip(follower[:3]),
+                           odometry_roundtrip(leader.pose), leader.twist[0],
+                           odometry_roundtrip(follower[:3]), follower[3],
                            guard_status(t_ns, dec.source, dec.result, cfg))
         start = k * ts_ns
         for i in range(n_sub):

@@ -75,6 +75,9 @@
       band_margin: 0.02       # m, D outside the band by more than this
       release_time: 0.2       # s, healthy this long before release
       future_tolerance: 0.1   # s
+      match_follower: true    # held leader moves with the follower
+      match_gain: 1.0         # 1/s
+      match_speed_max: 0.5    # m/s
       slowdown: false         # slow down near the band's edges
       slowdown_zone: 0.02     # m
       slowdown_accel: 2.0     # m/s^2, in the zone

@@ -41,13 +41,13 @@ def make(accel=2.0, alpha=4.0, **kw):
                       0.4, 0.6)
 
 
-def feed(g, t_ns, d=0.5, status=True, leader=True, follower=True, yaw=math.pi / 2,
-         **rec):
+def feed(g, t_ns, d=0.5, status=True, leader=True, follower=True,
+         yaw=math.pi / 2, v_follower=0.0, y0=0.5, **rec):
     """Both robots on the y axis, the leader ``d`` ahead, heading +y."""
     if follower:
-        g.on_state("follower", t_ns, t_ns, 1.0, 0.5, yaw)
+        g.on_state("follower", t_ns, t_ns, 1.0, y0, yaw, v_follower)
     if leader:
-        g.on_state("leader", t_ns, t_ns, 1.0, 0.5 + d, yaw)
+        g.on_state("leader", t_ns, t_ns, 1.0, y0 + d, yaw)
     if status:
         g.on_status(t_ns, record(t_ns, **rec))
 
@@ -161,7 +161,7 @@ def test_heartbeat_timeout_then_stop_at_the_leaders_limits():
 
 
 def test_a_human_command_nearer_rest_is_taken_during_the_stop():
-    g = make(accel=1.0)
+    g = make(accel=1.0, match_follower=False)
     feed(g, 0)
     g.command(0, 0.5, 0.0)
     feed(g, 50 * MS, readiness=st.WAITING_FOR_FOLLOWER)
@@ -229,6 +229,42 @@ def test_release_only_after_release_time_healthy():
     assert modes == [STOP] * 4 + [PASS] * 3
     # Reasons during the hold are counted only while they held.
     assert g.counts["controller_not_engaged"] == 1
+
+
+def test_held_leader_moves_with_a_rolling_follower():
+    """Controller dead, follower coasting at 0.4 m/s: the leader is not
+    stopped dead in its way but kept at the follower's speed."""
+    g = make(accel=10.0, status_timeout=0.15)
+    feed(g, 0, v_follower=0.5)
+    g.command(0, 0.5, 0.3)
+    y = 0.5
+    outs = []
+    for k in range(1, 10):
+        t = k * 50 * MS
+        y += 0.02
+        feed(g, t, status=False, v_follower=0.4, y0=y)
+        outs.append(g.command(t, 0.5, 0.3))
+    held = [o for o in outs if o.mode == STOP]
+    assert held and all(o.v == pytest.approx(0.4) for o in held)
+    assert held[-1].omega == 0.0      # turning stops at the leader's limit
+    # D outside the inner half [0.45, 0.55] is brought back: at 0.58 the
+    # leader goes 3 cm/s slower than the follower.
+    feed(g, 500 * MS, status=False, v_follower=0.4, d=0.58, y0=y)
+    assert g.command(500 * MS, 0.5, 0.0).v == pytest.approx(0.4 - 0.03)
+    # A stale follower odometry gives nothing to match: a plain stop.
+    g2 = make(accel=1.0)
+    feed(g2, 0, v_follower=0.5)
+    g2.command(0, 0.5, 0.0)
+    g2.on_state("leader", 300 * MS, 300 * MS, 1.0, 1.0, math.pi / 2)
+    g2.on_status(300 * MS, record(300 * MS))
+    out = g2.command(300 * MS, 0.5, 0.0)
+    assert "follower_stale" in out.reasons and out.v == pytest.approx(0.2)
+    # Off by parameter: the plain stop.
+    g3 = make(accel=10.0, match_follower=False)
+    feed(g3, 0, v_follower=0.4)
+    g3.command(0, 0.5, 0.0)
+    feed(g3, 200 * MS, status=False, v_follower=0.4)
+    assert g3.command(200 * MS, 0.5, 0.0).v == 0.0
 
 
 def test_idle_sends_the_stop_profile_only_while_held():

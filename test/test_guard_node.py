@@ -114,24 +114,37 @@ def test_controller_killed_mid_drive_the_guard_stops_the_leader(ros_context):
     cfg = load_config()
     scenario = load_scenario("straight")
     kill = 1.5
+    d_min, d_max = cfg.controller.d_min, cfg.controller.d_max
+    # The default: the held leader moves with the follower, which rolls on
+    # under its last torque (torque_timeout) and then coasts to rest.
     _, _, d, tw, summary = _lockstep(ros_context, cfg, scenario, 4.0,
                                      kill_at_s=kill)
-    g = cfg.guard
-    # Stated bound: the heartbeat timeout, one period to see it, then the
-    # leader braking from 0.5 m/s at its own limit.
-    bound = g.status_timeout + cfg.controller.ts + 0.5 / cfg.leader.accel_max
     t, v = tw[:, 0], tw[:, 1]
     assert v[(t > 1.0) & (t < kill)].min() == pytest.approx(0.5)
-    at_rest = t[(t > kill) & (np.abs(v) < 1e-9)]
-    assert at_rest.size and at_rest[0] - kill <= bound + 1e-9
-    assert np.all(np.abs(v[t >= at_rest[0]]) < 1e-9)
+    after = v[t > kill]
+    assert np.all(np.diff(after) <= 1e-12)           # never speeds up
+    slow = t[(t > kill) & (np.abs(v) < 0.01)]
+    assert slow.size and slow[0] - kill <= 2.0
     assert summary["trips"]["controller_silent"] == 1
-    assert d.max() <= cfg.controller.d_max
+    assert d_min <= d.min() and d.max() <= d_max
+    # A plain stop: at rest within the heartbeat timeout, one period to
+    # see it and the braking from 0.5 m/s at the leader's own limit; but
+    # then the rolling follower closes in below D_min.
+    plain = cfg.with_overrides({"guard.match_follower": False})
+    _, _, d1, tw1, _ = _lockstep(ros_context, plain, scenario, 4.0,
+                                 kill_at_s=kill)
+    g = cfg.guard
+    bound = g.status_timeout + cfg.controller.ts + 0.5 / cfg.leader.accel_max
+    t1, v1 = tw1[:, 0], tw1[:, 1]
+    at_rest = t1[(t1 > kill) & (np.abs(v1) < 1e-9)]
+    assert at_rest.size and at_rest[0] - kill <= bound + 1e-9
+    assert np.all(np.abs(v1[t1 >= at_rest[0]]) < 1e-9)
+    assert d1.max() <= d_max and d1.min() < d_min
     # Without the guard the leader drives on and the object is dropped.
     _, _, d0, tw0, _ = _lockstep(ros_context, cfg, scenario, 4.0,
                                  guard=False, kill_at_s=kill)
     assert tw0[-1, 1] == pytest.approx(0.5)
-    assert d0.max() > cfg.controller.d_max + 0.3
+    assert d0.max() > d_max + 0.3
 
 
 # -- the node on its own, on wall time ------------------------------------------
@@ -292,7 +305,8 @@ def test_node_rejects_and_counts_bad_inputs(ros_context):
 def test_node_band_exceeded_stops_and_release_waits(ros_context):
     rig = Rig(ros_context, **{"guard.status_timeout": 2.0,
                               "guard.state_timeout": 2.0,
-                              "guard.release_time": 0.3})
+                              "guard.release_time": 0.3,
+                              "guard.match_follower": False})
     try:
         rig.healthy_inputs(d=0.7)
         assert rig.spin(lambda: rig.guard.status_stamp_ns is not None

@@ -127,8 +127,8 @@ class CarryGuardNode(Node):
     def _on_odom(self, which: str, data: bytes) -> None:
         self.received[which] += 1
         try:
-            stamp, pose, _ = odometry_to_state(odometry_view(data),
-                                               self.frame_id)
+            stamp, pose, twist = odometry_to_state(odometry_view(data),
+                                                   self.frame_id)
         except Rejected as exc:
             self.guard.reject(which, exc.reason)
             self._warn(f"{which}/odom", exc)
@@ -137,6 +137,7 @@ class CarryGuardNode(Node):
             stamp, self.now_ns())
         if self.guard.on_state(which, now, stamp, float(pose[0]),
                                float(pose[1]), float(pose[2]),
+                               float(twist[0]),
                                check_future=not self.lockstep):
             self.state_stamp_ns[which] = stamp
         else:

@@ -105,6 +105,7 @@ class RunFigures:
     rolled_m: float = math.nan
     rolled_s: float = math.nan
     d_max_outage_m: float = math.nan
+    d_min_outage_m: float = math.nan
     # controller restarted
     restart_first_status_s: float = math.nan
     restart_first_qp_s: float = math.nan
@@ -128,6 +129,7 @@ class RunFigures:
     kill_leader_rest_s: float = math.nan
     restart_release_after_qp_s: float = math.nan
     freeze_d_max_m: float = math.nan
+    freeze_d_min_m: float = math.nan
     freeze_leader_rest_s: float = math.nan
     freeze_band_recovered: bool | None = None
     guard_kill_leader_rest_s: float = math.nan
@@ -405,6 +407,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
             outage = w.distance_series(t_kill, qp[1])
             if outage:
                 fig.d_max_outage_m = max(d for _, d in outage)
+                fig.d_min_outage_m = min(d for _, d in outage)
 
             def held_in_band():
                 nonlocal t_in
@@ -448,6 +451,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         frozen = w.distance_by_leader(t_freeze, t_back)
         if frozen:
             fig.freeze_d_max_m = max(d for _, d in frozen)
+            fig.freeze_d_min_m = min(d for _, d in frozen)
         rest = w.leader_rest_after(t_freeze, t_cont)
         if rest is not None:
             fig.freeze_leader_rest_s = (rest - t_freeze) * 1e-9
@@ -550,6 +554,7 @@ FIGURE_LINES = [
     ("controller killed: follower rolled", "rolled_m", "m"),
     ("controller killed: follower stood after", "rolled_s", "s"),
     ("controller killed: max D during the outage", "d_max_outage_m", "m"),
+    ("controller killed: min D during the outage", "d_min_outage_m", "m"),
     ("controller killed: leader at rest after the kill",
      "kill_leader_rest_s", "s"),
     ("restart: leader released after the first QP step",
@@ -560,6 +565,7 @@ FIGURE_LINES = [
     ("after recovery: min D", "d_min_after_recovery_m", "m"),
     ("after recovery: max D", "d_max_after_recovery_m", "m"),
     ("follower frozen: max D until the QP again", "freeze_d_max_m", "m"),
+    ("follower frozen: min D until the QP again", "freeze_d_min_m", "m"),
     ("follower frozen: leader at rest after the freeze",
      "freeze_leader_rest_s", "s"),
     ("guard killed: leader at rest after the kill",
@@ -658,10 +664,11 @@ def _report(runs, guard: bool) -> None:
     print(f"  brake within stale_timeout + T_s = {bound_brake:.2f} s: "
           f"{sum(r.brake_after_last_leader_s <= bound_brake for r in runs)}/{n}")
     d_max = cfg.controller.d_max
-    print(f"  D <= D_max = {d_max} while the controller was down: "
-          f"{sum(r.d_max_outage_m <= d_max for r in runs)}/{n}")
-    print(f"  D <= D_max while the follower was frozen: "
-          f"{sum(r.freeze_d_max_m <= d_max for r in runs)}/{n}")
+    d_min = cfg.controller.d_min
+    print(f"  D in [D_min, D_max] = [{d_min}, {d_max}] while the controller "
+          f"was down: {sum(d_min <= r.d_min_outage_m and r.d_max_outage_m <= d_max for r in runs)}/{n}")
+    print(f"  D in [D_min, D_max] while the follower was frozen: "
+          f"{sum(d_min <= r.freeze_d_min_m and r.freeze_d_max_m <= d_max for r in runs)}/{n}")
     if guard:
         g = cfg.guard
         brake = 0.5 / cfg.leader.accel_max
