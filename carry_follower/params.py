@@ -388,7 +388,7 @@ class GuardParams(_Group):
         "stop the leader when the controller's newest status record is "
         "older than this (its heartbeat; 3 periods at 20 Hz)", "s", 0.0,
         lo_open=True))
-    state_timeout: float = field(default=0.15, metadata=_p(
+    state_timeout: float = field(default=0.1, metadata=_p(
         "stop the leader when the newest leader or follower odometry the "
         "guard holds is older than this", "s", 0.0, lo_open=True))
     fallback_time: float = field(default=0.25, metadata=_p(

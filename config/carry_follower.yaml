@@ -70,7 +70,7 @@
       max_margin_fraction: 0.15
     guard:                    # the carry guard on the leader's command (docs/carry_guard.md)
       status_timeout: 0.15    # s, controller heartbeat
-      state_timeout: 0.15     # s, leader/follower odometry
+      state_timeout: 0.1      # s, leader/follower odometry
       fallback_time: 0.25     # s, controller off its QP
       band_margin: 0.02       # m, D outside the band by more than this
       release_time: 0.2       # s, healthy this long before release

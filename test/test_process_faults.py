@@ -11,7 +11,8 @@ import math
 import pytest
 
 from carry_follower.params import load_config
-from carry_follower.tools.process_faults import STALE_TIMEOUT_S, one_run
+from carry_follower.tools.process_faults import (LEADER_CMD_TIMEOUT_S,
+                                                 STALE_TIMEOUT_S, one_run)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -44,3 +45,20 @@ def test_killed_and_restarted_processes(workspace, domain_id, tmp_path):
     assert fig.leader_silent_before_kill_s < ts, fig  # it was publishing
     assert STALE_TIMEOUT_S < fig.brake_after_last_leader_s \
         <= STALE_TIMEOUT_S + 2 * ts, fig
+    # The carry guard (on by default): the band held while the controller
+    # was down and while the follower's simulator was frozen; the leader
+    # stood once the rolling follower did, and was released only after the
+    # new controller's first QP step (release_time later, at the least).
+    assert fig.guard
+    assert d.d_min <= fig.d_min_outage_m <= fig.d_max_outage_m <= d.d_max, fig
+    assert d.d_min <= fig.freeze_d_min_m <= fig.freeze_d_max_m <= d.d_max, \
+        fig
+    assert fig.kill_leader_rest_s <= fig.rolled_s + 0.25, fig
+    g = load_config().guard
+    assert fig.restart_release_after_qp_s >= g.release_time - ts, fig
+    # The guard killed: leader_sim's own command timeout stops the leader.
+    assert LEADER_CMD_TIMEOUT_S <= fig.guard_kill_rest_after_last_cmd_s \
+        <= LEADER_CMD_TIMEOUT_S + 0.1 + 2 * ts, fig
+    assert fig.guard_kill_leader_rest_s <= \
+        fig.guard_kill_rest_after_last_cmd_s, fig
+    assert fig.guard_kill_d_max_m <= d.d_max, fig

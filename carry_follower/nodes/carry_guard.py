@@ -70,8 +70,9 @@ class CarryGuardNode(Node):
             "reject TwistStamped commands stamped older than this [s]",
             lo=0.0)
         rate = declare_plain(
-            self, "rate", 20.0, "while the leader is held: send the stop "
-            "at this rate when the human is silent [Hz]", lo=0.1)
+            self, "rate", 50.0, "judge the pair at this rate, and while "
+            "the leader is held send the stop when the human is silent "
+            "[Hz]", lo=0.1)
         diag_period = declare_plain(
             self, "diagnostics_period", 0.5,
             "period of /diagnostics [s] (also sent on a mode change)",

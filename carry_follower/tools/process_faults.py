@@ -133,6 +133,7 @@ class RunFigures:
     freeze_leader_rest_s: float = math.nan
     freeze_band_recovered: bool | None = None
     guard_kill_leader_rest_s: float = math.nan
+    guard_kill_rest_after_last_cmd_s: float = math.nan
     guard_kill_d_max_m: float = math.nan
     notes: list = field(default_factory=list)
 
@@ -194,6 +195,22 @@ class Watcher:
         node.create_subscription(Float64MultiArray,
                                  "follower_controller/status",
                                  self._on_status, 1000)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import Twist
+        self.leader_cmd_rx: list[int] = []   # receipt of leader/cmd_vel
+        node.create_subscription(
+            Twist, "leader/cmd_vel",
+            lambda m: self.leader_cmd_rx.append(time.time_ns()), 1000)
+        self.guard_modes: list[tuple] = []   # (rx, mode) of carry_guard
+        node.create_subscription(DiagnosticArray, "/diagnostics",
+                                 self._on_diagnostics, 100)
+
+    def _on_diagnostics(self, m):
+        for s in m.status:
+            if s.name.endswith("carry guard"):
+                mode = next((kv.value for kv in s.values
+                             if kv.key == "mode"), None)
+                self.guard_modes.append((time.time_ns(), mode))
 
     def _on_status(self, m):
         if self._idx is None:
@@ -218,11 +235,6 @@ class Watcher:
             else:
                 rest = None
         return rest
-
-    def leader_moves_after(self, t0: int):
-        lo = bisect.bisect_left(self.lead_t, t0)
-        return next((self.lead_t[k] for k in range(lo, len(self.lead_t))
-                     if abs(self.lead_v[k]) >= AT_REST), None)
 
     def distance_by_leader(self, t0: int, t1: int):
         """(stamp, D) for leader samples in [t0, t1], each against the
@@ -426,13 +438,20 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                     t_in, time.time_ns())]
                 fig.d_min_after_recovery_m = min(inside)
                 fig.d_max_after_recovery_m = max(inside)
-        rest = w.leader_rest_after(t_kill, t_restart)
+        # The held leader moves with the rolling follower: it stands when
+        # the follower does, before the new controller's first QP step.
+        rest = w.leader_rest_after(t_kill, qp[1] if qp is not None
+                                   else t_restart)
         if rest is not None:
             fig.kill_leader_rest_s = (rest - t_kill) * 1e-9
         if guard and qp is not None:
-            moved = w.leader_moves_after(t_restart)
-            if moved is not None:
-                fig.restart_release_after_qp_s = (moved - qp[1]) * 1e-9
+            # Released: the guard's own report of its mode (sent at once on
+            # a change), against the new controller's first QP record, both
+            # as received here.
+            release = next((t for t, mode in w.guard_modes
+                            if t > t_restart and mode == "pass"), None)
+            if release is not None:
+                fig.restart_release_after_qp_s = (release - qp[0]) * 1e-9
         # stale follower state: the follower's simulator frozen
         fsim = procs["follower_sim"].proc
         n_status = len(w.status)
@@ -480,6 +499,11 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
             rest = w.leader_rest_after(t_gkill, t_end)
             if rest is not None:
                 fig.guard_kill_leader_rest_s = (rest - t_gkill) * 1e-9
+                last = max((t for t in w.leader_cmd_rx if t <= t_gkill),
+                           default=None)
+                if last is not None:
+                    fig.guard_kill_rest_after_last_cmd_s = \
+                        (rest - last) * 1e-9
             after = w.distance_series(t_gkill, t_end)
             if after:
                 fig.guard_kill_d_max_m = max(d for _, d in after)
@@ -570,6 +594,8 @@ FIGURE_LINES = [
      "freeze_leader_rest_s", "s"),
     ("guard killed: leader at rest after the kill",
      "guard_kill_leader_rest_s", "s"),
+    ("guard killed: leader at rest after its last command",
+     "guard_kill_rest_after_last_cmd_s", "s"),
     ("guard killed: max D in the 2 s after", "guard_kill_d_max_m", "m"),
     ("recorder killed: bag time lost", "bag_lost_s", "s"),
     ("recorder killed: bag messages read", "bag_messages", ""),
@@ -670,18 +696,16 @@ def _report(runs, guard: bool) -> None:
     print(f"  D in [D_min, D_max] while the follower was frozen: "
           f"{sum(d_min <= r.freeze_d_min_m and r.freeze_d_max_m <= d_max for r in runs)}/{n}")
     if guard:
-        g = cfg.guard
         brake = 0.5 / cfg.leader.accel_max
-        bound = g.status_timeout + cfg.controller.ts + brake
-        print(f"  leader at rest within status_timeout + T_s + braking = "
-              f"{bound:.2f} s of the controller kill: "
-              f"{sum(r.kill_leader_rest_s <= bound for r in runs)}/{n}")
+        print(f"  controller killed: leader at rest at most 0.25 s after the "
+              f"follower stands: "
+              f"{sum(r.kill_leader_rest_s <= r.rolled_s + 0.25 for r in runs)}/{n}")
         print(f"  released only after the new controller's first QP step: "
               f"{sum(r.restart_release_after_qp_s > 0 for r in runs)}/{n}")
         gk = LEADER_CMD_TIMEOUT_S + cfg.controller.ts + brake
         print(f"  guard killed: leader at rest within cmd_timeout + T_s + "
-              f"braking = {gk:.2f} s: "
-              f"{sum(r.guard_kill_leader_rest_s <= gk for r in runs)}/{n}")
+              f"braking = {gk:.2f} s of its last command: "
+              f"{sum(r.guard_kill_rest_after_last_cmd_s <= gk for r in runs)}/{n}")
 
 
 if __name__ == "__main__":
