@@ -166,6 +166,8 @@ class CarryGuard:
     _fallback_since: int | None = None
     _healthy_since: int | None = None
     _last: tuple | None = None      # (t_ns, v, omega) of the last output
+    #: (d_pred_min, d_pred_max) of the last two QP records in a row.
+    _pred: list = field(default_factory=list)
 
     def __post_init__(self):
         if not 0 < self.d_min < self.d_max:
@@ -191,6 +193,11 @@ class CarryGuard:
             self.reject("status", "out_of_order")
             return False
         self.status = rec
+        if rec.source == st.SOURCE_CODE["qp"] and rec.d_pred_max > 0.0:
+            self._pred = (self._pred + [(rec.d_pred_min, rec.d_pred_max)]
+                          )[-2:]
+        else:
+            self._pred = []
         if rec.source == st.SOURCE_CODE["qp"]:
             self._fallback_since = None
         elif self._fallback_since is None:
@@ -341,32 +348,36 @@ class CarryGuard:
         return max(-p.match_speed_max, min(p.match_speed_max, v))
 
     def _slow(self, now_ns, v, omega) -> GuardOutput:
+        """Near an edge, or when the controller predicts D to leave the
+        band: the leader's speed component that moves D toward that edge
+        scaled by the room left over ``slowdown_zone``; in the zone, the
+        commanded speed changes at most at ``slowdown_accel``."""
         p = self.params
         lead, foll = self.states["leader"], self.states["follower"]
         d = self.distance()
         if d is None or d <= 1e-9:
             return GuardOutput(v, omega, PASS)
-        lo, hi = d, d
-        s = self.status
-        if s is not None and s.source == st.SOURCE_CODE["qp"] \
-                and s.d_pred_max > 0.0:
-            lo, hi = min(lo, s.d_pred_min), max(hi, s.d_pred_max)
+        zone = p.slowdown_zone
+        room_hi, room_lo = self.d_max - d, d - self.d_min
+        pred = self._pred
+        if p.slowdown_predicted and len(pred) == 2:
+            # A prediction inside the band leaves the room as it is; one
+            # beyond an edge by the zone's width leaves none.  Only what two
+            # records in a row predict: at a change of the leader's
+            # command one prediction may overshoot (the seen rate of change
+            # is extrapolated) while D stays well inside.
+            hi = min(r[1] for r in pred)
+            lo = max(r[0] for r in pred)
+            room_hi = min(room_hi, self.d_max - hi + zone)
+            room_lo = min(room_lo, lo - self.d_min + zone)
         # dD/dt from the leader's own motion: v cos(heading - bearing).
         bearing = math.atan2(lead[2] - foll[2], lead[1] - foll[1])
-        c = math.cos(lead[3] - bearing)
-        radial = v * c
-        room = None
-        if radial > 0.0:
-            room = self.d_max - hi
-        elif radial < 0.0:
-            room = lo - self.d_min
-        scale = 1.0
-        if room is not None and room < p.slowdown_zone:
-            scale = min(1.0, max(0.0, room / p.slowdown_zone))
-        in_zone = (self.d_max - hi < p.slowdown_zone
-                   or lo - self.d_min < p.slowdown_zone)
+        radial = v * math.cos(lead[3] - bearing)
+        room = room_hi if radial > 0.0 else room_lo if radial < 0.0 \
+            else zone
+        scale = min(1.0, max(0.0, room / zone))
         out_v = v * scale if scale < 1.0 else v
-        if in_zone and self._last is not None:
+        if min(room_hi, room_lo) < zone and self._last is not None:
             t0, v0, _ = self._last
             dt = max(0, now_ns - t0) * 1e-9
             out_v = _toward(v0, out_v, p.slowdown_accel * dt)

@@ -418,7 +418,10 @@ class GuardParams(_Group):
         "slow the leader down near the band's edges (measured D and the "
         "controller's predicted D extremes): the part of its speed that "
         "moves D toward the near edge is scaled down"))
-    slowdown_zone: float = field(default=0.02, metadata=_p(
+    slowdown_predicted: bool = field(default=True, metadata=_p(
+        "the slow-down also acts on the controller's predicted D extremes "
+        "(two records in a row predicting D beyond an edge)"))
+    slowdown_zone: float = field(default=0.015, metadata=_p(
         "width of the slow-down zone inside each edge of the band: at the "
         "zone's inner border the speed is untouched, at the edge it is 0",
         "m", 0.0, lo_open=True))

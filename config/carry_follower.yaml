@@ -79,5 +79,6 @@
       match_gain: 1.0         # 1/s
       match_speed_max: 0.5    # m/s
       slowdown: false         # slow down near the band's edges
-      slowdown_zone: 0.02     # m
+      slowdown_predicted: true  # act on the predicted D extremes too
+      slowdown_zone: 0.015    # m
       slowdown_accel: 2.0     # m/s^2, in the zone

@@ -319,7 +319,7 @@ def test_slowdown_scales_only_the_speed_toward_the_near_edge():
     out = g.command(50 * MS, -0.4, 0.0)
     assert (out.mode, out.v) == (PASS, -0.4)
     # The leader heading away from the follower's side: sign flips.
-    g2 = make(slowdown=True, slowdown_accel=100.0)
+    g2 = make(slowdown=True, slowdown_zone=0.02, slowdown_accel=100.0)
     feed(g2, 0, d=0.59, yaw=-math.pi / 2, d_pred_min=0.585, d_pred_max=0.59)
     assert g2.command(0, 0.4, 0.0).mode == PASS
     assert g2.command(50 * MS, -0.4, 0.0).v == pytest.approx(-0.2)
@@ -327,16 +327,30 @@ def test_slowdown_scales_only_the_speed_toward_the_near_edge():
 
 def test_slowdown_uses_the_predicted_extremes_and_limits_acceleration():
     g = make(slowdown=True, slowdown_zone=0.02, slowdown_accel=2.0)
-    # Measured D mid-band, but D predicted to reach D_max - 5 mm.
+    # Measured D mid-band and predicted to stay inside: untouched.
     feed(g, 0, d=0.5, d_pred_min=0.5, d_pred_max=0.595)
-    out = g.command(0, 0.4, 0.0)
-    assert out.v == pytest.approx(0.4 * 0.25)
-    # In the zone the speed rises at most 2 m/s^2.
-    feed(g, 50 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.59)
-    assert g.command(50 * MS, 0.4, 0.0).v == pytest.approx(0.1 + 0.1)
-    # Mid-band and nothing predicted near an edge: untouched.
-    feed(g, 100 * MS, d=0.5, d_pred_min=0.49, d_pred_max=0.51)
-    assert g.command(100 * MS, 0.4, 0.0) .mode == PASS
+    assert g.command(0, 0.4, 0.0).mode == PASS
+    # D predicted to leave the band by 15 mm in one record (the one before
+    # stayed inside): untouched; in two in a row: a quarter of the zone
+    # left, reached at 2 m/s^2 at most.
+    feed(g, 50 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.615)
+    assert g.command(50 * MS, 0.4, 0.0).mode == PASS
+    feed(g, 100 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.615)
+    out = g.command(100 * MS, 0.4, 0.0)
+    assert out.mode == SLOW and out.scale == pytest.approx(0.25)
+    assert out.v == pytest.approx(0.4 - 0.1)
+    feed(g, 150 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.615)
+    assert g.command(150 * MS, 0.4, 0.0).v == pytest.approx(0.2)
+    feed(g, 200 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.615)
+    assert g.command(200 * MS, 0.4, 0.0).v == pytest.approx(0.1)
+    # Predicted 10 mm beyond: half the zone; the speed rises at 2 m/s^2.
+    feed(g, 250 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.61)
+    assert g.command(250 * MS, 0.4, 0.0).v == pytest.approx(0.2)
+    # Off by parameter: the prediction is not used.
+    g2 = make(slowdown=True, slowdown_predicted=False)
+    for k in range(3):
+        feed(g2, k * 50 * MS, d=0.5, d_pred_min=0.5, d_pred_max=0.615)
+        assert g2.command(k * 50 * MS, 0.4, 0.0).mode == PASS
 
 
 def test_removed_fraction():
