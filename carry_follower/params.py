@@ -414,7 +414,7 @@ class GuardParams(_Group):
         "is brought back", "1/s", 0.0))
     match_speed_max: float = field(default=0.5, metadata=_p(
         "while matching: the largest |v| the guard commands", "m/s", 0.0))
-    slowdown: bool = field(default=False, metadata=_p(
+    slowdown: bool = field(default=True, metadata=_p(
         "slow the leader down near the band's edges (measured D and the "
         "controller's predicted D extremes): the part of its speed that "
         "moves D toward the near edge is scaled down"))

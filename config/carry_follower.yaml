@@ -78,7 +78,7 @@
       match_follower: true    # held leader moves with the follower
       match_gain: 1.0         # 1/s
       match_speed_max: 0.5    # m/s
-      slowdown: false         # slow down near the band's edges
+      slowdown: true          # slow down near the band's edges (measured: docs/carry_guard.md)
       slowdown_predicted: true  # act on the predicted D extremes too
       slowdown_zone: 0.015    # m
       slowdown_accel: 2.0     # m/s^2, in the zone

@@ -90,11 +90,15 @@ def test_lockstep_with_guard_equals_core_simulator(ros_context):
                           np.array(simulate(cfg, scenario, 4.0).torque))
 
 
-def test_lockstep_with_guard_equals_core_simulator_under_faults(ros_context):
+@pytest.mark.parametrize("slowdown", [False, True],
+                         ids=["stop_only", "slowdown"])
+def test_lockstep_with_guard_equals_core_simulator_under_faults(ros_context,
+                                                                slowdown):
     cfg = load_config(overrides={"controller.d_min": 0.45,
                                  "controller.d_max": 0.55,
                                  "inputs.pose_noise": 0.005,
-                                 "inputs.v_noise": 0.01})
+                                 "inputs.v_noise": 0.01,
+                                 "guard.slowdown": slowdown})
     scenario = load_scenario("circle")
     spec = spec_from_mapping(EVERYTHING)
     n, u, d, _, summary = _lockstep(ros_context, cfg, scenario, 4.0, spec)
@@ -102,12 +106,20 @@ def test_lockstep_with_guard_equals_core_simulator_under_faults(ros_context):
     assert np.array_equal(u[:n, ::-1], np.array(trace.torque))
     np.testing.assert_allclose(d[:len(trace.d_sub)], trace.d_sub, rtol=0,
                                atol=1e-12)
-    # Here the guard acted (the controller starts on stale states, D
-    # leaves the band by more than the margin), the same way in both.
+    # Here the guard acted, the same way in both: the controller starts on
+    # stale states (held), and without the slow-down D leaves the band by
+    # more than the margin (stopped); with it, slowed instead.
     assert summary["trips"] == trace.guard_summary["trips"]
     assert summary["counts"] == trace.guard_summary["counts"]
-    assert summary["trips"]["band_exceeded"] > 0
+    assert summary["slowed"] == trace.guard_summary["slowed"]
+    assert summary["trips"]["controller_not_engaged"] == 1
     assert trace.summary()["guard_stopped_steps"] > 0
+    if slowdown:
+        assert summary["slowed"] > 0
+        assert summary["trips"]["band_exceeded"] == 0
+    else:
+        assert summary["slowed"] == 0
+        assert summary["trips"]["band_exceeded"] > 0
 
 
 def test_controller_killed_mid_drive_the_guard_stops_the_leader(ros_context):
