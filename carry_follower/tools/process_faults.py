@@ -126,6 +126,7 @@ class RunFigures:
     brake_bound_s: float = math.nan
     # the carry guard (guard runs only, except the D figures)
     guard: bool = False
+    kill_guard_stop_s: float = math.nan
     kill_leader_rest_s: float = math.nan
     restart_release_after_qp_s: float = math.nan
     freeze_d_max_m: float = math.nan
@@ -444,6 +445,11 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                                    else t_restart)
         if rest is not None:
             fig.kill_leader_rest_s = (rest - t_kill) * 1e-9
+        if guard:
+            held = next((t for t, mode in w.guard_modes
+                         if t > t_kill and mode == "stop"), None)
+            if held is not None:
+                fig.kill_guard_stop_s = (held - t_kill) * 1e-9
         if guard and qp is not None:
             # Released: the guard's own report of its mode (sent at once on
             # a change), against the new controller's first QP record, both
@@ -579,6 +585,8 @@ FIGURE_LINES = [
     ("controller killed: follower stood after", "rolled_s", "s"),
     ("controller killed: max D during the outage", "d_max_outage_m", "m"),
     ("controller killed: min D during the outage", "d_min_outage_m", "m"),
+    ("controller killed: guard holds the leader after the kill",
+     "kill_guard_stop_s", "s"),
     ("controller killed: leader at rest after the kill",
      "kill_leader_rest_s", "s"),
     ("restart: leader released after the first QP step",
