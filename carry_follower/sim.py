@@ -228,7 +228,8 @@ def _guarded(guard: CarryGuard | None, trace: Trace, t_ns: int, cmd, lp, lv,
 
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
-             faults: FaultSpec | None = None, guard: bool = False) -> Trace:
+             faults: FaultSpec | None = None, guard: bool = False,
+             controller_dies_at: float | None = None) -> Trace:
     """Run ``scenario`` closed loop.
 
     ``plant`` lets the simulated robot differ from the controller's model
@@ -238,10 +239,15 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     nodes do with a ``fault_relay`` between them.  ``guard`` puts the
     carry guard (:mod:`.guard`, ``cfg.guard``) on the leader's command, as
     ``run_scenario`` does with the ``carry_guard`` node.
+    ``controller_dies_at`` [s]: from this control instant on the controller
+    is dead (no step, no torque, no status), as after a SIGKILL; the plant
+    holds its last torque for ``TORQUE_TIMEOUT_S``, then applies zero.
     """
+    if controller_dies_at is not None and faults is None:
+        faults = FaultSpec()
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults, guard)
+                                faults, guard, controller_dies_at)
     gd = guard_from_config(cfg) if guard else None
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
@@ -273,8 +279,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
 
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
-                     progress, faults: FaultSpec, guard: bool = False
-                     ) -> Trace:
+                     progress, faults: FaultSpec, guard: bool = False,
+                     controller_dies_at: float | None = None) -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels; the controller steps at every
     control instant on what was delivered by then."""
@@ -290,6 +296,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     plant_u = np.zeros(2)
     plant_u_ns: int | None = None
     gd = guard_from_config(cfg) if guard else None
+    dead_ns = None if controller_dies_at is None else \
+        int(round(controller_dies_at * 1e9))
 
     def publish_states(t_ns: int) -> None:
         for which, pose, twist in (("leader", leader.pose, leader.twist),
@@ -308,18 +316,27 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
         for which in ROBOTS:
             for _, m in queues[f"{which}_odom"].pop_due(t_ns):
                 deliver_state(cond, which, m)
-        dec = cond.decide(ctrl, t_ns)
-        if dec.result is not None:
-            trace.record_step(t, dec.leader[0], dec.leader[1],
-                              dec.follower[0], dec.follower[1], dec.result)
+        dead = dead_ns is not None and t_ns >= dead_ns
+        if dead:
+            # The controller is gone: no step, no torque, no status.
+            dec = None
+            trace.record_brake(t, None, None, None, None, np.zeros(2),
+                               "controller_dead", trace.d_sub[-1])
+            trace.band_margin.append(0.0)
         else:
-            fol = dec.follower or (None, None)
-            trace.record_brake(t, None, None, fol[0], fol[1], dec.torque,
-                               dec.source, trace.d_sub[-1])
-        trace.band_margin.append(dec.margin)
+            dec = cond.decide(ctrl, t_ns)
+            if dec.result is not None:
+                trace.record_step(t, dec.leader[0], dec.leader[1],
+                                  dec.follower[0], dec.follower[1],
+                                  dec.result)
+            else:
+                fol = dec.follower or (None, None)
+                trace.record_brake(t, None, None, fol[0], fol[1],
+                                   dec.torque, dec.source, trace.d_sub[-1])
+            trace.band_margin.append(dec.margin)
+            queues[TORQUE_STREAM].push(
+                chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
         trace.discarded_states.append(cond.discarded_total)
-        queues[TORQUE_STREAM].push(
-            chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
         for _, u in queues[TORQUE_STREAM].pop_due(t_ns):
             plant_u, plant_u_ns = u, t_ns
         if gd is not None:
@@ -328,6 +345,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             cmd = _guarded(gd, trace, t_ns, cmd,
                            odometry_roundtrip(leader.pose), leader.twist[0],
                            odometry_roundtrip(follower[:3]), follower[3],
+                           None if dead else
                            guard_status(t_ns, dec.source, dec.result, cfg))
         start = k * ts_ns
         for i in range(n_sub):
@@ -343,7 +361,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             follower = integrate_plant(plant_model, follower, u, h, 1)
             trace.record_sub(t1 * 1e-9, leader.pose, follower)
             publish_states(t1)
-        if progress is not None and dec.result is not None:
+        if progress is not None and dec is not None \
+                and dec.result is not None:
             progress(k, n_steps, t, dec.result)
     trace.fault_counts = chans.counts()
     return trace

@@ -139,6 +139,11 @@ def test_controller_killed_mid_drive_the_guard_stops_the_leader(ros_context):
     assert slow.size and slow[0] - kill <= 2.0
     assert summary["trips"]["controller_silent"] == 1
     assert d_min <= d.min() and d.max() <= d_max
+    # The core simulator's dead controller is the same run.
+    core = simulate(cfg, scenario, 4.0, guard=True, controller_dies_at=kill)
+    np.testing.assert_allclose(d[:len(core.d_sub)], core.d_sub, rtol=0,
+                               atol=1e-12)
+    assert core.guard_summary["trips"] == summary["trips"]
     # A plain stop: at rest within the heartbeat timeout, one period to
     # see it and the braking from 0.5 m/s at the leader's own limit; but
     # then the rolling follower closes in below D_min.
