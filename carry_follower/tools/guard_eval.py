@@ -10,6 +10,11 @@ it held the leader, and the band figures (samples outside, the worst
 excursion beyond an edge)::
 
     python -m carry_follower.tools.guard_eval [--random 20] [--json PATH]
+
+``--kill-figure PATH`` also plots D and the leader's speed after the
+controller dies 1.5 s into the straight drive (core simulator, which the
+lockstep nodes equal): without the guard, with a plain stop, and with the
+default (the held leader moves with the follower).
 """
 
 from __future__ import annotations
@@ -81,6 +86,63 @@ def table(rows: list[dict], stream=sys.stdout) -> None:
               f"{sum(r['stopped_steps'] for r in rs):5d}", file=stream)
 
 
+KILL_AT_S = 1.5
+
+
+def kill_runs(duration: float = 5.0) -> dict:
+    """D(t) and the leader's speed after the controller dies, per way."""
+    from ..scenarios import load_scenario
+    cfg = load_config()
+    scenario = load_scenario("straight")
+    ways = {"no guard": (cfg, False),
+            "guard, plain stop": (cfg.with_overrides(
+                {"guard.match_follower": False}), True),
+            "guard (default)": (cfg, True)}
+    out = {}
+    for label, (c, guard) in ways.items():
+        tr = simulate(c, scenario, duration, guard=guard,
+                      controller_dies_at=KILL_AT_S)
+        out[label] = {"t": np.asarray(tr.t_sub), "d": np.asarray(tr.d_sub),
+                      "t_cmd": np.asarray(tr.t),
+                      "v": np.asarray(tr.cmd_sent)[:, 0] if guard else None,
+                      "d_min": float(np.min(tr.d_sub)),
+                      "d_max": float(np.max(tr.d_sub))}
+        if not guard:
+            out[label]["v"] = np.array([scenario.profile.at(t)[0]
+                                        for t in tr.t])
+    return out
+
+
+def kill_figure(path) -> dict:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = kill_runs()
+    cfg = load_config()
+    fig, (ax, av) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    for label, r in runs.items():
+        ax.plot(r["t"], r["d"], label=f"{label}: D in [{r['d_min']:.3f}, "
+                                       f"{r['d_max']:.3f}] m")
+        av.step(r["t_cmd"], r["v"], where="post", label=label)
+    for y in (cfg.controller.d_min, cfg.controller.d_max):
+        ax.axhline(y, color="k", lw=0.8, ls="--")
+    for a in (ax, av):
+        a.axvline(KILL_AT_S, color="r", lw=0.8)
+        a.grid(alpha=0.3)
+    ax.set_ylabel("D [m]")
+    ax.set_title("controller killed at 1.5 s (straight drive, band "
+                 f"[{cfg.controller.d_min}, {cfg.controller.d_max}])")
+    ax.legend(fontsize=8)
+    av.set_ylabel("leader's command v [m/s]")
+    av.set_xlabel("t [s]")
+    av.legend(fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return runs
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m carry_follower.tools.guard_eval",
@@ -94,6 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--accel", type=float, metavar="A",
                     help="guard.slowdown_accel for the slow-down variant")
     ap.add_argument("--json", metavar="PATH", help="write every row")
+    ap.add_argument("--kill-figure", metavar="PNG",
+                    help="also plot the controller-kill runs here")
     args = ap.parse_args(argv)
     if args.random < 0 or args.jobs < 1:
         ap.error("--random must be >= 0 and --jobs >= 1")
@@ -125,6 +189,13 @@ def main(argv=None) -> int:
                       f"{time.monotonic() - t0:.0f} s", file=sys.stderr,
                       flush=True)
     table(rows)
+    if args.kill_figure:
+        runs = kill_figure(args.kill_figure)
+        print(f"controller killed at {KILL_AT_S} s (straight, core "
+              f"simulator): " + "; ".join(
+                  f"{k}: D in [{r['d_min']:.3f}, {r['d_max']:.3f}] m"
+                  for k, r in runs.items()))
+        print(f"wrote {args.kill_figure}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(rows, indent=1))
