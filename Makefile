@@ -50,7 +50,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
 
 process-faults: $(STAMP)
-	$(PY) -m carry_follower.tools.process_faults --runs 6
+	$(PY) -m carry_follower.tools.process_faults --runs 6 --compare
 
 two-hosts: $(STAMP)
 	$(PY) -m carry_follower.tools.two_hosts --scenario straight

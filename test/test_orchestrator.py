@@ -263,11 +263,12 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
         "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
-        # A separate process publishes a Twist sequence on leader/cmd_vel.
+        # A separate process, the human, publishes a Twist sequence on
+        # leader/cmd_vel_in: the carry guard passes it to the leader.
         drive = ("import rclpy, time\n"
                  "from geometry_msgs.msg import Twist\n"
                  "rclpy.init(); n = rclpy.create_node('driver')\n"
-                 "p = n.create_publisher(Twist, 'leader/cmd_vel', 10)\n"
+                 "p = n.create_publisher(Twist, 'leader/cmd_vel_in', 10)\n"
                  "time.sleep(2.0)\n"
                  "for k in range(100):\n"
                  "    t = Twist(); t.linear.x = 0.3\n"
@@ -286,6 +287,8 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     msgs = rosbags_messages(bag)
     cmds = [m for topic, _, _, m in msgs if topic == "/leader/cmd_vel"]
     assert len(cmds) > 50 and any(c.angular.z == 0.4 for c in cmds)
+    human = [m for topic, _, _, m in msgs if topic == "/leader/cmd_vel_in"]
+    assert len(human) > 90
     lead = [(m.pose.pose.position.x, m.pose.pose.position.y)
             for topic, _, _, m in msgs if topic == "/leader/odom"]
     travelled = sum(math.dist(a, b) for a, b in zip(lead, lead[1:]))
