@@ -56,6 +56,12 @@ class CarryGuardNode(Node):
                 ParameterDescriptor(
                     description=f"the band's {name} until the controller's "
                                 f"status says otherwise [m]", read_only=True))
+        ts = declare_value(self, "controller.ts", ControllerParams().ts,
+                           ParameterDescriptor(
+                               description="control period T_s [s]: in "
+                               "lockstep only the states of k T_s are read",
+                               read_only=True))
+        self.ts_ns = int(round(ts * 1e9))
         self.stamped = declare_plain(
             self, "stamped", False,
             "take and send geometry_msgs/TwistStamped instead of Twist")
@@ -127,6 +133,13 @@ class CarryGuardNode(Node):
 
     def _on_odom(self, which: str, data: bytes) -> None:
         self.received[which] += 1
+        if self.lockstep and self.ts_ns > 0:
+            # In lockstep the guard judges at the control instants only (as
+            # the core simulator does): the sub-step states in between are
+            # not decoded.
+            stamp = _peek_stamp(data)
+            if stamp is not None and stamp % self.ts_ns != 0:
+                return
         try:
             stamp, pose, twist = odometry_to_state(odometry_view(data),
                                                    self.frame_id)
@@ -275,6 +288,16 @@ class CarryGuardNode(Node):
                                      else Twist())
         finally:
             return super().destroy_node()
+
+
+def _peek_stamp(data: bytes) -> int | None:
+    """The header stamp of CDR Odometry bytes [ns], or None."""
+    import struct
+    try:
+        sec, nanosec = struct.unpack_from("<iI", data, 4)
+    except struct.error:
+        return None
+    return sec * 1_000_000_000 + nanosec
 
 
 def main(args=None) -> int:
