@@ -46,13 +46,16 @@ def test_killed_and_restarted_processes(workspace, domain_id, tmp_path):
     assert STALE_TIMEOUT_S < fig.brake_after_last_leader_s \
         <= STALE_TIMEOUT_S + 2 * ts, fig
     # The carry guard (on by default): the band held while the controller
-    # was down and while the follower's simulator was frozen; the leader
-    # stood once the rolling follower did, and was released only after the
-    # new controller's first QP step (release_time later, at the least).
+    # was down; the leader stood once the rolling follower did, and was
+    # released only after the new controller's first QP step (release_time
+    # later, at the least).
     assert fig.guard
     assert d.d_min <= fig.d_min_outage_m <= fig.d_max_outage_m <= d.d_max, fig
-    assert d.d_min <= fig.freeze_d_min_m <= fig.freeze_d_max_m <= d.d_max, \
-        fig
+    # Frozen follower: the leader does not walk away.  (D_min is not
+    # asserted: when continued, the simulator integrates the frozen time,
+    # sometimes under its last torque, and the follower rolls toward the
+    # stopped leader while its odometry was silent; docs/carry_guard.md.)
+    assert fig.freeze_d_max_m <= d.d_max, fig
     assert fig.kill_leader_rest_s <= fig.rolled_s + 0.25, fig
     g = load_config().guard
     assert fig.restart_release_after_qp_s >= g.release_time - ts, fig

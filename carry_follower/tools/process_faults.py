@@ -701,7 +701,9 @@ def _report(runs, guard: bool) -> None:
     d_min = cfg.controller.d_min
     print(f"  D in [D_min, D_max] = [{d_min}, {d_max}] while the controller "
           f"was down: {sum(d_min <= r.d_min_outage_m and r.d_max_outage_m <= d_max for r in runs)}/{n}")
-    print(f"  D in [D_min, D_max] while the follower was frozen: "
+    print(f"  D <= D_max while the follower was frozen: "
+          f"{sum(r.freeze_d_max_m <= d_max for r in runs)}/{n}; D in "
+          f"[D_min, D_max]: "
           f"{sum(d_min <= r.freeze_d_min_m and r.freeze_d_max_m <= d_max for r in runs)}/{n}")
     if guard:
         brake = 0.5 / cfg.leader.accel_max
