@@ -253,9 +253,12 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
             rig.healthy_inputs()
             rig.spin(lambda: rig.guard.status_stamp_ns is not None
                      and all(rig.guard.state_stamp_ns.values()))
+        # (Before the inputs came, the guard held the leader on its own:
+        # those stops may be in ``out`` already.)
+        n0 = len(rig.out)
         rig.send(0.3, 0.2)
-        assert rig.spin(lambda: len(rig.out) >= 1)
-        assert (rig.out[0].linear.x, rig.out[0].angular.z) == (0.3, 0.2)
+        assert rig.spin(lambda: any(
+            (o.linear.x, o.angular.z) == (0.3, 0.2) for o in rig.out[n0:]))
         # Silence: the status and odometry age past 1 s; the guard sends
         # the stop on its own (the human says nothing), then keeps it.
         n = len(rig.out)
