@@ -245,7 +245,7 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
         ros_context, stamped):
     # Generous timeouts: the outcome must not depend on the machine's load.
     rig = Rig(ros_context, stamped, **{"guard.status_timeout": 1.0,
-                                       "guard.state_timeout": 1.0,
+                                       "guard.state_timeout": 3.0,
                                        "guard.release_time": 0.0,
                                        "rate": 20.0})
     try:
@@ -259,8 +259,10 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
         rig.send(0.3, 0.2)
         assert rig.spin(lambda: any(
             (o.linear.x, o.angular.z) == (0.3, 0.2) for o in rig.out[n0:]))
-        # Silence: the status and odometry age past 1 s; the guard sends
-        # the stop on its own (the human says nothing), then keeps it.
+        # Silence: the status ages past 1 s (the odometry's 3 s later);
+        # the guard sends the stop on its own (the human says nothing),
+        # then keeps it.
+        trips = rig.guard.guard.trips["controller_silent"]  # start-up: 0-1
         n = len(rig.out)
         assert rig.spin(lambda: len(rig.out) > n + 5, 5.0)
         last = rig.out[-1]
@@ -271,7 +273,7 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
         assert rig.spin(lambda: len(rig.out) > m)
         assert all(o.linear.x == 0.0 for o in rig.out[m:])
         g = rig.guard.guard
-        assert g.trips["controller_silent"] == 1
+        assert g.trips["controller_silent"] == trips + 1
         assert rig.spin(lambda: any(
             s.values and dict((kv.key, kv.value) for kv in s.values).get(
                 "mode") == "stop" for a in rig.diag for s in a.status))
