@@ -56,7 +56,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_realtime.py --configs 20hz,100hz --duration 60
 
 process-faults: $(STAMP)
-	$(PY) -m carry_follower.tools.process_faults --runs 6
+	$(PY) -m carry_follower.tools.process_faults --runs 6 --compare
 
 two-hosts: $(STAMP)
 	$(PY) -m carry_follower.tools.two_hosts --scenario straight

@@ -26,6 +26,7 @@ from .controller import FollowerController, StepResult
 from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
                      FaultSpec, State, input_overrides, load_faults)
 from .geometry import odometry_roundtrip
+from .guard import CarryGuard, guard_from_config, parse_status
 from .inputs import ROBOTS, InputConditioner
 from .leader import LeaderModel
 from .metrics import summarize
@@ -33,6 +34,7 @@ from .model import DiffDriveModel, integrate_plant
 from .params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
                      load_config, read_params_file)
 from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
+from . import status as st
 
 
 #: ``follower_sim``'s default ``torque_timeout`` [s]: then zero torque.
@@ -81,6 +83,12 @@ class Trace:
     band_margin: list = field(default_factory=list)
     discarded_states: list = field(default_factory=list)
     fault_counts: dict = field(default_factory=dict)
+    # the carry guard (runs with the guard only): the human's command and
+    # the one the leader got, at control rate
+    cmd_human: list = field(default_factory=list)
+    cmd_sent: list = field(default_factory=list)
+    guard_mode: list = field(default_factory=list)
+    guard_summary: dict = field(default_factory=dict)
 
     def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
         b = res.bounds
@@ -152,6 +160,16 @@ class Trace:
         if self.band_margin:
             s["band_margin_max"] = float(max(self.band_margin))
             s["discarded_states"] = int(self.discarded_states[-1])
+        if self.cmd_human:
+            from .guard import removed_fraction
+            h, o = np.asarray(self.cmd_human), np.asarray(self.cmd_sent)
+            s["guard_removed_v"] = removed_fraction(h[:, 0], o[:, 0], self.ts)
+            s["guard_removed_omega"] = removed_fraction(h[:, 1], o[:, 1],
+                                                        self.ts)
+            s["guard_stopped_steps"] = int(sum(m == "stop"
+                                               for m in self.guard_mode))
+            s["guard_slowed_steps"] = int(sum(m == "slow"
+                                              for m in self.guard_mode))
         return s
 
 
@@ -181,9 +199,46 @@ def leader_command_at(scenario: Scenario, t: float, delay_s: float):
     return scenario.profile.at(max(tc, 0.0))
 
 
+def guard_status(t_ns: int, source: str, res: StepResult | None, cfg: Config):
+    """The status record the controller node publishes at ``t_ns``, as the
+    ``carry_guard`` node reads it (through the same encoding)."""
+    c = cfg.controller
+    engaged = source not in ("stale_zero", "stale_brake")
+    rec = {"stamp_s": t_ns * 1e-9, "d_min": c.d_min, "d_des": c.d_des,
+           "d_max": c.d_max, "source": st.SOURCE_CODE[source],
+           "readiness": st.ENGAGED if engaged else st.WAITING_FOR_FOLLOWER}
+    if res is not None and res.success and engaged:
+        rec.update(d_pred_min=float(np.min(res.d_pred)),
+                   d_pred_max=float(np.max(res.d_pred)))
+    return parse_status(st.STATUS_LABEL, st.encode(rec))
+
+
+def _guarded(guard: CarryGuard | None, trace: Trace, t_ns: int, cmd, lp, lv,
+             fp, fv, status) -> tuple:
+    """The leader's command for ``t_ns`` through the guard: it holds the
+    controller's status of this instant and both robots' odometry stamped
+    ``t_ns``, as the node does in lockstep."""
+    if guard is None:
+        return cmd
+    guard.on_state("leader", t_ns, t_ns, *map(float, lp), float(lv),
+                   check_future=False)
+    guard.on_state("follower", t_ns, t_ns, *map(float, fp), float(fv),
+                   check_future=False)
+    if status is not None:
+        guard.on_status(t_ns, status, check_future=False)
+    v, w = float(cmd[0]), float(cmd[1])
+    out = guard.command(t_ns, v, w)
+    trace.cmd_human.append((v, w))
+    trace.cmd_sent.append((out.v, out.omega))
+    trace.guard_mode.append(out.mode)
+    trace.guard_summary = guard.summary()
+    return (out.v, out.omega)
+
+
 def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
-             faults: FaultSpec | None = None,
+             faults: FaultSpec | None = None, guard: bool = False,
+             controller_dies_at: float | None = None,
              intent_delay_s: float = 0.0) -> Trace:
     """Run ``scenario`` closed loop.
 
@@ -191,14 +246,23 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     (model mismatch); by default both use ``cfg.robot``.  ``faults`` runs
     the states and torques through fault channels (:mod:`.faults`) and the
     controller through the input conditioner (:mod:`.inputs`), as the
-    nodes do with a ``fault_relay`` between them.  With
-    ``controller.leader_intent`` the controller hears the leader's command
-    ``intent_delay_s`` after the leader does.
+    nodes do with a ``fault_relay`` between them.  ``guard`` puts the
+    carry guard (:mod:`.guard`, ``cfg.guard``) on the leader's command, as
+    ``run_scenario`` does with the ``carry_guard`` node.
+    ``controller_dies_at`` [s]: from this control instant on the controller
+    is dead (no step, no torque, no status), as after a SIGKILL; the plant
+    holds its last torque for ``TORQUE_TIMEOUT_S``, then applies zero.
+    With ``controller.leader_intent`` the controller hears the leader's
+    command ``intent_delay_s`` after the leader does.
     """
+    if controller_dies_at is not None and faults is None:
+        faults = FaultSpec()
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults, intent_delay_s)
+                                faults, guard, controller_dies_at,
+                                intent_delay_s)
     intent = cfg.controller.leader_intent
+    gd = guard_from_config(cfg) if guard else None
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
     plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
@@ -213,6 +277,9 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
             scenario, t, intent_delay_s) if intent else None)
         trace.record_step(t, lp, lt, fp, ft, res)
         start = k * ts_ns
+        if gd is not None:
+            cmd = _guarded(gd, trace, start, cmd, lp, lt[0], fp, ft[0],
+                           guard_status(start, res.source, res, cfg))
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
             t1 = start + ((i + 1) * ts_ns) // n_sub
@@ -227,7 +294,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
 
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
-                     progress, faults: FaultSpec,
+                     progress, faults: FaultSpec, guard: bool = False,
+                     controller_dies_at: float | None = None,
                      intent_delay_s: float = 0.0) -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels; the controller steps at every
@@ -243,6 +311,9 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     timeout_ns = int(round(TORQUE_TIMEOUT_S * 1e9))
     plant_u = np.zeros(2)
     plant_u_ns: int | None = None
+    gd = guard_from_config(cfg) if guard else None
+    dead_ns = None if controller_dies_at is None else \
+        int(round(controller_dies_at * 1e9))
 
     def publish_states(t_ns: int) -> None:
         for which, pose, twist in (("leader", leader.pose, leader.twist),
@@ -261,22 +332,39 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
         for which in ROBOTS:
             for _, m in queues[f"{which}_odom"].pop_due(t_ns):
                 deliver_state(cond, which, m)
-        dec = cond.decide(ctrl, t_ns, leader_command=leader_command_at(
-            scenario, t, intent_delay_s)
-            if cfg.controller.leader_intent else None)
-        if dec.result is not None:
-            trace.record_step(t, dec.leader[0], dec.leader[1],
-                              dec.follower[0], dec.follower[1], dec.result)
+        dead = dead_ns is not None and t_ns >= dead_ns
+        if dead:
+            # The controller is gone: no step, no torque, no status.
+            dec = None
+            trace.record_brake(t, None, None, None, None, np.zeros(2),
+                               "controller_dead", trace.d_sub[-1])
+            trace.band_margin.append(0.0)
         else:
-            fol = dec.follower or (None, None)
-            trace.record_brake(t, None, None, fol[0], fol[1], dec.torque,
-                               dec.source, trace.d_sub[-1])
-        trace.band_margin.append(dec.margin)
+            dec = cond.decide(ctrl, t_ns, leader_command=leader_command_at(
+                scenario, t, intent_delay_s)
+                if cfg.controller.leader_intent else None)
+            if dec.result is not None:
+                trace.record_step(t, dec.leader[0], dec.leader[1],
+                                  dec.follower[0], dec.follower[1],
+                                  dec.result)
+            else:
+                fol = dec.follower or (None, None)
+                trace.record_brake(t, None, None, fol[0], fol[1],
+                                   dec.torque, dec.source, trace.d_sub[-1])
+            trace.band_margin.append(dec.margin)
+            queues[TORQUE_STREAM].push(
+                chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
         trace.discarded_states.append(cond.discarded_total)
-        queues[TORQUE_STREAM].push(
-            chans[TORQUE_STREAM].send(t_ns, dec.torque.copy()))
         for _, u in queues[TORQUE_STREAM].pop_due(t_ns):
             plant_u, plant_u_ns = u, t_ns
+        if gd is not None:
+            # The guard reads the simulators' own odometry, not the
+            # controller's faulted copies.
+            cmd = _guarded(gd, trace, t_ns, cmd,
+                           odometry_roundtrip(leader.pose), leader.twist[0],
+                           odometry_roundtrip(follower[:3]), follower[3],
+                           None if dead else
+                           guard_status(t_ns, dec.source, dec.result, cfg))
         start = k * ts_ns
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
@@ -291,7 +379,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             follower = integrate_plant(plant_model, follower, u, h, 1)
             trace.record_sub(t1 * 1e-9, leader.pose, follower)
             publish_states(t1)
-        if progress is not None and dec.result is not None:
+        if progress is not None and dec is not None \
+                and dec.result is not None:
             progress(k, n_steps, t, dec.result)
     trace.fault_counts = chans.counts()
     return trace
@@ -350,6 +439,13 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
     ap.add_argument("--undeclared-noise", action="store_true",
                     help="with --faults: do not declare the noise to the "
                          "controller (no filter, no noise margin)")
+    ap.add_argument("--no-guard", action="store_true",
+                    help="no carry guard on the leader's command (the "
+                         "leader obeys the drive whatever the follower "
+                         "does; see docs/carry_guard.md)")
+    ap.add_argument("--slowdown", choices=["on", "off"],
+                    help="the guard's slow-down near the band's edges "
+                         "(default: guard.slowdown of the parameters)")
     ap.add_argument("--summary-json", metavar="PATH",
                     help="write the run summary as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
@@ -368,6 +464,8 @@ def config_from_args(args) -> Config:
     mode = "none" if args.baseline else args.constraint_mode
     if mode is not None:
         over["controller.constraint_mode"] = mode
+    if getattr(args, "slowdown", None) is not None:
+        over["guard.slowdown"] = args.slowdown == "on"
     spec = faults_from_args(args)
     if spec is not None and not getattr(args, "undeclared_noise", False):
         declared = {k: v for k, v in input_overrides(spec).items() if v}
@@ -441,12 +539,13 @@ def main(argv=None) -> int:
         return 2
     trace = simulate(cfg, scenario, args.duration, plant=plant,
                      progress=None if args.quiet else _progress_printer(),
-                     faults=faults)
+                     faults=faults, guard=not args.no_guard)
     summary = trace.summary()
     print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "
           f"{cfg.controller.d_max}], constraints "
           f"{cfg.controller.constraint_mode}"
-          + (f", faults {args.faults}" if faults else "") + ":")
+          + (f", faults {args.faults}" if faults else "")
+          + (", no guard" if args.no_guard else "") + ":")
     print_summary(summary)
     if faults is not None:
         print_fault_counts(trace.fault_counts)
