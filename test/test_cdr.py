@@ -98,3 +98,114 @@ def test_twist_bytes():
     msg = deserialize_message(twist_bytes(0.5, -0.25), Twist)
     assert (msg.linear.x, msg.linear.y, msg.linear.z) == (0.5, 0.0, 0.0)
     assert (msg.angular.x, msg.angular.y, msg.angular.z) == (0.0, 0.0, -0.25)
+
+
+# -- odometry_state: the raw-bytes path of the controller and the collector ---
+
+def _odometry(stamp, x, y, yaw, v, w, frame="odom"):
+    return state_to_odometry(stamp, frame, "base_link", [x, y, yaw], [v, w])
+
+
+def _big_endian(msg: Odometry) -> bytes:
+    """The CDR big-endian bytes of an Odometry (written here by hand: the
+    layout of the little-endian one, every field byte-swapped)."""
+    import struct as s
+
+    def string(text, off):
+        raw = text.encode() + b"\0"
+        pad = (-(off - 4)) % 4
+        return b"\0" * pad + s.pack(">I", len(raw)) + raw, off + pad + 4 + len(raw)
+
+    out = b"\x00\x00\x00\x00" + s.pack(">iI", msg.header.stamp.sec,
+                                       msg.header.stamp.nanosec)
+    part, off = string(msg.header.frame_id, len(out))
+    out += part
+    part, off = string(msg.child_frame_id, off)
+    out += part + b"\0" * ((-(off - 4)) % 8)
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    t = msg.twist.twist
+    out += s.pack(">7d", p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+    out += s.pack(">36d", *msg.pose.covariance)
+    out += s.pack(">6d", t.linear.x, t.linear.y, t.linear.z, t.angular.x,
+                  t.angular.y, t.angular.z)
+    out += s.pack(">36d", *msg.twist.covariance)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(stamp=hs.integers(0, 2**31 * 10**9 - 1), frame_id=frame,
+       x=hs.floats(-2e6, 2e6, allow_nan=False),
+       y=hs.floats(allow_nan=True, allow_infinity=True),
+       yaw=hs.floats(-10, 10), v=hs.floats(-200, 200, allow_nan=False),
+       w=finite)
+def test_odometry_state_of_bytes_is_odometry_to_state(stamp, frame_id, x, y,
+                                                      yaw, v, w):
+    """Same state, or the same rejection reason, from rclpy's bytes (and
+    their big-endian form) as from the message object."""
+    from carry_follower.ros.cdr import odometry_state
+    msg = _odometry(stamp, x, y, yaw, v, w, frame_id)
+
+    def outcome(f):
+        try:
+            stamp_ns, pose, twist = f()
+        except Rejected as exc:
+            return exc.reason
+        return stamp_ns, tuple(pose), tuple(twist)
+
+    ref = outcome(lambda: odometry_to_state(msg, "odom"))
+    assert outcome(lambda: odometry_state(serialize_message(msg), "odom")) \
+        == ref
+    assert outcome(lambda: odometry_state(_big_endian(msg), "odom")) == ref
+    assert outcome(lambda: odometry_state(msg, "odom")) == ref
+    # the view and the bytes agree too
+    assert outcome(lambda: odometry_to_state(
+        odometry_view(serialize_message(msg)), "odom")) == ref
+
+
+def test_odometry_state_rejection_reasons():
+    from carry_follower.ros.cdr import odometry_state
+    msg = _odometry(1_500_000_000, 1.0, 2.0, 0.3, 0.4, -0.2)
+    assert odometry_state(serialize_message(msg), "odom")[0] == 1_500_000_000
+    cases = {"wrong_frame": lambda m: setattr(m.header, "frame_id", "map"),
+             "non_finite": lambda m: setattr(m.twist.twist.linear, "y",
+                                             math.inf),
+             "bad_quaternion": lambda m: setattr(m.pose.pose.orientation,
+                                                 "w", 2.0),
+             "out_of_range": lambda m: setattr(m.twist.twist.angular, "z",
+                                               1e3)}
+    for reason, mutate in cases.items():
+        m = _odometry(1_500_000_000, 1.0, 2.0, 0.3, 0.4, -0.2)
+        mutate(m)
+        with pytest.raises(Rejected) as err:
+            odometry_state(serialize_message(m), "odom")
+        assert err.value.reason == reason
+    # finite values whose sum overflows are out of range, not non-finite
+    m = _odometry(5, 1.5e308, 1.5e308, 0.0, 0.0, 0.0)
+    with pytest.raises(Rejected) as err:
+        odometry_state(serialize_message(m), "odom")
+    assert err.value.reason == "out_of_range"
+
+
+@pytest.mark.parametrize("cut", [0, 1, 3, 12, 20, 100, 400, 700])
+def test_odometry_state_rejects_truncated_or_foreign_bytes(cut):
+    from carry_follower.ros.cdr import odometry_state
+    data = serialize_message(_odometry(5, 0.0, 0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(Rejected) as err:
+        odometry_state(data[:cut])
+    assert err.value.reason == "malformed"
+    with pytest.raises(Rejected) as err:
+        odometry_state(b"\x00\x03" + data[2:])   # a PL_CDR encapsulation
+    assert err.value.reason == "malformed"
+
+
+@pytest.mark.parametrize("names", [["left_wheel_joint", "right_wheel_joint"],
+                                   ["a", "bb"], ["abc"], ["abcd", "e", "fg"],
+                                   []])
+def test_joint_state_one_struct_equals_array_by_array(names):
+    enc = JointStateEncoder(names)
+    n = len(names)
+    vals = [[0.5 * i - k for i in range(n)] for k in range(3)]
+    assert enc.encode(3_000_000_001, *vals) \
+        == enc.encode_generic(3_000_000_001, *vals)
+    with pytest.raises(ValueError):
+        enc.encode(0, [0.0] * (n + 1), vals[1], vals[2])

@@ -67,8 +67,9 @@ from ..controller import FollowerController
 from ..inputs import InputConditioner
 from ..params import (ControllerParams, InputParams, ParameterError,
                       RobotParams, SimParams, check_band)
-from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
-                           stamp_to_ns, torques_to_msg)
+from ..ros.cdr import odometry_state
+from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
+                           torques_to_msg)
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..watchdog import CycleWatchdog, PhaseLockedTrigger
@@ -153,10 +154,14 @@ class FollowerControllerNode(Node):
                                                 "~/status", 100)
         self.diag_pub = self.create_publisher(DiagnosticArray,
                                               "/diagnostics", 10)
+        # Raw CDR bytes, decoded by carry_follower.ros.cdr.odometry_state:
+        # a typed Odometry costs ~8x more to take than the bytes.
         self.create_subscription(Odometry, "leader/odom",
-                                 lambda m: self._on_odom("leader", m), 100)
+                                 lambda m: self._on_odom("leader", m), 100,
+                                 raw=True)
         self.create_subscription(Odometry, "follower/odom",
-                                 lambda m: self._on_odom("follower", m), 100)
+                                 lambda m: self._on_odom("follower", m), 100,
+                                 raw=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.watchdog = CycleWatchdog(self.ts_ns)
         self._due_ns: int | None = None  # instant the running cycle was due
@@ -182,10 +187,10 @@ class FollowerControllerNode(Node):
         self.get_logger().warn(f"{which}/odom rejected: {exc}",
                                throttle_duration_sec=1.0)
 
-    def _on_odom(self, which: str, msg: Odometry) -> None:
+    def _on_odom(self, which: str, msg: Odometry | bytes) -> None:
         self.received[which] += 1
         try:
-            stamp, pose, twist = odometry_to_state(msg, self.frame_id)
+            stamp, pose, twist = odometry_state(msg, self.frame_id)
         except Rejected as exc:
             self._reject(which, exc)
             return

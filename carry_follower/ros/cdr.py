@@ -22,7 +22,7 @@ import struct
 from collections import namedtuple
 
 from ..geometry import yaw_to_quaternion
-from .convert import Rejected
+from .convert import Rejected, checked_state, odometry_to_state
 
 #: CDR little-endian encapsulation header (representation id 0x0001).
 _ENCAP_LE = b"\x00\x01\x00\x00"
@@ -88,6 +88,18 @@ class JointStateEncoder:
         self._names = head
         self._count = _U32.pack(self.n)
         self._arr = struct.Struct(f"<{self.n}d")
+        # The names are fixed, so is every padding after them: the three
+        # arrays (each a count, then its doubles) are one struct.
+        fmt, offset = "<", 8 + len(head)
+        for _ in range(3):
+            pad = _pad(offset, 4)
+            fmt += "x" * pad + "I"
+            offset += pad + 4
+            if self.n:
+                pad = _pad(offset, 8)
+                fmt += "x" * pad + f"{self.n}d"
+                offset += pad + 8 * self.n
+        self._arrays = struct.Struct(fmt)
 
     def _array(self, offset: int, values) -> tuple[bytes, int]:
         pre = bytes(_pad(offset, 4)) + self._count
@@ -97,6 +109,21 @@ class JointStateEncoder:
         return body, offset + len(pad8) + 8 * self.n
 
     def encode(self, stamp_ns: int, position, velocity, effort) -> bytes:
+        n = self.n
+        if len(position) != n or len(velocity) != n or len(effort) != n:
+            raise ValueError(f"JointState of {n} joints: got "
+                             f"{len(position)}, {len(velocity)} and "
+                             f"{len(effort)} values")
+        return b"".join((
+            _ENCAP_LE,
+            _STAMP.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000),
+            self._names,
+            self._arrays.pack(n, *position, n, *velocity, n, *effort)))
+
+    def encode_generic(self, stamp_ns: int, position, velocity,
+                       effort) -> bytes:
+        """:meth:`encode` array by array (the reference it is tested
+        against)."""
         parts = [_ENCAP_LE,
                  _STAMP.pack(stamp_ns // 1_000_000_000,
                              stamp_ns % 1_000_000_000),
@@ -155,5 +182,59 @@ def odometry_view(data: bytes):
         _TwistCov(_Twist(_Xyz(lx, ly, lz), _Xyz(ax, ay, az)), twist_cov))
 
 
+# The little- and big-endian forms of what odometry_state reads: the stamp
+# and the first string's length; a string's length; pose (7 d); twist (6 d).
+_ODOM_FORMATS = {
+    b"\x00\x01": (struct.Struct("<iII"), _U32, _POSE,
+                  struct.Struct("<6d")),
+    b"\x00\x00": (struct.Struct(">iII"), struct.Struct(">I"),
+                  struct.Struct(">7d"), struct.Struct(">6d")),
+}
+#: Bytes after the pose: its covariance, then the twist and its covariance.
+_POSE_COV = 36 * 8
+_TWIST_END = 6 * 8 + 36 * 8
+
+
+def odometry_state(msg, frame_id: str | None = None):
+    """:func:`~carry_follower.ros.convert.odometry_to_state` of an Odometry
+    given as its CDR bytes (a ``raw=True`` subscription's message) or as a
+    message object.
+
+    The bytes are decoded straight into the checked fields (the stamp, the
+    frame, the pose and the twist; the covariances are skipped but must be
+    there), without the per-message objects a typed subscription or
+    :func:`odometry_view` builds: the same result and the same
+    :class:`~carry_follower.ros.convert.Rejected` reasons, several times
+    faster.  Both CDR byte orders are read."""
+    if not isinstance(msg, (bytes, bytearray, memoryview)):
+        return odometry_to_state(msg, frame_id)
+    data = msg
+    try:
+        head, u32, pose, twist = _ODOM_FORMATS[bytes(data[:2])]
+    except KeyError:
+        raise Rejected("malformed", "not a CDR encapsulation") from None
+    try:
+        sec, nanosec, n = head.unpack_from(data, 4)
+        end = 16 + n
+        if n < 1 or end > len(data) or data[end - 1] != 0:
+            raise Rejected("malformed", "bad CDR string")
+        frame = bytes(data[16:end - 1]).decode("utf-8")
+        off = end + (-(end - 4)) % 4
+        (n,) = u32.unpack_from(data, off)
+        end = off + 4 + n
+        if n < 1 or end > len(data) or data[end - 1] != 0:
+            raise Rejected("malformed", "bad CDR string")
+        off = end + (-(end - 4)) % 8
+        px, py, pz, qx, qy, qz, qw = pose.unpack_from(data, off)
+        off += 56 + _POSE_COV
+        vx, vy, _, _, _, wz = twist.unpack_from(data, off)
+        if off + _TWIST_END > len(data):
+            raise Rejected("malformed", "Odometry truncated")
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise Rejected("malformed", str(exc)) from None
+    return checked_state(frame, sec, nanosec, px, py, pz, qx, qy, qz, qw,
+                         vx, vy, wz, frame_id)
+
+
 __all__ = ["OdometryEncoder", "JointStateEncoder", "twist_bytes",
-           "odometry_view"]
+           "odometry_state", "odometry_view"]

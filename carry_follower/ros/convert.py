@@ -53,35 +53,47 @@ def odometry_to_state(msg: Odometry, frame_id: str | None = None):
     """``(stamp_ns, pose [x, y, yaw], twist [v, omega])`` of a checked
     Odometry; the twist is read in the child frame (``linear.x``,
     ``angular.z``), as diff_drive_controller publishes it."""
-    if frame_id is not None and msg.header.frame_id != frame_id:
-        raise Rejected("wrong_frame", f"frame_id '{msg.header.frame_id}', "
-                                      f"expected '{frame_id}'")
-    if msg.header.stamp.nanosec >= 1_000_000_000:
-        raise Rejected("bad_stamp", f"nanosec {msg.header.stamp.nanosec} "
-                                    f">= 1e9")
     p = msg.pose.pose.position
     q = msg.pose.pose.orientation
     tw = msg.twist.twist
-    if not _finite(p.x, p.y, p.z, q.x, q.y, q.z, q.w, tw.linear.x,
-                   tw.linear.y, tw.angular.z):
+    return checked_state(msg.header.frame_id, msg.header.stamp.sec,
+                         msg.header.stamp.nanosec, p.x, p.y, p.z,
+                         q.x, q.y, q.z, q.w, tw.linear.x, tw.linear.y,
+                         tw.angular.z, frame_id)
+
+
+def checked_state(frame: str, sec: int, nanosec: int, px: float, py: float,
+                  pz: float, qx: float, qy: float, qz: float, qw: float,
+                  vx: float, vy: float, wz: float,
+                  frame_id: str | None = None):
+    """The checks of :func:`odometry_to_state` on the fields it reads
+    (the one set of input checks, whatever decoded the message)."""
+    if frame_id is not None and frame != frame_id:
+        raise Rejected("wrong_frame", f"frame_id '{frame}', "
+                                      f"expected '{frame_id}'")
+    if nanosec >= 1_000_000_000:
+        raise Rejected("bad_stamp", f"nanosec {nanosec} >= 1e9")
+    # A finite sum means every term is finite (a NaN or an Inf makes it
+    # NaN or Inf); only a sum that is not (NaN/Inf, or finite values
+    # overflowing) needs the check value by value.
+    if not math.isfinite(px + py + pz + qx + qy + qz + qw + vx + vy + wz) \
+            and not _finite(px, py, pz, qx, qy, qz, qw, vx, vy, wz):
         raise Rejected("non_finite", "pose or twist has NaN/Inf")
-    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise Rejected("bad_quaternion", f"|q| = {norm:.6g}")
-    if max(abs(p.x), abs(p.y), abs(p.z)) > MAX_ABS_POSITION:
-        raise Rejected("out_of_range", f"position ({p.x:.3g}, {p.y:.3g}, "
-                                       f"{p.z:.3g}) beyond "
+    if max(abs(px), abs(py), abs(pz)) > MAX_ABS_POSITION:
+        raise Rejected("out_of_range", f"position ({px:.3g}, {py:.3g}, "
+                                       f"{pz:.3g}) beyond "
                                        f"{MAX_ABS_POSITION:g} m")
-    if max(abs(tw.linear.x), abs(tw.linear.y)) > MAX_ABS_SPEED \
-            or abs(tw.angular.z) > MAX_ABS_RATE:
-        raise Rejected("out_of_range", f"twist ({tw.linear.x:.3g}, "
-                                       f"{tw.linear.y:.3g}, "
-                                       f"{tw.angular.z:.3g}) beyond "
+    if max(abs(vx), abs(vy)) > MAX_ABS_SPEED or abs(wz) > MAX_ABS_RATE:
+        raise Rejected("out_of_range", f"twist ({vx:.3g}, {vy:.3g}, "
+                                       f"{wz:.3g}) beyond "
                                        f"{MAX_ABS_SPEED:g} m/s, "
                                        f"{MAX_ABS_RATE:g} rad/s")
-    yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
-    return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, yaw]),
-            np.array([tw.linear.x, tw.angular.z]))
+    yaw = quaternion_to_yaw(qx, qy, qz, qw)
+    return (int(sec) * 1_000_000_000 + int(nanosec), np.array([px, py, yaw]),
+            np.array([vx, wz]))
 
 
 def state_to_odometry(stamp_ns: int, frame_id: str, child_frame_id: str,

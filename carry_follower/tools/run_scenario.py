@@ -82,8 +82,8 @@ class Collector:
         from nav_msgs.msg import Odometry
         from std_msgs.msg import Float64MultiArray
 
-        from ..ros.cdr import odometry_view
-        from ..ros.convert import Rejected, odometry_to_state
+        from ..ros.cdr import odometry_state
+        from ..ros.convert import Rejected
         self.data = RunData()
         self.cfg = cfg
         self.quiet = quiet
@@ -103,8 +103,7 @@ class Collector:
             def cb(data):
                 self.counts[f"/{which}/odom"] += 1
                 try:
-                    stamp, pose, twist = odometry_to_state(
-                        odometry_view(data))
+                    stamp, pose, twist = odometry_state(data)
                 except Rejected:
                     return
                 self.data.add_odom(which, stamp, pose, twist)
