@@ -29,6 +29,7 @@ import importlib.util
 import json
 import os
 import re
+import struct
 import sys
 import threading
 import time
@@ -371,6 +372,86 @@ class _Topic:
     count: int = 0
 
 
+#: An MCAP Message record's opcode, length and fields before the data.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+
+
+class _FastMessages:
+    """``mcap.writer.Writer.add_message`` without its per-message objects.
+
+    The library builds a ``Message`` dataclass and packs it field by field
+    with a seek back for the length: at the sub-step rate of a lockstep run
+    that cost more than taking the message.  This appends the same Message
+    record (one ``struct.pack``) to the chunk being built and keeps the
+    same chunk index, message index and statistics the library keeps, so
+    the file is byte for byte the one the library writes (a test holds it).
+    It needs the internals of the pinned ``mcap`` version:
+    :meth:`attach` returns None where they are not as expected, and the
+    writer uses the library's own path.
+    """
+
+    __slots__ = ("_chunk", "_stats", "_chunk_size", "_finalize", "_index")
+
+    def __init__(self, chunk: Any, stats: Any, chunk_size: int, finalize: Any,
+                 index: type) -> None:
+        self._index = index
+        self._chunk = chunk
+        self._stats = stats
+        self._chunk_size = chunk_size
+        self._finalize = finalize
+
+    @classmethod
+    def attach(cls, writer: Any, chunk_size: int) -> "_FastMessages | None":
+        try:
+            from mcap.records import MessageIndex
+            chunk = writer._Writer__chunk_builder
+            stats = writer._Writer__statistics
+            finalize = writer._Writer__maybe_finalize_chunk
+            ok = (chunk is not None and writer._Writer__chunk_size == chunk_size
+                  and isinstance(chunk.message_indices, dict)
+                  and hasattr(chunk.record_writer, "_buffer")
+                  and hasattr(stats, "channel_message_counts"))
+        except (AttributeError, ImportError):
+            return None
+        if not ok:
+            return None
+        return cls(chunk, stats, chunk_size, finalize, MessageIndex)
+
+    def add(self, channel_id: int, sequence: int, log_time: int, publish_time: int,
+            data: bytes) -> None:
+        stats = self._stats
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        elif log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+
+        chunk = self._chunk
+        if chunk.num_messages == 0:
+            chunk.message_start_time = log_time
+        elif log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        buf = chunk.record_writer._buffer
+        offset = buf.tell()
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = self._index(
+                channel_id=channel_id, records=[])
+        index.records.append((log_time, offset))
+        chunk.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), channel_id,
+                                     sequence, log_time, publish_time))
+        buf.write(data)
+        if offset + 31 + len(data) > self._chunk_size:
+            self._finalize()
+
+
 class BagWriter:
     """Write ROS 2 CDR messages to an MCAP bag rosbag2 and rosbags can read.
 
@@ -444,6 +525,7 @@ class BagWriter:
                               compression=compressions[compression])
         self._writer.start(profile="ros2", library=_library_string())
         self._file.flush()
+        self._fast = _FastMessages.attach(self._writer, chunk_size)
         _OPEN_WRITERS.add(self)
 
     # -- registration and writing ------------------------------------------
@@ -488,20 +570,29 @@ class BagWriter:
         if log_time_ns < 0:
             raise ValueError(f"log_time_ns {log_time_ns}: must be >= 0")
         publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
+        if not isinstance(cdr_bytes, bytes):
+            cdr_bytes = bytes(cdr_bytes)
         with self._lock:
-            self._check_open()
+            if self._closed:
+                self._check_open()
             entry = self._topics.get(topic)
             if entry is None:
                 raise BagError(f"topic {topic} was not added to the bag")
-            self._writer.add_message(channel_id=entry.channel_id, log_time=log_time_ns,
-                                     data=bytes(cdr_bytes), publish_time=publish_time_ns,
-                                     sequence=entry.count)
+            if self._fast is not None:
+                self._fast.add(entry.channel_id, entry.count, log_time_ns,
+                               publish_time_ns, cdr_bytes)
+            else:
+                self._writer.add_message(channel_id=entry.channel_id, log_time=log_time_ns,
+                                         data=cdr_bytes, publish_time=publish_time_ns,
+                                         sequence=entry.count)
             entry.count += 1
             self._count += 1
-            self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns,
-                                                                           log_time_ns)
-            self._end_ns = log_time_ns if self._end_ns is None else max(self._end_ns,
-                                                                       log_time_ns)
+            if self._start_ns is None:
+                self._start_ns = self._end_ns = log_time_ns
+            elif log_time_ns < self._start_ns:
+                self._start_ns = log_time_ns
+            elif log_time_ns > self._end_ns:
+                self._end_ns = log_time_ns
             if (self._flush_interval is not None
                     and time.monotonic() - self._last_flush >= self._flush_interval):
                 self._flush_locked()

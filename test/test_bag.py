@@ -616,3 +616,41 @@ def test_path_is_str_or_pathlike(tmp_path):
         assert isinstance(writer.path, Path)
     with pytest.raises(ValueError, match="storage"):
         BagWriter(tmp_path / "z", storage="sqlite3")
+
+
+@pytest.mark.parametrize("chunk_size", [300, 4096, 768 * 1024])
+def test_fast_message_path_writes_the_library_s_bytes(tmp_path, monkeypatch,
+                                                      chunk_size):
+    """BagWriter appends messages to the mcap chunk itself (no per-message
+    objects); the file is byte for byte the one mcap's own add_message
+    writes, across chunk boundaries, flushes and out-of-order log times."""
+    rng = np.random.default_rng(7)
+    plan = []
+    for i in range(400):
+        topic = ["/a", "/b", "/c"][int(rng.integers(3))]
+        log = 1_000_000 + i * 1000 - int(rng.integers(0, 3000))
+        data = bytes(rng.integers(0, 256, int(rng.integers(4, 120)),
+                                  dtype=np.uint8))
+        plan.append((topic, data, log, log + int(rng.integers(0, 50))))
+
+    def write(path, fast):
+        if not fast:
+            monkeypatch.setattr(bag._FastMessages, "attach",
+                                classmethod(lambda cls, w, c: None))
+        w = BagWriter(path, chunk_size=chunk_size, flush_interval_s=None)
+        assert (w._fast is not None) == fast
+        for name, type_name in (("/a", "std_msgs/msg/String"),
+                                ("/b", "geometry_msgs/msg/Twist"),
+                                ("/c", "std_msgs/msg/String")):
+            w.add_topic(name, type_name)
+        for i, (topic, data, log, pub) in enumerate(plan):
+            w.write(topic, data, log, publish_time_ns=pub)
+            if i == 150:
+                w.flush()
+        w.close()
+        monkeypatch.undo()
+        return (path / f"{path.name}_0.mcap").read_bytes()
+
+    # same bag name in both (the metadata names the file)
+    assert write(tmp_path / "fast" / "bag", True) \
+        == write(tmp_path / "slow" / "bag", False)

@@ -339,9 +339,16 @@ class Recorder(Node):
         if not rec.in_bag:
             # Subscribed before any publisher was known: the sender exists now.
             self._add_to_bag(rec, self._offers(topic))
-        now = self._log_clock.now().nanoseconds
+        now = self._now_ns()
         self._writer.write(topic, data, now, publish_time_ns=source if source else now)
         self._counts[topic] += 1
+
+    def _now_ns(self) -> int:
+        """This node's clock in ns: ``Clock.now()`` without the ``Time``
+        object it builds (every recorded message asks)."""
+        handle = self._log_clock.handle
+        with handle:
+            return handle.get_now().nanoseconds
 
     # -- state and shutdown ------------------------------------------------------
 
