@@ -21,6 +21,11 @@ step (``carry_follower.sim.simulate``).
 The nodes spin on rclpy's ``EventsExecutor`` (its ready queue lives in C++;
 the ``SingleThreadedExecutor`` rebuilds a wait set in Python for every
 callback, which made the ~45 messages of a control period cost ~15 ms).
+A stage is awaited with one ``spin_until_future_complete`` rather than a
+``spin_once`` per message (~95 deliveries per control period with a
+recorder): every subscription callback of the composed nodes is wrapped so
+that, once it has run, it checks the awaited condition and completes the
+stage's future, which stops the executor's loop.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from ..params import Config
@@ -41,6 +47,9 @@ from .simbase import CLOCK_QOS
 
 #: A stage that does not complete within this wall time is an error.
 STAGE_TIMEOUT_S = 10.0
+#: Longest single spin while a stage is awaited: how soon an interrupt (or
+#: a condition no hooked callback changes) is noticed.
+SPIN_SLICE_S = 0.05
 
 
 class StageTimeout(RuntimeError):
@@ -164,11 +173,33 @@ class LockstepRunner:
             self.nodes.extra.append(self.relay)
         for make in extra_nodes:
             self.nodes.extra.append(make(context))
+        #: the awaited stage: (condition, future completed when it holds)
+        self._pending: tuple | None = None
+        for n in self.nodes.all():
+            self._hook_callbacks(n)
         self.executor = EventsExecutor(context=context)
         for n in self.nodes.all():
             self.executor.add_node(n)
         self.tick = 0
         self.interrupted = False
+
+    def _hook_callbacks(self, node: Node) -> None:
+        """Wrap the node's (message-only) subscription callbacks so that
+        each checks the awaited stage's condition after it has run."""
+        from rclpy.subscription import Subscription
+        for sub in node.subscriptions:
+            if sub._callback_type != Subscription.CallbackType.MessageOnly:
+                continue
+            sub.callback = self._hooked(sub.callback)
+
+    def _hooked(self, callback):
+        def run(msg):
+            callback(msg)
+            pending = self._pending
+            if pending is not None and pending[0]():
+                self._pending = None
+                pending[1].set_result(True)
+        return run
 
     def interrupt(self, *_args) -> None:
         """Stop at the next stage boundary with ``KeyboardInterrupt``.
@@ -180,15 +211,29 @@ class LockstepRunner:
         self.interrupted = True
 
     # -- stepping -------------------------------------------------------------
-    def _wait(self, cond, what: str) -> None:
+    def _wait(self, cond, what) -> None:
+        """Spin until ``cond()`` holds; ``what`` names the stage (or is a
+        function returning the name of the part still missing)."""
+        if cond():
+            return
+        future = Future()
+        self._pending = (cond, future)
         deadline = time.monotonic() + STAGE_TIMEOUT_S
-        while not cond():
-            if self.interrupted:
-                raise KeyboardInterrupt
-            if time.monotonic() > deadline:
-                raise StageTimeout(f"lockstep tick {self.tick}: timed out "
-                                   f"waiting for {what}")
-            self.executor.spin_once(timeout_sec=0.05)
+        try:
+            while not future.done():
+                if self.interrupted:
+                    raise KeyboardInterrupt
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    name = what() if callable(what) else what
+                    raise StageTimeout(f"lockstep tick {self.tick}: timed "
+                                       f"out waiting for {name}")
+                self.executor.spin_until_future_complete(
+                    future, timeout_sec=min(left, SPIN_SLICE_S))
+                if not future.done() and cond():
+                    break
+        finally:
+            self._pending = None
 
     def publish_clock(self, t_ns: int) -> None:
         self._clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
@@ -201,14 +246,23 @@ class LockstepRunner:
         t_ns = self.tick * self.ts_ns
         steps = n.controller.steps
         torques = n.follower.torque_count
+        leader, follower, controller = n.leader, n.follower, n.controller
+        # The stages in order; they are awaited as one (each holds once
+        # the ones before it do, and a timeout names the first missing).
+        stages = (
+            (lambda: leader.last_ns == t_ns, "leader_sim state"),
+            (lambda: follower.last_ns == t_ns, "follower_sim state"),
+            (lambda: controller.steps > steps
+             and controller.last_step_ns == t_ns, "follower_controller step"),
+            (lambda: follower.torque_count > torques, "follower_sim torque"),
+        )
         self.publish_clock(t_ns)
-        self._wait(lambda: n.leader.last_ns == t_ns, "leader_sim state")
-        self._wait(lambda: n.follower.last_ns == t_ns, "follower_sim state")
-        self._wait(lambda: n.controller.steps > steps
-                   and n.controller.last_step_ns == t_ns,
-                   "follower_controller step")
-        self._wait(lambda: n.follower.torque_count > torques,
-                   "follower_sim torque")
+        self._wait(lambda: (follower.torque_count > torques
+                            and controller.last_step_ns == t_ns
+                            and controller.steps > steps
+                            and leader.last_ns == t_ns
+                            and follower.last_ns == t_ns),
+                   lambda: next(w for c, w in stages if not c()))
         self._leader_command(t_ns)
         self.tick += 1
 
@@ -216,10 +270,10 @@ class LockstepRunner:
         """The Twist source's command for ``t_k``, held by the leader."""
         n = self.nodes
         if n.twist is not None:
-            cmds = n.leader.cmd_count
+            leader = n.leader
+            cmds = leader.cmd_count
             n.twist.publish_at(t_ns * 1e-9)
-            self._wait(lambda: n.leader.cmd_count > cmds,
-                       "leader_sim command")
+            self._wait(lambda: leader.cmd_count > cmds, "leader_sim command")
 
     def _step_with_faults(self) -> None:
         """:meth:`step` with the relay between the nodes: the simulators'
