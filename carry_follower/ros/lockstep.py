@@ -141,7 +141,9 @@ class LockstepRunner:
             node_params["follower_controller"] = {
                 **node_params.get("follower_controller", {}),
                 "lockstep_trigger": "tick"}
-        clock = Node("lockstep_clock", context=context)
+        clock = Node("lockstep_clock", context=context,
+                     parameter_overrides=[Parameter("use_sim_time",
+                                                    value=True)])
         self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
         self._tick_pub = clock.create_publisher(Clock, "lockstep/tick",
                                                 CLOCK_QOS)
@@ -173,6 +175,7 @@ class LockstepRunner:
             self.nodes.extra.append(self.relay)
         for make in extra_nodes:
             self.nodes.extra.append(make(context))
+        self._share_time_source()
         #: the awaited stage: (condition, future completed when it holds)
         self._pending: tuple | None = None
         for n in self.nodes.all():
@@ -182,6 +185,25 @@ class LockstepRunner:
             self.executor.add_node(n)
         self.tick = 0
         self.interrupted = False
+
+    def _share_time_source(self) -> None:
+        """One ``/clock`` subscription sets the simulated time of every
+        node's clock (the clock node's time source), instead of one per
+        node on ``use_sim_time``: each was a message taken and a callback
+        per tick.  The clock message is taken before any state it causes
+        (they are published in its handlers), so every node reads the same
+        time as with its own subscription."""
+        shared = getattr(self.nodes.clock, "_time_source", None)
+        if shared is None or not shared.ros_time_is_active:
+            return
+        for node in self.nodes.all():
+            if node is self.nodes.clock:
+                continue
+            own = getattr(node, "_time_source", None)
+            if own is None or not own.ros_time_is_active:
+                continue
+            own.detach_node()
+            shared.attach_clock(node.get_clock())
 
     def _hook_callbacks(self, node: Node) -> None:
         """Wrap the node's (message-only) subscription callbacks so that
