@@ -168,6 +168,7 @@ class Recorder(Node):
         self._counts: dict[str, int] = {}
         self._wanted: dict[str, str] = {}      # explicit topic -> type ('' = from graph)
         self._failed: set[str] = set()
+        self._listeners: dict[str, list] = {}
         self._closed = False
 
         for i, name in enumerate(self.settings.topics):
@@ -342,6 +343,17 @@ class Recorder(Node):
         now = self._now_ns()
         self._writer.write(topic, data, now, publish_time_ns=source if source else now)
         self._counts[topic] += 1
+        listeners = self._listeners.get(topic)
+        if listeners is not None:
+            for listener in listeners:
+                listener(data)
+
+    def add_listener(self, topic: str, listener) -> None:
+        """Call ``listener(cdr_bytes)`` with every message of ``topic`` once
+        it is written: an in-process consumer of the recorded stream (the
+        lockstep run's summary) reads it from here rather than taking each
+        message a second time from a subscription of its own."""
+        self._listeners.setdefault(self.resolve_topic_name(topic), []).append(listener)
 
     def _now_ns(self) -> int:
         """This node's clock in ns: ``Clock.now()`` without the ``Time``

@@ -78,7 +78,11 @@ class Collector:
     """Feeds a :class:`RunData` from the live topics and prints progress."""
 
     def __init__(self, node, cfg: Config, progress_period_s: float,
-                 quiet: bool):
+                 quiet: bool, recorder=None):
+        """``recorder``: a :class:`~carry_follower.nodes.recorder.Recorder`
+        in the same process that records these topics; the collector then
+        reads the messages it records (the same bytes, in the same order)
+        instead of taking each a second time from its own subscriptions."""
         from nav_msgs.msg import Odometry
         from std_msgs.msg import Float64MultiArray
 
@@ -108,6 +112,14 @@ class Collector:
                     return
                 self.data.add_odom(which, stamp, pose, twist)
             return cb
+        if recorder is not None:
+            from rclpy.serialization import deserialize_message
+            recorder.add_listener("leader/odom", odom("leader"))
+            recorder.add_listener("follower/odom", odom("follower"))
+            recorder.add_listener(
+                "follower_controller/status", lambda data: self._on_status(
+                    deserialize_message(data, Float64MultiArray)))
+            return
         node.create_subscription(Odometry, "leader/odom", odom("leader"),
                                  1000, raw=True)
         node.create_subscription(Odometry, "follower/odom", odom("follower"),
@@ -235,8 +247,9 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
         def make_collector(context):
             node = Node("run_scenario", context=context)
             nonlocal collector
+            # With a recorder (made first), from what it records.
             collector = Collector(node, cfg, args.progress_period,
-                                  args.quiet)
+                                  args.quiet, recorder=recorder)
             return node
 
         extra = [make_collector]
