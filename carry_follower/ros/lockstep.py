@@ -207,10 +207,14 @@ class LockstepRunner:
 
     def _hook_callbacks(self, node: Node) -> None:
         """Wrap the node's (message-only) subscription callbacks so that
-        each checks the awaited stage's condition after it has run."""
+        each checks the awaited stage's condition after it has run.
+        Idempotent; :meth:`_wait` calls it again for subscriptions created
+        since (a lifecycle transition, a recorder's re-subscription)."""
         from rclpy.subscription import Subscription
         for sub in node.subscriptions:
-            if sub._callback_type != Subscription.CallbackType.MessageOnly:
+            if (getattr(sub.callback, "_lockstep_hooked", False)
+                    or sub._callback_type
+                    != Subscription.CallbackType.MessageOnly):
                 continue
             sub.callback = self._hooked(sub.callback)
 
@@ -221,6 +225,7 @@ class LockstepRunner:
             if pending is not None and pending[0]():
                 self._pending = None
                 pending[1].set_result(True)
+        run._lockstep_hooked = True
         return run
 
     def interrupt(self, *_args) -> None:
@@ -238,6 +243,8 @@ class LockstepRunner:
         function returning the name of the part still missing)."""
         if cond():
             return
+        for node in self.nodes.all():
+            self._hook_callbacks(node)
         future = Future()
         self._pending = (cond, future)
         deadline = time.monotonic() + STAGE_TIMEOUT_S
