@@ -97,9 +97,9 @@ from ..inputs import InputConditioner
 from ..markers import MarkerThrottle, step_markers
 from ..params import (ControllerParams, InputParams, LeaderParams,
                       ParameterError, RobotParams, SimParams, check_band)
-from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
-                           stamp_to_ns, torques_to_msg, twist_to_cmd,
-                           wheel_order)
+from ..ros.cdr import odometry_state
+from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
+                           torques_to_msg, twist_to_cmd, wheel_order)
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
 from ..ros.params import declare_group_values, declare_plain, read_group
@@ -205,10 +205,14 @@ class FollowerControllerNode(LifecycleNode):
         self.marker_pub = self.create_publisher(MarkerArray, "~/markers", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray,
                                               "/diagnostics", 10)
+        # Raw CDR bytes, decoded by carry_follower.ros.cdr.odometry_state:
+        # a typed Odometry costs ~8x more to take than the bytes.
         self.create_subscription(Odometry, "leader/odom",
-                                 lambda m: self._on_odom("leader", m), 100)
+                                 lambda m: self._on_odom("leader", m), 100,
+                                 raw=True)
         self.create_subscription(Odometry, "follower/odom",
-                                 lambda m: self._on_odom("follower", m), 100)
+                                 lambda m: self._on_odom("follower", m), 100,
+                                 raw=True)
         if self.intent_stamped:
             self.create_subscription(TwistStamped, self.intent_topic,
                                      lambda m: self._on_intent(m.twist), 100)
@@ -463,12 +467,12 @@ class FollowerControllerNode(LifecycleNode):
         self.get_logger().warn(f"{which}/odom rejected: {exc}",
                                throttle_duration_sec=1.0)
 
-    def _on_odom(self, which: str, msg: Odometry) -> None:
+    def _on_odom(self, which: str, msg: Odometry | bytes) -> None:
         if self.inputs is None:
             return  # not configured: nothing to hold them for
         self.received[which] += 1
         try:
-            stamp, pose, twist = odometry_to_state(msg, self.frame_id)
+            stamp, pose, twist = odometry_state(msg, self.frame_id)
         except Rejected as exc:
             self._reject(which, exc)
             return

@@ -24,6 +24,11 @@ step (``carry_follower.sim.simulate``).
 The nodes spin on rclpy's ``EventsExecutor`` (its ready queue lives in C++;
 the ``SingleThreadedExecutor`` rebuilds a wait set in Python for every
 callback, which made the ~45 messages of a control period cost ~15 ms).
+A stage is awaited with one ``spin_until_future_complete`` rather than a
+``spin_once`` per message (~95 deliveries per control period with a
+recorder): every subscription callback of the composed nodes is wrapped so
+that, once it has run, it checks the awaited condition and completes the
+stage's future, which stops the executor's loop.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from ..params import Config
@@ -44,6 +50,9 @@ from .simbase import CLOCK_QOS
 
 #: A stage that does not complete within this wall time is an error.
 STAGE_TIMEOUT_S = 10.0
+#: Longest single spin while a stage is awaited: how soon an interrupt (or
+#: a condition no hooked callback changes) is noticed.
+SPIN_SLICE_S = 0.05
 
 
 class StageTimeout(RuntimeError):
@@ -142,7 +151,9 @@ class LockstepRunner:
             node_params["follower_controller"] = {
                 **node_params.get("follower_controller", {}),
                 "lockstep_trigger": "tick"}
-        clock = Node("lockstep_clock", context=context)
+        clock = Node("lockstep_clock", context=context,
+                     parameter_overrides=[Parameter("use_sim_time",
+                                                    value=True)])
         self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
         self._tick_pub = clock.create_publisher(Clock, "lockstep/tick",
                                                 CLOCK_QOS)
@@ -184,11 +195,58 @@ class LockstepRunner:
             self.nodes.extra.append(self.relay)
         for make in extra_nodes:
             self.nodes.extra.append(make(context))
+        self._share_time_source()
+        #: the awaited stage: (condition, future completed when it holds)
+        self._pending: tuple | None = None
+        for n in self.nodes.all():
+            self._hook_callbacks(n)
         self.executor = EventsExecutor(context=context)
         for n in self.nodes.all():
             self.executor.add_node(n)
         self.tick = 0
         self.interrupted = False
+
+    def _share_time_source(self) -> None:
+        """One ``/clock`` subscription sets the simulated time of every
+        node's clock (the clock node's time source), instead of one per
+        node on ``use_sim_time``: each was a message taken and a callback
+        per tick.  The clock message is taken before any state it causes
+        (they are published in its handlers), so every node reads the same
+        time as with its own subscription."""
+        shared = getattr(self.nodes.clock, "_time_source", None)
+        if shared is None or not shared.ros_time_is_active:
+            return
+        for node in self.nodes.all():
+            if node is self.nodes.clock:
+                continue
+            own = getattr(node, "_time_source", None)
+            if own is None or not own.ros_time_is_active:
+                continue
+            own.detach_node()
+            shared.attach_clock(node.get_clock())
+
+    def _hook_callbacks(self, node: Node) -> None:
+        """Wrap the node's (message-only) subscription callbacks so that
+        each checks the awaited stage's condition after it has run.
+        Idempotent; :meth:`_wait` calls it again for subscriptions created
+        since (a lifecycle transition, a recorder's re-subscription)."""
+        from rclpy.subscription import Subscription
+        for sub in node.subscriptions:
+            if (getattr(sub.callback, "_lockstep_hooked", False)
+                    or sub._callback_type
+                    != Subscription.CallbackType.MessageOnly):
+                continue
+            sub.callback = self._hooked(sub.callback)
+
+    def _hooked(self, callback):
+        def run(msg):
+            callback(msg)
+            pending = self._pending
+            if pending is not None and pending[0]():
+                self._pending = None
+                pending[1].set_result(True)
+        run._lockstep_hooked = True
+        return run
 
     def interrupt(self, *_args) -> None:
         """Stop at the next stage boundary with ``KeyboardInterrupt``.
@@ -200,15 +258,31 @@ class LockstepRunner:
         self.interrupted = True
 
     # -- stepping -------------------------------------------------------------
-    def _wait(self, cond, what: str) -> None:
+    def _wait(self, cond, what) -> None:
+        """Spin until ``cond()`` holds; ``what`` names the stage (or is a
+        function returning the name of the part still missing)."""
+        if cond():
+            return
+        for node in self.nodes.all():
+            self._hook_callbacks(node)
+        future = Future()
+        self._pending = (cond, future)
         deadline = time.monotonic() + STAGE_TIMEOUT_S
-        while not cond():
-            if self.interrupted:
-                raise KeyboardInterrupt
-            if time.monotonic() > deadline:
-                raise StageTimeout(f"lockstep tick {self.tick}: timed out "
-                                   f"waiting for {what}")
-            self.executor.spin_once(timeout_sec=0.05)
+        try:
+            while not future.done():
+                if self.interrupted:
+                    raise KeyboardInterrupt
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    name = what() if callable(what) else what
+                    raise StageTimeout(f"lockstep tick {self.tick}: timed "
+                                       f"out waiting for {name}")
+                self.executor.spin_until_future_complete(
+                    future, timeout_sec=min(left, SPIN_SLICE_S))
+                if not future.done() and cond():
+                    break
+        finally:
+            self._pending = None
 
     def publish_clock(self, t_ns: int) -> None:
         self._clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
@@ -230,15 +304,29 @@ class LockstepRunner:
         t_ns = self.tick * self.ts_ns
         steps = n.controller.steps
         torques = n.follower.torque_count
+        leader, follower, controller = n.leader, n.follower, n.controller
+        # The stages in order; they are awaited as one (each holds once
+        # the ones before it do, and a timeout names the first missing).
+        stages = (
+            (lambda: leader.last_ns == t_ns, "leader_sim state"),
+            (lambda: follower.last_ns == t_ns, "follower_sim state"),
+            (lambda: controller.steps > steps
+             and controller.last_step_ns == t_ns, "follower_controller step"),
+            (lambda: follower.torque_count > torques, "follower_sim torque"),
+        )
         self.publish_clock(t_ns)
-        self._wait(lambda: n.leader.last_ns == t_ns, "leader_sim state")
-        self._wait(lambda: n.follower.last_ns == t_ns, "follower_sim state")
-        if not self.controller_dead:
-            self._wait(lambda: n.controller.steps > steps
-                       and n.controller.last_step_ns == t_ns,
-                       "follower_controller step")
-            self._wait(lambda: n.follower.torque_count > torques,
-                       "follower_sim torque")
+        if self.controller_dead:
+            # a killed controller: the states only
+            self._wait(lambda: (leader.last_ns == t_ns
+                                and follower.last_ns == t_ns),
+                       lambda: next(w for c, w in stages[:2] if not c()))
+        else:
+            self._wait(lambda: (follower.torque_count > torques
+                                and controller.last_step_ns == t_ns
+                                and controller.steps > steps
+                                and leader.last_ns == t_ns
+                                and follower.last_ns == t_ns),
+                       lambda: next(w for c, w in stages if not c()))
         self._leader_command(t_ns)
         self.tick += 1
 
