@@ -311,7 +311,7 @@ def test_sparse_ltv_rows_equal_the_condensed_rows(seed):
     # slow ADMM solves leave plan tails apart at its tolerance while the
     # torques agree (the closed-loop test below holds those)
     over = dict(horizon=h, band_points=int(rng.integers(1, 4)), d_min=0.45,
-                d_max=0.55, band_iterations=1, max_iter=4000)
+                d_max=0.55, band_iterations=1, max_iter=4000, move_blocks=0)
     ctl = _controllers(**over)
     cfg = load_config(overrides={f"controller.{k}": v
                                  for k, v in over.items()})
