@@ -107,7 +107,9 @@ def parse_status(label: str, data) -> ControllerStatus:
     if not 0 <= source < len(st.SOURCES):
         raise GuardInputError("bad_value", f"source = {rec['source']}")
     life = None
-    if "lifecycle_state" in rec:
+    # 0 is what the record holds when its publisher did not set the field
+    # (status.encode fills missing fields with 0): not reported
+    if "lifecycle_state" in rec and rec["lifecycle_state"] != 0:
         life = int(round(rec["lifecycle_state"]))
         if life not in LIFECYCLE_STATES:
             raise GuardInputError(

@@ -16,6 +16,11 @@
       move_blocks: 10         # torque blocks: 1 sample, then 9 of 5-6
       band_points: 1          # prediction instants per T_s (10 ms)
       band_spacing: 0.02      # s between constrained instants
+      q_omega: 2.0            # omega tracking weight: 10 x T_s / 50 ms.  At
+                              # 10 the omega loop chatters at 100 Hz and a
+                              # follower driving backwards falls behind
+                              # (17 of 200 random drives out of the tight
+                              # band; 0 of 40 with 2.0: docs/rate.md)
     sim:
       substeps: 2             # 5 ms sub-steps, as at 20 Hz: D is sampled
                               # and the states are published at 200 Hz at

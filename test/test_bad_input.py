@@ -304,10 +304,15 @@ def test_fuzzed_parameters_through_the_service(ros):  # noqa: F811
             def ok_band(b, ps):
                 """Would this set be accepted, from band ``b``?"""
                 b = dict(b)
-                for p in ps:
+                # rclpy refuses a wrong type anywhere in the set; the node
+                # judges the set it would end with (a name given twice:
+                # the last value)
+                if any(p.name not in b or not isinstance(p.value, float)
+                       for p in ps):
+                    return None
+                for p in {p.name: p for p in ps}.values():
                     v = p.value
-                    if p.name not in b or not isinstance(v, float) or \
-                            not math.isfinite(v) or not 0 < v <= BAND_MAX:
+                    if not math.isfinite(v) or not 0 < v <= BAND_MAX:
                         return None
                     b[p.name] = v
                 try:

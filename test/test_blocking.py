@@ -20,7 +20,8 @@ from carry_follower.sim import simulate
 
 HZ100 = {"controller.ts": 0.01, "controller.horizon": 50,
          "controller.move_blocks": 10, "controller.band_points": 1,
-         "controller.band_spacing": 0.02, "sim.substeps": 2}
+         "controller.band_spacing": 0.02, "controller.q_omega": 2.0,
+         "sim.substeps": 2}
 
 
 def test_block_lengths_first_sample_free_and_cover_the_horizon():
