@@ -80,6 +80,7 @@ import time
 
 import numpy as np
 import rclpy
+from rclpy.duration import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.msg import State
 from geometry_msgs.msg import Twist, TwistStamped
@@ -841,6 +842,9 @@ class FollowerControllerNode(LifecycleNode):
         try:
             if rclpy.ok(context=self.context):
                 self.publish_zero()
+                # the last word must arrive: wait (briefly) until every
+                # reliable subscriber holds it before the node goes
+                self.torque_pub.wait_for_all_acked(Duration(seconds=0.5))
         finally:
             return super().destroy_node()
 
