@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.carry_follower-setup
 OUT    ?= out
 
-.PHONY: setup test demo reproduce evaluate bench robustness process-faults two-hosts clean
+.PHONY: setup test demo reproduce evaluate falsify bench robustness process-faults two-hosts clean
 .DEFAULT_GOAL := demo
 
 $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
@@ -63,3 +63,8 @@ two-hosts: $(STAMP)
 
 clean:
 	rm -rf build install log $(OUT) $(STAMP)
+
+# Adversarial leader drives against the shipped follower (docs/adversary.md).
+falsify: $(STAMP)
+	$(PY) -m carry_follower.falsify --dmin 0.45 --dmax 0.55 --budget 2000 \
+	    --seed 1 --out $(OUT)/falsify --summary-json $(OUT)/falsify/summary.json

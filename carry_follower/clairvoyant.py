@@ -244,6 +244,46 @@ def clairvoyant_bound(cfg: Config, scenario: Scenario,
         torque=best_u, t_sub=t_sub, d_sub=best_d)
 
 
+def plot_bound(cfg: Config, scenario: Scenario, res: ClairvoyantResult,
+               path: str | Path) -> Path:
+    """D over the drive: the shipped follower and the clairvoyant one, with
+    the band, above the leader's commands."""
+    from . import plotting  # noqa: F401 - selects the headless backend
+    from matplotlib.figure import Figure
+    from .sim import simulate
+    tr = simulate(cfg, scenario)
+    c = cfg.controller
+    fig = Figure(figsize=(7.5, 5.0))
+    ax, ax2 = fig.subplots(2, 1, sharex=True,
+                           gridspec_kw={"height_ratios": [2, 1]})
+    ax.plot(tr.t_sub, tr.d_sub, color="C3",
+            label=f"shipped follower ({res.causal_margin_m * 1e3:+.1f} mm)")
+    ax.plot(res.t_sub, res.d_sub, color="C0",
+            label=f"clairvoyant ({res.margin_m * 1e3:+.1f} mm)")
+    for b in (c.d_min, c.d_max):
+        ax.axhline(b, color="k", ls="--", lw=0.9)
+    ax.axhline(c.d_des, color="k", ls=":", lw=0.7)
+    ax.set_ylabel("D [m]")
+    ax.legend(fontsize="small", loc="best")
+    ax.grid(True, alpha=0.3)
+    p = scenario.profile
+    tt = np.r_[p.t, p.end]
+    ax2.step(tt, np.r_[p.v, p.v[-1]], where="post", label="v [m/s]")
+    ax2.step(tt, np.r_[p.omega, p.omega[-1]], where="post",
+             label="omega [rad/s]")
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("leader command")
+    ax2.legend(fontsize="small", loc="best")
+    ax2.grid(True, alpha=0.3)
+    ax.set_title(f"{scenario.name}: band [{c.d_min}, {c.d_max}], "
+                 f"{c.constraint_mode} mode")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m carry_follower.clairvoyant",
@@ -260,6 +300,8 @@ def main(argv=None) -> int:
                          "config/carry_follower.yaml); the controller's own "
                          "settings choose the causal follower compared with")
     ap.add_argument("--summary-json", metavar="PATH")
+    ap.add_argument("--plot", metavar="PNG",
+                    help="D over the drive, shipped vs clairvoyant follower")
     args = ap.parse_args(argv)
     over = {f"controller.{k}": getattr(args, a) for a, k in
             (("dmin", "d_min"), ("dmax", "d_max"), ("ddes", "d_des"))
@@ -283,6 +325,8 @@ def main(argv=None) -> int:
         p = Path(args.summary_json)
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(json.dumps(s, indent=1))
+    if args.plot:
+        print(f"wrote {plot_bound(cfg, scenario, res, args.plot)}")
     return 0
 
 

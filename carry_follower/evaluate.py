@@ -17,6 +17,11 @@ late and then has only its motors); those are listed and kept out of the
 violation count, never dropped quietly::
 
     python -m carry_follower.evaluate [--random 200] [--out DIR] [--jobs N]
+
+Beside every run that left the band it reports the drive's clairvoyant
+margin (:mod:`.clairvoyant`: what any follower with the same motors keeps
+knowing the drive in advance; ``--no-clairvoyant`` skips it).  Runs go to
+local processes, or to a Dask scheduler with ``--scheduler ADDRESS``.
 """
 
 from __future__ import annotations
@@ -27,12 +32,12 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from .feasibility import forced_excursions, forced_out_of_band
+from .backends import LocalBackend, add_backend_args, make_backend
 from .params import (Config, ParameterError, load_config,
                      paper_faithful_overrides, read_params_file)
 from .scenarios import HARD_SET, PAPER_SCENARIOS, load_scenario, random_drive
@@ -100,17 +105,67 @@ def run_case(job) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
-def run_all(jobs, workers: int, progress=True) -> list[dict]:
-    out = []
+def run_all(jobs, workers, progress=True) -> list[dict]:
+    """Every job's row, in job order; ``workers`` is a worker count (local
+    processes) or a backend (:mod:`.backends`: local or Dask)."""
+    if isinstance(workers, int):
+        with LocalBackend(workers) as backend:
+            return run_all(jobs, backend, progress)
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max_workers=workers) as ex:
-        for i, row in enumerate(ex.map(run_case, jobs, chunksize=2)):
-            out.append(row)
-            if progress and (i + 1) % max(1, len(jobs) // 20) == 0:
-                print(f"  {i + 1}/{len(jobs)} runs, "
-                      f"{time.monotonic() - t0:.0f} s", file=sys.stderr,
-                      flush=True)
-    return out
+    step = max(1, len(jobs) // 20)
+
+    def cb(done, total, _row):
+        if progress and (done % step == 0 or done == total):
+            print(f"  {done}/{total} runs, {time.monotonic() - t0:.0f} s",
+                  file=sys.stderr, flush=True)
+    return workers.map(run_case, jobs, cb)
+
+
+def clairvoyant_case(job) -> dict:
+    """``(drive, band, base overrides)`` -> the clairvoyant bound's summary
+    on that drive and band (:mod:`.clairvoyant`), warm-started from the
+    default follower."""
+    from .clairvoyant import clairvoyant_bound
+    name, band, base = job
+    over = dict(base)
+    over.update({"controller.d_min": band[0], "controller.d_max": band[1]})
+    return clairvoyant_bound(load_config(overrides=over),
+                             _drive(name)).summary()
+
+
+def add_clairvoyant(rows: list[dict], backend, base=None) -> None:
+    """Beside every row that left the band (model-mismatch rows excepted:
+    their plant is not the model), ``clairvoyant_margin_m``: the largest
+    margin any follower with the same motors keeps on that drive and band
+    knowing it in advance.  One solve per (drive, band)."""
+    bad = [r for r in rows if r["violations"] and not r.get("mismatch")]
+    keys = list(dict.fromkeys((r["drive"], tuple(r["band"])) for r in bad))
+    if not keys:
+        return
+    print(f"clairvoyant bound: {len(keys)} (drive, band) pair(s) with "
+          "violations", file=sys.stderr)
+    res = dict(zip(keys, backend.map(
+        clairvoyant_case, [(d, b, dict(base or {})) for d, b in keys])))
+    for r in bad:
+        cv = res[(r["drive"], tuple(r["band"]))]
+        r["clairvoyant_margin_m"] = cv["margin_m"]
+        r["clairvoyant_status"] = cv["status"]
+
+
+def violation_table(rows: list[dict]) -> str:
+    """Every row that left the band, with its clairvoyant margin."""
+    bad = [r for r in rows if r["violations"] and not r.get("mismatch")]
+    lines = [f"{'variant':16s} {'drive':18s} {'band':12s} {'samples':>7s} "
+             f"{'D range [m]':>16s} {'clairvoyant [mm]':>16s}"]
+    for r in bad:
+        cv = r.get("clairvoyant_margin_m")
+        lines.append(
+            f"{r['variant']:16s} {r['drive']:18s} "
+            f"[{r['band'][0]:.2f},{r['band'][1]:.2f}] {r['violations']:>7d} "
+            f"[{r['d_min']:.3f}, {r['d_max']:.3f}] "
+            + (f"{cv * 1e3:>+16.2f}" if cv is not None else f"{'-':>16s}")
+            + ("  (one-step bound: impossible)" if r["impossible"] else ""))
+    return "\n".join(lines)
 
 
 def ablation_table(rows: list[dict]) -> str:
@@ -196,6 +251,10 @@ def main(argv=None) -> int:
                          "+-30 %% of the model's")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes (default: all cores)")
+    ap.add_argument("--no-clairvoyant", action="store_true",
+                    help="do not compute the clairvoyant margin beside "
+                         "each violation")
+    add_backend_args(ap, workers_flag=None)
     ap.add_argument("--out", metavar="DIR", help="write evaluation.json")
     ap.add_argument("--params-file", metavar="YAML", action="append",
                     default=[],
@@ -217,13 +276,23 @@ def main(argv=None) -> int:
         print(f"config: T_s {c.ts} s, H_p {c.horizon} "
               f"({c.ts * c.horizon:.2f} s look-ahead), overlays "
               f"{', '.join(args.params_file)}", file=sys.stderr)
+    try:
+        backend = make_backend(args.scheduler, args.jobs)
+    except ValueError as exc:
+        ap.error(str(exc))
+    with backend:
+        return _run(args, base, backend)
+
+
+def _run(args, base, backend) -> int:
+    print(f"evaluate: on {backend.describe()}", file=sys.stderr)
     rows: list[dict] = []
     if not args.no_ablation:
         jobs = [(v, d, b, None, base) for v in VARIANTS
                 for d in PAPER_SCENARIOS + HARD_SET for b in BANDS]
-        print(f"ablation: {len(jobs)} runs on {args.jobs} workers",
+        print(f"ablation: {len(jobs)} runs on {backend.describe()}",
               file=sys.stderr)
-        abl = run_all(jobs, args.jobs)
+        abl = run_all(jobs, backend)
         rows += abl
         print("Per drive: violations (sub-step samples outside the band) "
               "and RMS(D - D^d) after 2 s")
@@ -238,7 +307,7 @@ def main(argv=None) -> int:
                 for v in ("paper", "no observer", "default")
                 for d in PAPER_SCENARIOS for m in MISMATCH]
         print(f"model mismatch: {len(jobs)} runs", file=sys.stderr)
-        mm = run_all(jobs, args.jobs)
+        mm = run_all(jobs, backend)
         rows += mm
         print("Model mismatch, band [0.45, 0.55]: violations, and max "
               "|D - D^d| from 8 s until the final stop [m]")
@@ -258,12 +327,20 @@ def main(argv=None) -> int:
     if args.random > 0:
         jobs = [(v, f"random_{i}", b, None, base) for v in args.variants
                 for i in range(args.random) for b in BANDS]
-        print(f"random drives: {len(jobs)} runs on {args.jobs} workers",
+        print(f"random drives: {len(jobs)} runs on {backend.describe()}",
               file=sys.stderr)
-        rnd = run_all(jobs, args.jobs)
+        rnd = run_all(jobs, backend)
         rows += rnd
         print(f"Random drives (seeds 0-{args.random - 1}):")
         print(random_summary(rnd))
+    if not args.no_clairvoyant and any(
+            r["violations"] and not r.get("mismatch") for r in rows):
+        add_clairvoyant(rows, backend, base)
+        print()
+        print("Violations, with the clairvoyant margin (the largest any "
+              "follower with the same motors keeps on that drive, knowing "
+              "it in advance):")
+        print(violation_table(rows))
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

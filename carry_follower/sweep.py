@@ -16,6 +16,9 @@ Runs are spread over a standard-library process pool; each is the
 ROS-free :func:`carry_follower.sim.simulate`, so the numbers do not depend
 on the number of workers (only the step timings do).
 
+``--scheduler tcp://HOST:PORT`` sends the runs to a Dask distributed
+scheduler's workers instead (:mod:`.backends`); the rows are the same.
+
 Output: one CSV row per (point, drive), a printed summary per point
 (violations, min/max D, RMS error, step p99 over its drives) and a plot.
 ``--speedup`` runs the sweep once on one worker as well and prints the
@@ -41,6 +44,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
+from .backends import add_backend_args, make_backend
 from .metrics import TIMING_KEYS
 from .params import Config, ParameterError, load_config
 
@@ -185,10 +189,19 @@ def run_job(job: Job, base: Config | None = None) -> dict[str, Any]:
     return row
 
 
+def run_base_job(pair: tuple[Job, Config]) -> dict[str, Any]:
+    """:func:`run_job` for a backend: ``(job, base)``."""
+    return run_job(*pair)
+
+
 def run_sweep(base: Config, jobs: Sequence[Job], workers: int,
-              progress=None) -> list[dict[str, Any]]:
-    """Rows in job order; ``workers`` = 1 runs in this process."""
+              progress=None, backend=None) -> list[dict[str, Any]]:
+    """Rows in job order; ``workers`` = 1 runs in this process; a
+    ``backend`` (:mod:`.backends`, e.g. Dask) replaces the local pool."""
     rows: list[dict[str, Any]] = []
+    if backend is not None:
+        return backend.map(run_base_job, [(job, base) for job in jobs],
+                           progress)
     if workers <= 1:
         for job in jobs:
             rows.append(run_job(job, base))
@@ -363,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run on 1 worker; print the speed-up and "
                          "whether the numbers are identical")
     ap.add_argument("--quiet", action="store_true", help="no progress")
+    add_backend_args(ap, workers_flag=None)
     return ap
 
 
@@ -380,19 +394,26 @@ def main(argv=None) -> int:
             + [int(x) for x in extra.get("seeds", [])])
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: must be >= 1")
+        backend = make_backend(args.scheduler) if args.scheduler else None
     except (ValueError, OSError, ParameterError, yaml.YAMLError) as exc:
         print(f"sweep: error: {exc}", file=sys.stderr)
         return 2
     jobs = make_jobs(points, drives)
     names = list(grid)
+    where = (backend.describe() if backend is not None
+             else f"{args.workers} worker(s)")
     print(f"sweep: {len(points)} grid points x {len(drives)} drives = "
-          f"{len(jobs)} runs on {args.workers} worker(s)", file=sys.stderr)
+          f"{len(jobs)} runs on {where}", file=sys.stderr)
     progress = None if args.quiet else _progress()
     t0 = time.monotonic()
-    rows = run_sweep(base, jobs, args.workers, progress)
+    try:
+        rows = run_sweep(base, jobs, args.workers, progress, backend)
+    finally:
+        if backend is not None:
+            backend.close()
     wall = time.monotonic() - t0
-    print(f"sweep: {len(jobs)} runs in {wall:.2f} s wall on "
-          f"{args.workers} worker(s)", file=sys.stderr)
+    print(f"sweep: {len(jobs)} runs in {wall:.2f} s wall on {where}",
+          file=sys.stderr)
     if args.speedup:
         t1 = time.monotonic()
         serial = run_sweep(base, jobs, 1, progress)

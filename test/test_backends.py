@@ -1,0 +1,107 @@
+"""Dask distributed as the batch backend: the same results as local
+processes, for the falsifier, sweep and evaluate."""
+
+from __future__ import annotations
+
+import pytest
+
+from carry_follower import evaluate, falsify, sweep
+from carry_follower.backends import DaskBackend, LocalBackend, make_backend
+from carry_follower.metrics import TIMING_KEYS
+from carry_follower.params import load_config
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """A Dask LocalCluster on loopback: two worker processes."""
+    from distributed import LocalCluster
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1,
+                           processes=True, host="127.0.0.1",
+                           dashboard_address=None)
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
+
+
+def test_backend_choice():
+    b = make_backend(None, 3)
+    assert isinstance(b, LocalBackend) and b.workers == 3
+    with pytest.raises(ValueError, match="workers"):
+        LocalBackend(-1)
+
+
+def test_falsifier_on_dask_equals_local(scheduler):
+    cfg = load_config(overrides={"controller.d_min": 0.45,
+                                 "controller.d_max": 0.55})
+    env = falsify.Envelope(segments=2)
+    with LocalBackend(2) as local:
+        a = falsify.falsify(cfg, env, 10, seed=5, popsize=5, backend=local)
+    with DaskBackend(scheduler) as dask:
+        assert "2 worker" in dask.describe()
+        b = falsify.falsify(cfg, env, 10, seed=5, popsize=5, backend=dask)
+    assert [e.result for e in a.evals] == [e.result for e in b.evals]
+    assert a.best_so_far == b.best_so_far
+
+
+def test_falsify_cli_on_a_scheduler(scheduler, tmp_path):
+    out = tmp_path / "s.json"
+    assert falsify.main(["--scheduler", scheduler, "--budget", "4",
+                         "--segments", "2", "--popsize", "4", "--write",
+                         "1", "--out", str(tmp_path), "--summary-json",
+                         str(out), "--quiet", "--no-clairvoyant"]) == 0
+    assert '"backend": "dask"' in out.read_text()
+    assert falsify.main(["--scheduler", "tcp://127.0.0.1:1", "--budget",
+                         "1", "--out", str(tmp_path)]) == 2
+
+
+def _short_csv(tmp_path):
+    f = tmp_path / "short.csv"
+    f.write_text("t,v,omega\n0,0.4,0\n1,0.3,0.5\n2,0,0\n")
+    return f
+
+
+def test_sweep_on_dask_equals_local(scheduler, tmp_path):
+    base = load_config()
+    points = sweep.grid_points({"controller.horizon": [5, 10]})
+    drives = sweep.expand_drives([], [str(_short_csv(tmp_path))], [])
+    jobs = sweep.make_jobs(points, drives)
+    local = sweep.run_sweep(base, jobs, 2)
+    with DaskBackend(scheduler) as dask:
+        remote = sweep.run_sweep(base, jobs, 1, backend=dask)
+    assert sweep.numbers(remote) == sweep.numbers(local)
+    assert sweep.main(["--grid", str(_grid(tmp_path)), "--csv",
+                       str(_short_csv(tmp_path)), "--scheduler", scheduler,
+                       "--out", str(tmp_path / "sw"), "--quiet"]) == 0
+    assert (tmp_path / "sw" / "sweep.csv").is_file()
+
+
+def _grid(tmp_path):
+    g = tmp_path / "grid.yaml"
+    g.write_text("controller.horizon: [5]\n")
+    return g
+
+
+def test_evaluate_on_dask_equals_local(scheduler):
+    jobs = [("paper", "u_turn", (0.45, 0.55))]
+    drop = {"wall_s", "step_p99_us", *TIMING_KEYS}
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    local = evaluate.run_all(jobs, 2, progress=False)
+    with DaskBackend(scheduler) as dask:
+        remote = evaluate.run_all(jobs, dask, progress=False)
+        evaluate.add_clairvoyant(remote, dask)
+    with LocalBackend(2) as lb:
+        evaluate.add_clairvoyant(local, lb)
+    assert strip(remote) == strip(local)
+    bad = [r for r in local if r["violations"]]
+    assert bad, "paper mode leaves the tight band on the u-turn"
+    for r in bad:
+        own = falsify.band_margin(r["d_min"], r["d_max"], *r["band"])
+        assert r["clairvoyant_margin_m"] >= own
+    table = evaluate.violation_table(local)
+    assert "u_turn" in table
+    assert f"{bad[0]['clairvoyant_margin_m'] * 1e3:+.2f}" in table
