@@ -18,9 +18,10 @@ violation count, never dropped quietly::
 
     python -m carry_follower.evaluate [--random 200] [--out DIR] [--jobs N]
 
-Beside every run that left the band it reports the drive's clairvoyant
-margin (:mod:`.clairvoyant`: what any follower with the same motors keeps
-knowing the drive in advance; ``--no-clairvoyant`` skips it).  Runs go to
+Beside every run of the shipped default that left the band it reports the
+drive's clairvoyant margin (:mod:`.clairvoyant`: what any follower with the
+same motors keeps knowing the drive in advance; ``--clairvoyant all`` for
+every variant's violations, ``none`` to skip).  Runs go to
 local processes, or to a Dask scheduler with ``--scheduler ADDRESS``.
 """
 
@@ -133,12 +134,19 @@ def clairvoyant_case(job) -> dict:
                              _drive(name)).summary()
 
 
-def add_clairvoyant(rows: list[dict], backend, base=None) -> None:
-    """Beside every row that left the band (model-mismatch rows excepted:
-    their plant is not the model), ``clairvoyant_margin_m``: the largest
-    margin any follower with the same motors keeps on that drive and band
-    knowing it in advance.  One solve per (drive, band)."""
-    bad = [r for r in rows if r["violations"] and not r.get("mismatch")]
+def _violating(rows, variants=None):
+    return [r for r in rows if r["violations"] and not r.get("mismatch")
+            and (variants is None or r["variant"] in variants)]
+
+
+def add_clairvoyant(rows: list[dict], backend, base=None,
+                    variants=None) -> None:
+    """Beside every row that left the band (of ``variants``, default all;
+    model-mismatch rows excepted: their plant is not the model),
+    ``clairvoyant_margin_m``: the largest margin any follower with the same
+    motors keeps on that drive and band knowing it in advance.  One solve
+    per (drive, band)."""
+    bad = _violating(rows, variants)
     keys = list(dict.fromkeys((r["drive"], tuple(r["band"])) for r in bad))
     if not keys:
         return
@@ -154,7 +162,7 @@ def add_clairvoyant(rows: list[dict], backend, base=None) -> None:
 
 def violation_table(rows: list[dict]) -> str:
     """Every row that left the band, with its clairvoyant margin."""
-    bad = [r for r in rows if r["violations"] and not r.get("mismatch")]
+    bad = _violating(rows)
     lines = [f"{'variant':16s} {'drive':18s} {'band':12s} {'samples':>7s} "
              f"{'D range [m]':>16s} {'clairvoyant [mm]':>16s}"]
     for r in bad:
@@ -251,9 +259,12 @@ def main(argv=None) -> int:
                          "+-30 %% of the model's")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes (default: all cores)")
-    ap.add_argument("--no-clairvoyant", action="store_true",
-                    help="do not compute the clairvoyant margin beside "
-                         "each violation")
+    ap.add_argument("--clairvoyant", choices=("default", "all", "none"),
+                    default="default",
+                    help="compute the clairvoyant margin beside the "
+                         "violations of the default variant (default), of "
+                         "every variant (all: one NLP per drive and band, "
+                         "slow with the paper's many), or none")
     add_backend_args(ap, workers_flag=None)
     ap.add_argument("--out", metavar="DIR", help="write evaluation.json")
     ap.add_argument("--params-file", metavar="YAML", action="append",
@@ -333,14 +344,15 @@ def _run(args, base, backend) -> int:
         rows += rnd
         print(f"Random drives (seeds 0-{args.random - 1}):")
         print(random_summary(rnd))
-    if not args.no_clairvoyant and any(
-            r["violations"] and not r.get("mismatch") for r in rows):
-        add_clairvoyant(rows, backend, base)
+    which = {"default": ["default"], "all": None,
+             "none": []}[args.clairvoyant]
+    if which != [] and _violating(rows, which):
+        add_clairvoyant(rows, backend, base, which)
         print()
         print("Violations, with the clairvoyant margin (the largest any "
               "follower with the same motors keeps on that drive, knowing "
               "it in advance):")
-        print(violation_table(rows))
+        print(violation_table(_violating(rows, which)))
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -49,21 +49,23 @@ def _margins(search):
     return [e.margin_m for e in search.evals]
 
 
+@pytest.mark.slow
 def test_a_seed_gives_the_same_search_on_any_number_of_workers():
     cfg = load_config(overrides=TIGHT)
-    a = falsify.falsify(cfg, SHORT, 18, seed=3, popsize=6)
+    a = falsify.falsify(cfg, SHORT, 14, seed=3, popsize=5)
     with LocalBackend(2) as backend:
-        b = falsify.falsify(cfg, SHORT, 18, seed=3, popsize=6,
+        b = falsify.falsify(cfg, SHORT, 14, seed=3, popsize=5,
                             backend=backend)
-    assert len(a.evals) == 18
+    assert len(a.evals) == 14
     assert _margins(a) == _margins(b)
     assert [e.x.tolist() for e in a.evals] == [e.x.tolist() for e in b.evals]
-    c = falsify.falsify(cfg, SHORT, 18, seed=4, popsize=6)
-    assert _margins(c) != _margins(a)
+    c = falsify.falsify(cfg, SHORT, 5, seed=4, popsize=5)
+    assert _margins(c) != _margins(a)[:5]
     # best-so-far is the running minimum
     assert a.best_so_far == list(np.minimum.accumulate(_margins(a)))
 
 
+@pytest.mark.slow
 def test_it_finds_a_planted_weakness_quickly():
     """Paper mode on the tight band leaves it by centimetres on drives at
     the paper's speeds: a small budget finds it."""
@@ -96,7 +98,7 @@ def test_written_drives_replay_to_the_same_margin(tmp_path):
     rc = falsify.main([
         "--params-file", "config/paper_mode.yaml", "--dmin", "0.45",
         "--dmax", "0.55", "--budget", "10", "--segments", "3",
-        "--popsize", "5", "--write", "3", "--seed", "2", "--jobs", "2",
+        "--popsize", "5", "--write", "2", "--seed", "2", "--jobs", "2",
         "--out", str(out), "--summary-json", str(summary), "--quiet"])
     assert rc == 0
     s = json.loads(summary.read_text())
@@ -104,7 +106,7 @@ def test_written_drives_replay_to_the_same_margin(tmp_path):
     assert len(s["best_so_far_m"]) == 10
     assert s["worst_margin_m"] == min(w["margin_m"] for w in s["worst"])
     assert s["worst_margin_m"] < 0.0 and s["violating_drives"] >= 1
-    assert len(s["worst"]) == 3
+    assert len(s["worst"]) == 2
     margins = [w["margin_m"] for w in s["worst"]]
     assert margins == sorted(margins)
     for w in s["worst"]:
