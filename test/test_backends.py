@@ -105,3 +105,15 @@ def test_evaluate_on_dask_equals_local(scheduler):
     table = evaluate.violation_table(local)
     assert "u_turn" in table
     assert f"{bad[0]['clairvoyant_margin_m'] * 1e3:+.2f}" in table
+
+
+def test_evaluate_and_sweep_refuse_an_unreachable_scheduler(tmp_path):
+    assert evaluate.main(["--no-ablation", "--random", "0",
+                          "--clairvoyant", "none"]) == 0
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(["--no-ablation", "--random", "0", "--scheduler",
+                       "tcp://127.0.0.1:1"])
+    assert exc.value.code == 2
+    assert sweep.main(["--grid", str(_grid(tmp_path)), "--csv",
+                       str(_short_csv(tmp_path)), "--scheduler",
+                       "tcp://127.0.0.1:1", "--out", str(tmp_path)]) == 2
