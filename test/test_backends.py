@@ -19,7 +19,7 @@ def scheduler():
     from distributed import LocalCluster
     cluster = LocalCluster(n_workers=2, threads_per_worker=1,
                            processes=True, host="127.0.0.1",
-                           dashboard_address=None)
+                           dashboard_address="127.0.0.1:0")
     try:
         yield cluster.scheduler_address
     finally:
