@@ -6,7 +6,9 @@ pi/4``, and never beyond the leader model's own limits), each held for
 0.2-2 s (on the control period's grid: the simulator samples the command
 every ``T_s``), then a stop held for 1 s, as a replayed CSV ends.  Each
 drive is run closed loop on the core simulator (:func:`sim.simulate`) from
-the paper's start (follower at rest at ``D^d`` behind the leader), and its
+the paper's start (follower at rest at ``D^d`` behind the leader), the
+follower alone (no carry guard on the leader's command; ``--guard`` puts
+it on), and its
 *band margin* is the smallest distance from ``D`` to the nearer edge of
 ``[D_min, D_max]`` over every sub-step: negative means the follower left
 the band.
@@ -27,7 +29,7 @@ is seeded and the results do not depend on the number of workers or on
 where they ran (local processes or a Dask cluster, ``--scheduler``).  The
 worst drives are written as ``t,v,omega`` CSV files that::
 
-    python -m carry_follower.sim --leader-twist worst_01.csv --dmin .. --dmax ..
+    python -m carry_follower.sim --leader-twist worst_01.csv --dmin .. --dmax .. --no-guard
 
 replays to the same margin (checked here before the summary is written),
 each with its clairvoyant margin (:mod:`.clairvoyant`) when it left the
@@ -137,10 +139,12 @@ def band_margin(d_lo: float, d_hi: float, d_min: float, d_max: float) -> float:
     return float(min(d_lo - d_min, d_max - d_hi))
 
 
-def margin_of(cfg: Config, scenario: Scenario) -> dict:
-    """Run ``scenario`` closed loop: its margin and what decides it."""
+def margin_of(cfg: Config, scenario: Scenario, guard: bool = False) -> dict:
+    """Run ``scenario`` closed loop (``guard``: with the carry guard on the
+    leader's command, as ``sim`` runs by default): its margin and what
+    decides it."""
     from .sim import simulate
-    s = simulate(cfg, scenario).summary()
+    s = simulate(cfg, scenario, guard=guard).summary()
     c = cfg.controller
     return {"margin_m": band_margin(s["d_min"], s["d_max"], c.d_min,
                                     c.d_max),
@@ -150,9 +154,11 @@ def margin_of(cfg: Config, scenario: Scenario) -> dict:
 
 
 def evaluate_job(job) -> dict:
-    """``(cfg, envelope, x)`` -> the drive's margin (a backend job)."""
-    cfg, env, x = job
-    return margin_of(cfg, drive_scenario(env.profile(x, cfg)))
+    """``(cfg, envelope, x[, guard])`` -> the drive's margin (a backend
+    job)."""
+    cfg, env, x = job[:3]
+    guard = bool(job[3]) if len(job) > 3 else False
+    return margin_of(cfg, drive_scenario(env.profile(x, cfg)), guard)
 
 
 def clairvoyant_job(job) -> dict:
@@ -178,8 +184,9 @@ class Search:
     """The evaluations so far, kept for the summary and the worst drives."""
 
     def __init__(self, cfg: Config, env: Envelope, backend, budget: int,
-                 progress=None):
+                 progress=None, guard: bool = False):
         self.cfg, self.env, self.backend = cfg, env, backend
+        self.guard = guard
         self.budget = int(budget)
         self.evals: list[Evaluated] = []
         self.best_so_far: list[float] = []
@@ -195,7 +202,8 @@ class Search:
         if not xs:
             return []
         rows = self.backend.map(evaluate_job,
-                                [(self.cfg, self.env, x) for x in xs])
+                                [(self.cfg, self.env, x, self.guard)
+                                 for x in xs])
         best = self.best_so_far[-1] if self.best_so_far else math.inf
         for x, r in zip(xs, rows):
             self.evals.append(Evaluated(x, r["margin_m"], r))
@@ -259,15 +267,17 @@ def run_cma(search: Search, rng: np.random.Generator, popsize: int | None,
 
 def falsify(cfg: Config, env: Envelope, budget: int, seed: int = 0,
             method: str = "cma", backend=None, popsize: int | None = None,
-            progress=None) -> Search:
-    """Run the search; the :class:`Search` holds every evaluation."""
+            progress=None, guard: bool = False) -> Search:
+    """Run the search; the :class:`Search` holds every evaluation.
+    ``guard``: the drives go through the carry guard (the follower and the
+    guard together are judged); by default the follower alone."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {METHODS}")
     if budget < 1:
         raise ValueError(f"budget {budget}: must be >= 1")
     own = backend is None
     backend = backend or make_backend(None, 1)
-    search = Search(cfg, env, backend, budget, progress)
+    search = Search(cfg, env, backend, budget, progress, guard)
     rng = np.random.default_rng(seed)
     try:
         if method == "random":
@@ -344,6 +354,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="longest segment [s] (default %(default)s)")
     ap.add_argument("--segments", type=int, default=8,
                     help="commands per drive (default %(default)s)")
+    ap.add_argument("--guard", action="store_true",
+                    help="run the drives through the carry guard on the "
+                         "leader's command (default: the follower alone, "
+                         "as sim --no-guard)")
     ap.add_argument("--write", type=int, default=10, metavar="N",
                     help="write the N worst distinct drives (default "
                          "%(default)s)")
@@ -381,6 +395,8 @@ def replay_command(csv_path: Path, args, cfg: Config) -> str:
              f"--dmin {c.d_min!r}", f"--dmax {c.d_max!r}"]
     if args.params_file:
         parts.append(f"--params-file {args.params_file}")
+    if not args.guard:
+        parts.append("--no-guard")
     return " ".join(parts)
 
 
@@ -423,7 +439,8 @@ def main(argv=None) -> int:
                          "d_max": e.result["d_max"],
                          "replay": replay_command(path, args, cfg)})
         # The written files, read back and run again: the same margins.
-        replays = backend.map(_replay_job, [(cfg, r["csv"]) for r in rows])
+        replays = backend.map(_replay_job, [(cfg, r["csv"], args.guard)
+                                            for r in rows])
         for r, m in zip(rows, replays):
             r["replay_margin_m"] = m
         mismatch = [r for r in rows if r["replay_margin_m"] != r["margin_m"]]
@@ -448,6 +465,7 @@ def main(argv=None) -> int:
         "constraint_mode": c.constraint_mode,
         "reference_mode": c.reference_mode,
         "params_file": args.params_file, "set": list(args.set),
+        "guard": bool(args.guard),
         "envelope": asdict(env),
         "envelope_effective": dict(zip(("v_max", "omega_max"),
                                        env.limits(cfg))),
@@ -474,8 +492,8 @@ def main(argv=None) -> int:
 
 
 def _replay_job(job) -> float:
-    cfg, path = job
-    return margin_of(cfg, csv_scenario(path))["margin_m"]
+    cfg, path, guard = job
+    return margin_of(cfg, csv_scenario(path), guard)["margin_m"]
 
 
 if __name__ == "__main__":

@@ -113,7 +113,8 @@ def test_written_drives_replay_to_the_same_margin(tmp_path):
         js = tmp_path / "replay.json"
         assert sim.main(["--leader-twist", w["csv"], "--dmin", "0.45",
                          "--dmax", "0.55", "--params-file",
-                         "config/paper_mode.yaml", "--summary-json",
+                         "config/paper_mode.yaml", "--no-guard",
+                         "--summary-json",
                          str(js), "--quiet"]) == 0
         r = json.loads(js.read_text())
         assert falsify.band_margin(r["d_min"], r["d_max"], 0.45,
