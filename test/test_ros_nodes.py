@@ -509,3 +509,42 @@ def test_phase_locked_trigger_steps_on_both_states_of_a_period(ros_context):
         assert wait_for(lambda: len(h.status) > n, h.ex)
     finally:
         h.close()
+
+
+def test_the_leaders_command_is_heard_as_intent(ros_context):
+    """controller.leader_intent: the node predicts the leader toward the
+    command on intent_topic while it is fresh; an old command is not used
+    (counted), a non-finite one is rejected, and without intent the topic
+    is ignored."""
+    h = Harness(ros_context, **{"controller.leader_intent": True,
+                                "intent_timeout": 0.2})
+    pub = h.io.create_publisher(Twist, "leader/cmd_vel", 10)
+    try:
+        h.clock(h.t_ns)
+        h.run_for(0.3)
+        assert h.status[-1]["intent_used"][0] == 0   # nothing heard yet
+        cmd = Twist()
+        cmd.linear.x = -0.5
+        pub.publish(cmd)
+        assert wait_for(lambda: h.ctrl.intent_received == 1, h.ex)
+        n = len(h.status)
+        h.run_for(0.15)
+        used = [r["intent_used"][0] for r in h.status[n:]]
+        assert used and used[-1] >= 2 and used == sorted(used)
+        # the prediction follows the command: the leader predicted to
+        # reverse, so the predicted D shrinks (it is at 0.5 m/s forward)
+        res = h.ctrl.last_result
+        assert res is not None and res.leader_pred[-1, 1] < 1.0 + 0.5 * 0.5
+        # 0.2 s later the command is stale: not used, counted
+        h.run_for(0.3)
+        assert h.status[-1]["intent_stale"][0] > 0
+        # once stale, no step uses it any more
+        assert h.status[-1]["intent_used"][0] == h.status[-3]["intent_used"][0]
+        bad = Twist()
+        bad.linear.x = math.nan
+        pub.publish(bad)
+        assert wait_for(lambda: h.ctrl.rejected.get("intent_non_finite", 0)
+                        == 1, h.ex)
+        assert _all_finite(h.torques)
+    finally:
+        h.close()
