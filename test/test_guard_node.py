@@ -324,6 +324,7 @@ def test_node_rejects_and_counts_bad_inputs(ros_context):
         rig.close()
 
 
+@pytest.mark.wallclock   # the release time is waited out on wall time
 def test_node_band_exceeded_stops_and_release_waits(ros_context):
     rig = Rig(ros_context, **{"guard.status_timeout": 2.0,
                               "guard.state_timeout": 2.0,
