@@ -86,24 +86,23 @@ class PredictiveMode:
     #: the predictor has had :meth:`~HorizonPredictor.set_blocking`).
     blocked = False
 
-    def rows(self, s: StepInputs) -> ConstraintRows:
-        if self.blocked or self.row_index is not None:
-            return self._rows_at(s)
+    def _leader(self, s: StepInputs, times: np.ndarray) -> np.ndarray:
+        """The leader's predicted positions at ``times``: toward its
+        command (intent), on its seen ramp, or its twist held."""
         c = self.ctrl
-        dense = self.dense
-        lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
-                                       s.u_nominal, s.disturbance,
-                                       jacobians=dense)
         if s.leader_command is not None:
-            lead = leader_command_arc(s.leader_pose, s.leader_twist,
+            return leader_command_arc(s.leader_pose, s.leader_twist,
                                       s.leader_command, s.leader_limits,
-                                      lin.times)
-        elif s.leader_accel is not None and c.leader_ramp_s > 0.0:
-            lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
-                                   s.leader_accel, lin.times, c.leader_ramp_s)
-        else:
-            lead = leader_arc(s.leader_pose, s.leader_twist, lin.times)
-        rel = lin.positions - lead
+                                      times)
+        if s.leader_accel is not None and c.leader_ramp_s > 0.0:
+            return leader_ramp_arc(s.leader_pose, s.leader_twist,
+                                   s.leader_accel, times, c.leader_ramp_s)
+        return leader_arc(s.leader_pose, s.leader_twist, times)
+
+    def _band(self, s: StepInputs, rel: np.ndarray):
+        """Unit normals of the rows (``rel`` = follower - leader) and the
+        band's envelope at them: ``(nu, lower, upper)``."""
+        c = self.ctrl
         dist = np.hypot(rel[:, 0], rel[:, 1])
         ok = dist > 1e-9
         if ok.all():
@@ -119,8 +118,18 @@ class PredictiveMode:
         a = s.d_min + c.band_geometric_margin
         b = s.d_max - c.band_geometric_margin
         rho = self._rho
-        lower = a + rho * (d0 - a)
-        upper = b + rho * (d0 - b)
+        return nu, a + rho * (d0 - a), b + rho * (d0 - b)
+
+    def rows(self, s: StepInputs) -> ConstraintRows:
+        if self.blocked or self.row_index is not None:
+            return self._rows_at(s)
+        dense = self.dense
+        lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
+                                       s.u_nominal, s.disturbance,
+                                       jacobians=dense)
+        lead = self._leader(s, lin.times)
+        rel = lin.positions - lead
+        nu, lower, upper = self._band(s, rel)
         info = PredictiveInfo(times=lin.times, leader=lead,
                               follower_nominal=lin.positions, normals=nu,
                               lower=lower, upper=upper, linearization=lin)
@@ -145,7 +154,6 @@ class PredictiveMode:
         """The rows at the instants ``row_index`` (all if ``None``), as
         ``G U`` or, blocked, as ``G_b U_b``: the same construction as
         :meth:`rows` on a subset of the instants."""
-        c = self.ctrl
         idx = self.row_index
         if self.blocked:
             lin = self.predictor.linearize_blocked(
@@ -155,30 +163,10 @@ class PredictiveMode:
             lin = self.predictor.linearize(s.follower_pose, s.follower_twist,
                                            s.u_nominal, s.disturbance)
         times = lin.times if idx is None else lin.times[idx]
-        if s.leader_command is not None:
-            lead = leader_command_arc(s.leader_pose, s.leader_twist,
-                                      s.leader_command, s.leader_limits,
-                                      times)
-        elif s.leader_accel is not None and c.leader_ramp_s > 0.0:
-            lead = leader_ramp_arc(s.leader_pose, s.leader_twist,
-                                   s.leader_accel, times, c.leader_ramp_s)
-        else:
-            lead = leader_arc(s.leader_pose, s.leader_twist, times)
+        lead = self._leader(s, times)
         fol = lin.positions if idx is None else lin.positions[idx]
         rel = fol - lead
-        dist = np.hypot(rel[:, 0], rel[:, 1])
-        ok = dist > 1e-9
-        nu = np.empty_like(rel)
-        nu[ok] = rel[ok] / dist[ok, None]
-        th = float(s.follower_pose[2])
-        nu[~ok] = (-math.cos(th), -math.sin(th))
-        d0 = math.hypot(s.follower_pose[0] - s.leader_pose[0],
-                        s.follower_pose[1] - s.leader_pose[1])
-        a = s.d_min + c.band_geometric_margin
-        b = s.d_max - c.band_geometric_margin
-        rho = self._rho
-        lower = a + rho * (d0 - a)
-        upper = b + rho * (d0 - b)
+        nu, lower, upper = self._band(s, rel)
         info = PredictiveInfo(times=times, leader=lead, follower_nominal=fol,
                               normals=nu, lower=lower, upper=upper,
                               linearization=lin)
