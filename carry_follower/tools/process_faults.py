@@ -92,6 +92,8 @@ HOLD_AFTER_FREEZE_S = 1.5
 GUARD_KILL_WATCH_S = 2.0
 #: The leader is at rest below this speed [m/s].
 AT_REST = 0.01
+#: The leader counts as stopped once it stands this long [s].
+REST_HOLD_S = 0.5
 
 
 @dataclass
@@ -222,9 +224,13 @@ class Watcher:
         self.status.append((time.time_ns(), int(round(m.data[i] * 1e9)),
                             int(m.data[j]), int(m.data[k])))
 
-    def leader_rest_after(self, t0: int, t1: int | None = None):
+    def leader_rest_after(self, t0: int, t1: int | None = None,
+                          hold_s: float | None = None):
         """The first leader stamp after ``t0`` (before ``t1``) from which
-        it stands (|v| < AT_REST) at every sample up to ``t1``."""
+        it stands (|v| < AT_REST) at every sample up to ``t1``, or, with
+        ``hold_s``, for at least ``hold_s`` (or up to ``t1`` if that comes
+        first): what moves it later (a restarted controller's first
+        torques, which a held leader follows) does not undo the stop."""
         lo = bisect.bisect_left(self.lead_t, t0)
         hi = len(self.lead_t) if t1 is None else \
             bisect.bisect_right(self.lead_t, t1)
@@ -233,6 +239,9 @@ class Watcher:
             if abs(self.lead_v[k]) < AT_REST:
                 if rest is None:
                     rest = self.lead_t[k]
+                if hold_s is not None and \
+                        self.lead_t[k] - rest >= hold_s * 1e9:
+                    return rest
             else:
                 rest = None
         return rest
@@ -442,7 +451,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         # The held leader moves with the rolling follower: it stands when
         # the follower does, before the new controller's first QP step.
         rest = w.leader_rest_after(t_kill, qp[1] if qp is not None
-                                   else t_restart)
+                                   else t_restart, hold_s=REST_HOLD_S)
         if rest is not None:
             fig.kill_leader_rest_s = (rest - t_kill) * 1e-9
         if guard:
