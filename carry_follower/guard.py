@@ -40,6 +40,7 @@ import math
 from dataclasses import dataclass, field
 
 from . import status as st
+from .leader import toward
 from .params import GuardParams, LeaderParams
 
 #: Reasons, in the order they are reported.
@@ -122,14 +123,6 @@ def parse_status(label: str, data) -> ControllerStatus:
         source=source, d_pred_min=float(rec.get("d_pred_min", 0.0)),
         d_pred_max=float(rec.get("d_pred_max", 0.0)), d_min=d_min,
         d_max=d_max, lifecycle_state=life)
-
-
-def _toward(current: float, target: float, max_step: float) -> float:
-    if target > current + max_step:
-        return current + max_step
-    if target < current - max_step:
-        return current - max_step
-    return target
 
 
 @dataclass
@@ -314,16 +307,16 @@ class CarryGuard:
             return GuardOutput(0.0, 0.0, STOP, reasons)
         t0, v0, w0 = self._last
         dt = max(0, now_ns - t0) * 1e-9
-        rw = _toward(w0, 0.0, self.leader.alpha_max * dt)
+        rw = toward(w0, 0.0, self.leader.alpha_max * dt)
         target = None
         if self.params.match_follower and not (
                 "leader_stale" in reasons or "follower_stale" in reasons):
             target = self._matching_speed()
         if target is None:
-            rv = _toward(v0, 0.0, self.leader.accel_max * dt)
+            rv = toward(v0, 0.0, self.leader.accel_max * dt)
             return GuardOutput(_nearer_zero(rv, v), _nearer_zero(rw, omega),
                                STOP, reasons)
-        rv = _toward(v0, target, self.leader.accel_max * dt)
+        rv = toward(v0, target, self.leader.accel_max * dt)
         return GuardOutput(rv, _nearer_zero(rw, omega), STOP, reasons)
 
     def _matching_speed(self) -> float | None:
@@ -382,7 +375,7 @@ class CarryGuard:
         if min(room_hi, room_lo) < zone and self._last is not None:
             t0, v0, _ = self._last
             dt = max(0, now_ns - t0) * 1e-9
-            out_v = _toward(v0, out_v, p.slowdown_accel * dt)
+            out_v = toward(v0, out_v, p.slowdown_accel * dt)
         if out_v != v:
             self.slowed += 1
             return GuardOutput(out_v, omega, SLOW, (), scale)

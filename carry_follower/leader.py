@@ -12,7 +12,8 @@ import numpy as np
 from .params import LeaderParams
 
 
-def _toward(current: float, target: float, max_step: float) -> float:
+def toward(current: float, target: float, max_step: float) -> float:
+    """``current`` moved toward ``target`` by at most ``max_step``."""
     if target > current + max_step:
         return current + max_step
     if target < current - max_step:
@@ -56,8 +57,8 @@ class LeaderModel:
         h = duration / substeps
         p = self.params
         for i in range(substeps):
-            v = _toward(self.twist[0], v_t, p.accel_max * h)
-            w = _toward(self.twist[1], w_t, p.alpha_max * h)
+            v = toward(self.twist[0], v_t, p.accel_max * h)
+            w = toward(self.twist[1], w_t, p.alpha_max * h)
             self.pose = arc_step(self.pose, v, w, h)
             self.twist = np.array([v, w])
             if on_substep is not None:
