@@ -377,6 +377,15 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_OPCODE = 0x05
 
 
+def _widen(record, first: bool, log_time: int) -> None:
+    """Extend ``record``'s message time span (mcap's Statistics or
+    Chunk) to ``log_time``; ``first``: it holds no message yet."""
+    if first or log_time < record.message_start_time:
+        record.message_start_time = log_time
+    if log_time > record.message_end_time:
+        record.message_end_time = log_time
+
+
 class _FastMessages:
     """``mcap.writer.Writer.add_message`` without its per-message objects.
 
@@ -421,22 +430,12 @@ class _FastMessages:
     def add(self, channel_id: int, sequence: int, log_time: int, publish_time: int,
             data: bytes) -> None:
         stats = self._stats
-        if stats.message_count == 0:
-            stats.message_start_time = log_time
-        elif log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
+        _widen(stats, stats.message_count == 0, log_time)
         stats.channel_message_counts[channel_id] += 1
         stats.message_count += 1
 
         chunk = self._chunk
-        if chunk.num_messages == 0:
-            chunk.message_start_time = log_time
-        elif log_time < chunk.message_start_time:
-            chunk.message_start_time = log_time
-        if log_time > chunk.message_end_time:
-            chunk.message_end_time = log_time
+        _widen(chunk, chunk.num_messages == 0, log_time)
         buf = chunk.record_writer._buffer
         offset = buf.tell()
         index = chunk.message_indices.get(channel_id)
