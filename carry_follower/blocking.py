@@ -120,7 +120,7 @@ class BlockedQp:
         self.ad, self.bd = np.asarray(ad, float), np.asarray(bd, float)
         self.phi, self.gamma = prediction_matrices(self.ad, self.bd, h)
         self.t = blocking_matrix(self.lengths)
-        self.nb = nb = len(self.lengths)
+        nb = len(self.lengths)
         steps = (np.zeros(0, int) if pos_row_steps is None
                  else np.asarray(pos_row_steps, int))
         if np.any(steps < 0) or np.any(steps >= h):
@@ -136,7 +136,7 @@ class BlockedQp:
         ep = (block_of[:, None] == groups[None, :]).astype(float)
         self._ev, self._ep = ev, ep
         nsv, nsp = ev.shape[1], ep.shape[1]
-        self._nu, self._nr, self._nsv, self._nsp = nu, nr, nsv, nsp
+        self._nu, self._nr, self._nsv = nu, nr, nsv
         self.n_var = nv = nu + nsv + nsp
         self.ends = block_ends(self.lengths)
         kz = np.stack([2 * self.ends, 2 * self.ends + 1], 1).reshape(-1)
