@@ -60,7 +60,11 @@ def test_killed_and_restarted_processes(workspace, domain_id, tmp_path):
     g = load_config().guard
     assert fig.restart_release_after_qp_s >= g.release_time - ts, fig
     # The guard killed: leader_sim's own command timeout stops the leader.
-    assert LEADER_CMD_TIMEOUT_S <= fig.guard_kill_rest_after_last_cmd_s \
+    # Below, two periods of slack too: the leader times its commands on its
+    # simulation clock (the last sub-step integrated, behind wall time on a
+    # loaded machine), and this process receives the last command after it.
+    assert LEADER_CMD_TIMEOUT_S - 2 * ts \
+        <= fig.guard_kill_rest_after_last_cmd_s \
         <= LEADER_CMD_TIMEOUT_S + 0.1 + 2 * ts, fig
     assert fig.guard_kill_leader_rest_s <= \
         fig.guard_kill_rest_after_last_cmd_s, fig

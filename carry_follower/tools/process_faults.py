@@ -60,6 +60,7 @@ import bisect
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -78,6 +79,25 @@ RESTART_S = 2.5
 #: After the restart: wait for the new controller's first QP torque (at
 #: most REENGAGE_TIMEOUT_S), then for D to stay in the band HOLD_S.
 REENGAGE_TIMEOUT_S = 30.0
+
+
+_LOG_TIME = re.compile(rb"^\[INFO\] \[(\d+)\.(\d+)\] \[[^\]]*\]: engaged:")
+
+
+def engaged_log_ns(path: Path) -> int | None:
+    """The wall time (ns) at which a controller's log says it engaged
+    (rcutils' default console format, ``[INFO] [SEC.FRAC] [name]: ...``),
+    or None."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    for line in data.splitlines():
+        m = _LOG_TIME.match(line)
+        if m:
+            frac = m.group(2).decode()
+            return int(m.group(1)) * 10**9 + int(frac.ljust(9, "0")[:9])
+    return None
 HOLD_S = 2.0
 RECOVER_TIMEOUT_S = 12.0
 #: The controller's default stale_timeout [s] (the runs use the defaults).
@@ -463,10 +483,23 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
             # Released: the guard's own report of its mode (sent at once on
             # a change), against the new controller's first QP record, both
             # as received here.
+            # The first QP step is the controller's own log of engaging
+            # when it has one: this process may discover the new
+            # publisher later than the guard does (seconds, on a loaded
+            # machine) and so miss the first records.
+            first = qp[0]
+            engaged = engaged_log_ns(procs["follower_controller"].log_path)
+            if engaged is not None and t_restart < engaged < first:
+                if first - engaged > 0.1e9:
+                    fig.notes.append(
+                        f"restart: first QP record received "
+                        f"{(first - engaged) * 1e-9:.2f} s after the "
+                        "controller logged engaging (late discovery)")
+                first = engaged
             release = next((t for t, mode in w.guard_modes
                             if t > t_restart and mode == "pass"), None)
             if release is not None:
-                fig.restart_release_after_qp_s = (release - qp[0]) * 1e-9
+                fig.restart_release_after_qp_s = (release - first) * 1e-9
         # stale follower state: the follower's simulator frozen
         fsim = procs["follower_sim"].proc
         n_status = len(w.status)
