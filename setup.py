@@ -38,9 +38,9 @@ setup(
             "teleop_keyboard = carry_follower.tools.teleop_keyboard:main",
             "lifecycle = carry_follower.tools.lifecycle:main",
             "live_view = carry_follower.tools.live_view:main",
-            "reproduce = carry_follower.reproduce:main",
+            "reproduce = carry_follower.analysis.reproduce:main",
             "robustness = carry_follower.tools.robustness:main",
-            "sweep = carry_follower.sweep:main",
+            "sweep = carry_follower.analysis.sweep:main",
         ],
     },
 )

@@ -44,7 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from carry_follower import status as st  # noqa: E402
+from carry_follower.control import status as st  # noqa: E402
 from carry_follower.ros.processes import (NodeProcess,  # noqa: E402
                                           dds_profile_path, default_prefix,
                                           stop_all, with_dds_profile,
@@ -133,7 +133,7 @@ def one_run(config: str, domain: int, prefix: Path, work: Path,
 
 
 def read_bag(bag: Path, t_join: float | None) -> dict:
-    from carry_follower.bag import BagReader, deserialize
+    from carry_follower.io.bag import BagReader, deserialize
     stamps, lat, late, skipped = [], [], 0, 0
     try:
         msgs = list(BagReader(bag).messages(list(TOPICS)))

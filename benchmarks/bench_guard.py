@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-    from carry_follower import status as st
+    from carry_follower.control import status as st
     from carry_follower.ros.convert import (ns_to_stamp, stamp_to_ns,
                                             state_to_odometry)
     from carry_follower.ros.processes import (NodeProcess, dds_profile_path,

@@ -36,8 +36,8 @@ def main(argv=None) -> int:
     from rclpy.node import Node
     from visualization_msgs.msg import MarkerArray
 
-    from carry_follower.controller import FollowerController
-    from carry_follower.markers import step_markers
+    from carry_follower.control.controller import FollowerController
+    from carry_follower.io.markers import step_markers
     from carry_follower.params import Config
     from carry_follower.ros.markers import MarkerConverter
 

@@ -38,11 +38,11 @@ import numpy as np
 import osqp
 import scipy
 
-from carry_follower.controller import FollowerController
+from carry_follower.control.controller import FollowerController
 from carry_follower.params import (ControllerParams, load_config,
                                    paper_faithful_overrides)
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 ns = time.perf_counter_ns
 MODES = ("paper", "none", "predictive")

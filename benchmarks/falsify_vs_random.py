@@ -25,8 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from carry_follower.backends import make_backend  # noqa: E402
-from carry_follower.falsify import (Envelope, falsify,  # noqa: E402
+from carry_follower.analysis.backends import make_backend  # noqa: E402
+from carry_follower.analysis.falsify import (Envelope, falsify,  # noqa: E402
                                     first_reaching)
 from carry_follower.params import load_config  # noqa: E402
 
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps(
             {"rows": rows, "curves": {str(k): v for k, v in curves.items()}},
             indent=1))
-    from carry_follower import plotting  # noqa: F401 - headless backend
+    from carry_follower.analysis import plotting  # noqa: F401 - headless backend
     from matplotlib.figure import Figure
     fig = Figure(figsize=(7.5, 4.2))
     ax = fig.subplots()

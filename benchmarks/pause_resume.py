@@ -31,8 +31,8 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=8.5)
     ap.add_argument("--png", help="write the plot here")
     args = ap.parse_args(argv)
-    from carry_follower import status as st
-    from carry_follower.bag import BagReader, deserialize
+    from carry_follower.control import status as st
+    from carry_follower.io.bag import BagReader, deserialize
     from carry_follower.ros.convert import odometry_to_state
 
     work = Path(tempfile.mkdtemp(prefix="pause_resume_"))

@@ -19,8 +19,8 @@ import numpy as np  # noqa: E402
 
 from carry_follower.params import (config_dir, load_config,  # noqa: E402
                                    read_params_file)
-from carry_follower.scenarios import load_scenario  # noqa: E402
-from carry_follower.sim import simulate  # noqa: E402
+from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
+from carry_follower.simulation.sim import simulate  # noqa: E402
 
 TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
 

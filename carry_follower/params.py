@@ -398,7 +398,7 @@ class InputParams(_Group):
 
 @dataclass(frozen=True)
 class GuardParams(_Group):
-    """The carry guard on the leader's command (``carry_follower.guard``):
+    """The carry guard on the leader's command (``carry_follower.control.guard``):
     when it stops the leader, and how it slows it down near the band's
     edges.  Times in seconds, so they mean the same at any control rate."""
 

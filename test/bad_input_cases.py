@@ -60,7 +60,7 @@ class ControllerProbe:
         pub.publish = publish
 
     def _keep_status(self, msg):
-        from carry_follower import status as st
+        from carry_follower.control import status as st
         row = st.decode_many(msg.layout.dim[0].label, [msg.data])
         self.status.append({k: float(v[0]) for k, v in row.items()})
 
@@ -140,7 +140,7 @@ def _counter_cell(before: dict, after: dict) -> str:
 
 
 def _source_cell(row: dict) -> str:
-    from carry_follower import status as st
+    from carry_follower.control import status as st
     name = st.SOURCES[int(row["source"])]
     return {"qp": "QP torque (`qp`)",
             "previous_plan": "previous plan (`previous_plan`)",

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-from carry_follower import evaluate, falsify, sweep
-from carry_follower.backends import DaskBackend, LocalBackend, make_backend
-from carry_follower.metrics import TIMING_KEYS
+from carry_follower.analysis import evaluate, falsify, sweep
+from carry_follower.analysis.backends import DaskBackend, LocalBackend, make_backend
+from carry_follower.analysis.metrics import TIMING_KEYS
 from carry_follower.params import load_config
 
 pytestmark = pytest.mark.slow

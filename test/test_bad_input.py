@@ -231,7 +231,7 @@ def test_fuzzed_odometry_never_crashes_and_is_counted(ros, mode):  # noqa: F811
                         u <= robot.torque_max), u
                     assert all(math.isfinite(v) for v in row.values())
                     source = int(row["source"])
-                    from carry_follower import status as s
+                    from carry_follower.control import status as s
                     if not is_fresh("follower"):
                         assert source == s.SOURCE_CODE["stale_zero"]
                         assert list(u) == [0.0, 0.0]

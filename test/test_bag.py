@@ -1,4 +1,4 @@
-"""carry_follower.bag: schema text, writing, reading, and an independent reader.
+"""carry_follower.io.bag: schema text, writing, reading, and an independent reader.
 
 Every bag written here is read back twice: with our BagReader and with the
 ``rosbags`` library, which parses the embedded schemas itself and decodes the
@@ -20,8 +20,8 @@ import pytest
 import yaml
 
 import ros_helpers  # noqa: F401  (silences lark's import-time warning first)
-from carry_follower import bag
-from carry_follower.bag import (
+from carry_follower.io import bag
+from carry_follower.io.bag import (
     BagError,
     BagReader,
     BagWriter,
@@ -147,7 +147,7 @@ def test_type_description_hash_comes_from_rosidl():
 
 
 def test_bag_module_does_not_import_rclpy():
-    code = ("import sys, carry_follower.bag as b; "
+    code = ("import sys, carry_follower.io.bag as b; "
             "b.msg_definition_text('nav_msgs/msg/Odometry'); "
             "assert 'rclpy' not in sys.modules, 'rclpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
@@ -564,7 +564,7 @@ def test_time_based_flush_reaches_the_file(tmp_path):
 
 def test_writer_left_open_is_finished_at_interpreter_exit(tmp_path):
     code = (
-        "from carry_follower.bag import BagWriter\n"
+        "from carry_follower.io.bag import BagWriter\n"
         f"w = BagWriter({str(tmp_path / 'exit.mcap')!r})\n"
         "w.add_topic('/s', 'std_msgs/msg/String')\n"
         "w.write('/s', b'\\x00\\x01\\x00\\x00\\x02\\x00\\x00\\x00x\\x00', 3)\n"

@@ -7,16 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower.blocking import (BlockedQp, band_rows, block_ends,
+from carry_follower.control.blocking import (BlockedQp, band_rows, block_ends,
                                      block_lengths, blocking_matrix)
-from carry_follower.controller import FollowerController
-from carry_follower.feasibility import radial_step_excursion
-from carry_follower.model import DiffDriveModel
+from carry_follower.control.controller import FollowerController
+from carry_follower.analysis.feasibility import radial_step_excursion
+from carry_follower.control.model import DiffDriveModel
 from carry_follower.params import (Config, LeaderParams, ParameterError,
                                    RobotParams, load_config)
-from carry_follower.qp import RhcQp
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.control.qp import RhcQp
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 HZ100 = {"controller.ts": 0.01, "controller.horizon": 50,
          "controller.move_blocks": 10, "controller.band_points": 1,

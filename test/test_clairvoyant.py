@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from carry_follower import clairvoyant as cv
-from carry_follower.feasibility import (forced_excursions, forced_out_of_band,
+from carry_follower.analysis import clairvoyant as cv
+from carry_follower.analysis.feasibility import (forced_excursions, forced_out_of_band,
                                        radial_step_excursion)
-from carry_follower.model import DiffDriveModel
+from carry_follower.control.model import DiffDriveModel
 from carry_follower.params import load_config
-from carry_follower.scenarios import csv_scenario
-from carry_follower.sim import simulate
+from carry_follower.simulation.scenarios import csv_scenario
+from carry_follower.simulation.sim import simulate
 
 
 def _drive(tmp_path, rows, name="drive"):

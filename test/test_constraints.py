@@ -10,13 +10,13 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from carry_follower.constraints import (
+from carry_follower.control.constraints import (
     compute_bounds,
     motor_bounds,
     paper_geometry,
     predict_leader,
 )
-from carry_follower.geometry import tangent_points, wrap_angle
+from carry_follower.control.geometry import tangent_points, wrap_angle
 
 PI = math.pi
 TS = 0.05

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from carry_follower.controller import FollowerController, StepResult
-from carry_follower.model import deadbeat_brake
+from carry_follower.control.controller import FollowerController, StepResult
+from carry_follower.control.model import deadbeat_brake
 from carry_follower.params import paper_faithful_overrides
 from carry_follower.params import Config, ParameterError
 

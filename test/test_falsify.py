@@ -9,10 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower import falsify, sim
-from carry_follower.backends import LocalBackend
+from carry_follower.analysis import falsify
+from carry_follower.simulation import sim
+from carry_follower.analysis.backends import LocalBackend
 from carry_follower.params import load_config
-from carry_follower.scenarios import csv_scenario
+from carry_follower.simulation.scenarios import csv_scenario
 
 TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
 #: Short drives keep the tests fast: 3 commands of 0.2-2 s, then the stop.

@@ -18,15 +18,15 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
-from carry_follower import status as st  # noqa: E402
-from carry_follower.faults import FaultSpec, spec_from_mapping  # noqa: E402
+from carry_follower.control import status as st  # noqa: E402
+from carry_follower.simulation.faults import FaultSpec, spec_from_mapping  # noqa: E402
 from carry_follower.nodes.fault_relay import FaultRelayNode  # noqa: E402
 from carry_follower.params import load_config  # noqa: E402
 from carry_follower.ros.convert import (odometry_to_state,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
-from carry_follower.scenarios import load_scenario  # noqa: E402
-from carry_follower.sim import simulate  # noqa: E402
+from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
+from carry_follower.simulation.sim import simulate  # noqa: E402
 
 from conftest import wait_for  # noqa: E402
 
@@ -162,7 +162,7 @@ def _run_tool(args, env, timeout):
 
 
 def _status_of(bag):
-    from carry_follower.bag import BagReader, deserialize
+    from carry_follower.io.bag import BagReader, deserialize
     rows = []
     label = None
     for _, typ, _, data in BagReader(bag).messages(
@@ -185,7 +185,7 @@ def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
     assert res.returncode == 0, res.stdout + res.stderr
     s = json.loads(out.read_text())
     core = tmp_path / "core.json"
-    from carry_follower import sim
+    from carry_follower.simulation import sim
     assert sim.main(["--scenario", "straight", "--duration", "3",
                      "--faults", str(f), "--quiet",
                      "--summary-json", str(core)]) == 0

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from carry_follower.faults import (Channel, DeliveryQueue, FaultChannels,
+from carry_follower.simulation.faults import (Channel, DeliveryQueue, FaultChannels,
                                    FaultSpec, FaultSpecError, State,
                                    StreamFaults, input_overrides, load_faults,
                                    spec_from_mapping)
-from carry_follower.inputs import InputConditioner
+from carry_follower.control.inputs import InputConditioner
 from carry_follower.params import load_config
 
 MS = 1_000_000

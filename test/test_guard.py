@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower import status as st
-from carry_follower.guard import (LIFECYCLE_ACTIVE, PASS, REASONS, SLOW,
+from carry_follower.control import status as st
+from carry_follower.control.guard import (LIFECYCLE_ACTIVE, PASS, REASONS, SLOW,
                                   STOP, CarryGuard, GuardInputError,
                                   parse_status, removed_fraction)
 from carry_follower.params import (Config, GuardParams, LeaderParams,

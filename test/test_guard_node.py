@@ -19,15 +19,15 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
-from carry_follower import status as st  # noqa: E402
-from carry_follower.faults import spec_from_mapping  # noqa: E402
+from carry_follower.control import status as st  # noqa: E402
+from carry_follower.simulation.faults import spec_from_mapping  # noqa: E402
 from carry_follower.nodes.carry_guard import CarryGuardNode  # noqa: E402
 from carry_follower.params import ParameterError, load_config  # noqa: E402
 from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
-from carry_follower.scenarios import load_scenario  # noqa: E402
-from carry_follower.sim import simulate  # noqa: E402
+from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
+from carry_follower.simulation.sim import simulate  # noqa: E402
 
 from conftest import wait_for  # noqa: E402
 from test_fault_nodes import EVERYTHING  # noqa: E402

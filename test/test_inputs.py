@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower.controller import FollowerController
-from carry_follower.inputs import InputConditioner
-from carry_follower.leader import arc_step
-from carry_follower.model import DiffDriveModel, integrate_plant
+from carry_follower.control.controller import FollowerController
+from carry_follower.control.inputs import InputConditioner
+from carry_follower.control.leader import arc_step
+from carry_follower.control.model import DiffDriveModel, integrate_plant
 from carry_follower.params import ParameterError, load_config
 
 MS = 1_000_000

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower.controller import FollowerController
-from carry_follower.leader import LeaderModel
+from carry_follower.control.controller import FollowerController
+from carry_follower.control.leader import LeaderModel
 from carry_follower.params import Config, LeaderParams
-from carry_follower.prediction import leader_arc, leader_command_arc
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import leader_command_at, simulate
+from carry_follower.control.prediction import leader_arc, leader_command_arc
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import leader_command_at, simulate
 
 LIMITS = (1.0, 2.0, 10.0, 20.0)
 TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}

@@ -16,9 +16,9 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from visualization_msgs.msg import Marker  # noqa: E402
 
-from carry_follower import markers as mk  # noqa: E402
-from carry_follower import status as st  # noqa: E402
-from carry_follower.model import deadbeat_brake  # noqa: E402
+from carry_follower.io import markers as mk  # noqa: E402
+from carry_follower.control import status as st  # noqa: E402
+from carry_follower.control.model import deadbeat_brake  # noqa: E402
 from carry_follower.nodes.follower_controller import (  # noqa: E402
     ACTIVE, FINALIZED, INACTIVE, UNCONFIGURED, FollowerControllerNode)
 from carry_follower.params import ParameterError  # noqa: E402

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from carry_follower import status as st
+from carry_follower.control import status as st
 
 pytestmark = [pytest.mark.ros, pytest.mark.wallclock]
 
@@ -185,7 +185,7 @@ def test_run_scenario_pauses_and_resumes_the_follower(tmp_path, ws_env):
     import subprocess
     import sys
 
-    from carry_follower.bag import BagReader, deserialize
+    from carry_follower.io.bag import BagReader, deserialize
 
     csv = tmp_path / "drive.csv"
     csv.write_text(DRIVE)

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carry_follower import foxglove_layout as fl
-from carry_follower import markers as mk
-from carry_follower import status as st
+from carry_follower.io import foxglove_layout as fl
+from carry_follower.io import markers as mk
+from carry_follower.control import status as st
 from carry_follower.tools.run_scenario import TOPICS
 
 from domains import next_domain_id
@@ -140,7 +140,7 @@ def test_analyze_bag_ignores_the_markers(live_run, tmp_path):
 
 def test_the_shipped_layout_loads_and_plots_topics_of_the_bag(live_run,
                                                             workspace):
-    from carry_follower.bag import BagReader
+    from carry_follower.io.bag import BagReader
     shipped = fl.SOURCE_PATH.read_text()
     assert shipped == fl.layout_text(), \
         "regenerate: python -m carry_follower.foxglove_layout --write"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from carry_follower import markers as mk
+from carry_follower.io import markers as mk
 
 
 BAND = (0.45, 0.5, 0.55)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from scipy.linalg import expm
 
-from carry_follower.model import (
+from carry_follower.control.model import (
     DiffDriveModel,
     deadbeat_brake,
     integrate_plant,

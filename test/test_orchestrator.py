@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carry_follower.metrics import TIMING_KEYS
+from carry_follower.analysis.metrics import TIMING_KEYS
 from carry_follower.params import load_config
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 from domains import next_domain_id
 

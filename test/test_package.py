@@ -118,7 +118,7 @@ def test_three_node_processes_on_wall_time_keep_the_band(workspace,
     from nav_msgs.msg import Odometry
     from std_msgs.msg import Float64MultiArray
 
-    from carry_follower import status as st
+    from carry_follower.control import status as st
     env = with_dds_profile(workspace_env(workspace),
                            dds_profile_path(workspace))
     logs = tmp_path / "logs"

@@ -1,4 +1,4 @@
-"""carry_follower.plotting: files written, valid PNGs, missing keys skipped."""
+"""carry_follower.analysis.plotting: files written, valid PNGs, missing keys skipped."""
 
 import subprocess
 import sys
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from carry_follower.params import load_config, paper_faithful_overrides
-from carry_follower.plotting import FIGURES, plot_comparison, plot_trace
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.analysis.plotting import FIGURES, plot_comparison, plot_trace
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SUB_KEYS = ("t_sub", "leader_xy_sub", "follower_xy_sub", "d_sub")
@@ -148,7 +148,7 @@ def test_plot_comparison_different_bands_and_unusable_runs(
 
 
 def test_import_pulls_in_neither_ros_nor_pyplot():
-    code = ("import sys, carry_follower.plotting; "
+    code = ("import sys, carry_follower.analysis.plotting; "
             "bad = [m for m in sys.modules if m.split('.')[0] in "
             "('rclpy', 'std_msgs', 'geometry_msgs') "
             "or m == 'matplotlib.pyplot']; "

@@ -12,17 +12,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from carry_follower.band import StepInputs
-from carry_follower.modes import make_mode
-from carry_follower.controller import FollowerController
-from carry_follower.feasibility import radial_step_excursion
-from carry_follower.model import DiffDriveModel, integrate_plant
+from carry_follower.control.band import StepInputs
+from carry_follower.control.modes import make_mode
+from carry_follower.control.controller import FollowerController
+from carry_follower.analysis.feasibility import radial_step_excursion
+from carry_follower.control.model import DiffDriveModel, integrate_plant
 from carry_follower.params import (Config, LeaderParams, RobotParams,
                                    load_config, paper_faithful_overrides)
-from carry_follower.prediction import HorizonPredictor, leader_arc
-from carry_follower.scenarios import (HARD_SET, PAPER_SCENARIOS,
+from carry_follower.control.prediction import HorizonPredictor, leader_arc
+from carry_follower.simulation.scenarios import (HARD_SET, PAPER_SCENARIOS,
                                       load_scenario, random_drive)
-from carry_follower.sim import simulate
+from carry_follower.simulation.sim import simulate
 
 ROBOT = RobotParams()
 MODEL = DiffDriveModel.from_params(ROBOT)
@@ -110,7 +110,7 @@ def test_linearization_error_is_second_order():
 
 
 def test_leader_arc_is_the_leader_model():
-    from carry_follower.leader import LeaderModel
+    from carry_follower.control.leader import LeaderModel
     lm = LeaderModel(LeaderParams(), np.array([1.0, 2.0, 0.4]),
                      np.array([0.5, 0.7]))
     times = np.arange(1, 21) * 0.025
@@ -335,7 +335,7 @@ def test_sparse_ltv_rows_equal_the_condensed_rows(seed):
 
 
 def test_qp_form_auto_and_refusals():
-    from carry_follower.controller import SPARSE_FROM_HORIZON, qp_form
+    from carry_follower.control.controller import SPARSE_FROM_HORIZON, qp_form
     assert qp_form("daqp", "auto", 80) == "condensed"
     assert qp_form("osqp", "auto", SPARSE_FROM_HORIZON - 1) == "condensed"
     assert qp_form("osqp", "auto", SPARSE_FROM_HORIZON) == "sparse"
@@ -374,8 +374,8 @@ def test_sparse_and_condensed_give_the_same_torques(name, mode):
 # -- leader ramp and re-linearization ------------------------------------------
 
 def test_leader_ramp_arc():
-    from carry_follower.leader import LeaderModel
-    from carry_follower.prediction import leader_ramp_arc
+    from carry_follower.control.leader import LeaderModel
+    from carry_follower.control.prediction import leader_ramp_arc
     times = np.arange(1, 21) * 0.025
     pose, tw = np.array([0.5, -0.2, 1.0]), np.array([0.1, 0.2])
     # no acceleration: the constant-twist arc

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carry_follower.model import DiffDriveModel
+from carry_follower.control.model import DiffDriveModel
 from carry_follower.params import RobotParams
-from carry_follower.qp import RhcQp, prediction_matrices
+from carry_follower.control.qp import RhcQp, prediction_matrices
 
 TS = 0.05
 H = 10

@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from carry_follower import status as st
+from carry_follower.control import status as st
 
 pytestmark = pytest.mark.ros
 
@@ -142,7 +142,7 @@ def engaged_log_time(log_path) -> float:
 @pytest.mark.parametrize("profile", [True, False])
 @pytest.mark.timing_independent
 def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
-    from carry_follower.bag import BagReader, deserialize
+    from carry_follower.io.bag import BagReader, deserialize
     bag = tmp_path / "rt.mcap"
     out = tmp_path / "s.json"
     logs = tmp_path / "logs"
@@ -170,7 +170,7 @@ def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
     assert s["steps"] > 0
     # The latency budget is in the summary, and it is a real run's: the
     # states a step used are older than zero, the counters are counts.
-    from carry_follower.metrics import LATENCY_KEYS
+    from carry_follower.analysis.metrics import LATENCY_KEYS
     assert set(LATENCY_KEYS) <= set(s)
     assert s["odom_to_torque_p50_ms"] > 0.0 and s["cycle_latency_p50_ms"] > 0
     assert s["late_cycles"] >= 0 and s["skipped_cycles"] >= 0
@@ -277,7 +277,7 @@ def test_profile_drops_shared_memory_and_stays_on_loopback(
 # -- the latency budget -------------------------------------------------------------
 
 def test_watchdog_counts_late_and_skipped_cycles():
-    from carry_follower.watchdog import CycleWatchdog
+    from carry_follower.control.watchdog import CycleWatchdog
     ms = 1_000_000
     w = CycleWatchdog(50 * ms)
     assert w.fire(1000 * ms, None, 1050 * ms) == 0  # due unknown
@@ -384,8 +384,8 @@ def test_latency_summary_from_status_records():
     figures are those of the engaged steps only."""
     import numpy as np
 
-    from carry_follower.analysis import RunData
-    from carry_follower.metrics import LATENCY_KEYS
+    from carry_follower.analysis.rundata import RunData
+    from carry_follower.analysis.metrics import LATENCY_KEYS
     data = RunData()
     t0 = 10**9
     for k in range(201):  # 1 s of sub-steps at 5 ms

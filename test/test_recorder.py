@@ -23,7 +23,7 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from carry_follower.bag import BagReader, deserialize  # noqa: E402
+from carry_follower.io.bag import BagReader, deserialize  # noqa: E402
 from carry_follower.nodes.recorder import Recorder  # noqa: E402
 from carry_follower.params import ParameterError  # noqa: E402
 
@@ -161,7 +161,7 @@ def test_records_three_named_topics_subscribed_before_publishers(ros, tmp_path):
 
 
 def get_type(type_name: str):
-    from carry_follower.bag import get_message_class
+    from carry_follower.io.bag import get_message_class
 
     return get_message_class(type_name)
 

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from carry_follower.geometry import wrap_angle
-from carry_follower.reference import (
+from carry_follower.control.geometry import wrap_angle
+from carry_follower.control.reference import (
     RHO_EPS,
     leader_frame,
     paper_reference,

@@ -1,4 +1,4 @@
-"""carry_follower.reproduce: the section V table and its verdict."""
+"""carry_follower.analysis.reproduce: the section V table and its verdict."""
 
 import contextlib
 import io
@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from carry_follower import reproduce
+from carry_follower.analysis import reproduce
 from carry_follower.params import default_config_path
 
 CASES = {(s, tuple(b), m) for s in reproduce.SCENARIOS

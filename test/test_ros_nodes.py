@@ -19,8 +19,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
-from carry_follower import status as st  # noqa: E402
-from carry_follower.model import deadbeat_brake  # noqa: E402
+from carry_follower.control import status as st  # noqa: E402
+from carry_follower.control.model import deadbeat_brake  # noqa: E402
 from carry_follower.nodes.follower_controller import \
     FollowerControllerNode  # noqa: E402
 from carry_follower.nodes.follower_sim import FollowerSim  # noqa: E402
@@ -30,8 +30,8 @@ from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
 from carry_follower.ros.simbase import CLOCK_QOS  # noqa: E402
-from carry_follower.scenarios import load_scenario  # noqa: E402
-from carry_follower.sim import simulate  # noqa: E402
+from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
+from carry_follower.simulation.sim import simulate  # noqa: E402
 
 from conftest import wait_for  # noqa: E402
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carry_follower.scenarios import (
+from carry_follower.simulation.scenarios import (
     TwistProfile,
     csv_scenario,
     load_scenario,
@@ -229,7 +229,7 @@ def test_unknown_scenario_lists_known_ones():
 # -- the hard set and random drives ------------------------------------------
 
 def test_hard_set_loads_with_reasons():
-    from carry_follower.scenarios import HARD_SET, PAPER_SCENARIOS
+    from carry_follower.simulation.scenarios import HARD_SET, PAPER_SCENARIOS
     assert HARD_SET[0] == "straight_90" and len(set(HARD_SET)) == 7
     for name in PAPER_SCENARIOS + HARD_SET:
         s = load_scenario(name)
@@ -239,7 +239,7 @@ def test_hard_set_loads_with_reasons():
 
 def test_random_drive_is_seeded_and_within_the_paper_speeds():
     import math
-    from carry_follower.scenarios import random_drive
+    from carry_follower.simulation.scenarios import random_drive
     a, b, c = random_drive(7), random_drive(7), random_drive(8)
     assert np.array_equal(a.profile.v, b.profile.v)
     assert np.array_equal(a.profile.t, b.profile.t)
@@ -257,14 +257,14 @@ def test_random_drive_is_seeded_and_within_the_paper_speeds():
 
 
 def test_random_drive_rejects_a_negative_seed():
-    from carry_follower.scenarios import random_drive
+    from carry_follower.simulation.scenarios import random_drive
     with pytest.raises(ValueError, match="seed"):
         random_drive(-1)
 
 
 def test_sim_cli_random_drive_and_plant_params(tmp_path):
     import json
-    from carry_follower import sim
+    from carry_follower.simulation import sim
     plant = tmp_path / "plant.yaml"
     plant.write_text("/**:\n  ros__parameters:\n    robot:\n"
                      "      viscous_friction: 0.065\n")

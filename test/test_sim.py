@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carry_follower.metrics import TIMING_KEYS
+from carry_follower.analysis.metrics import TIMING_KEYS
 from carry_follower.params import load_config, paper_faithful_overrides
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 pytestmark = pytest.mark.slow
 

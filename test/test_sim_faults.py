@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from carry_follower import sim
-from carry_follower.faults import FaultSpec, spec_from_mapping
+from carry_follower.simulation import sim
+from carry_follower.simulation.faults import FaultSpec, spec_from_mapping
 from carry_follower.params import load_config
-from carry_follower.scenarios import load_scenario
+from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.tools import robustness
 
 ALL = {"seed": 2,

@@ -7,11 +7,11 @@ import math
 
 import pytest
 
-from carry_follower import sweep
+from carry_follower.analysis import sweep
 from carry_follower.params import load_config
-from carry_follower.scenarios import HARD_SET, PAPER_SCENARIOS
-from carry_follower.sim import simulate
-from carry_follower.scenarios import load_scenario, random_drive
+from carry_follower.simulation.scenarios import HARD_SET, PAPER_SCENARIOS
+from carry_follower.simulation.sim import simulate
+from carry_follower.simulation.scenarios import load_scenario, random_drive
 
 
 def _grid(tmp_path, text):

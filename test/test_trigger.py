@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carry_follower.watchdog import CycleWatchdog, PhaseLockedTrigger
+from carry_follower.control.watchdog import CycleWatchdog, PhaseLockedTrigger
 
 MS = 1_000_000
 

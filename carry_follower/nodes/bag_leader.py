@@ -14,7 +14,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from ..bag import BagReader, deserialize
+from ..io.bag import BagReader, deserialize
 from ..ros.convert import stamp_to_ns
 from ..ros.simbase import CLOCK_QOS
 

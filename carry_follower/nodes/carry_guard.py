@@ -6,7 +6,7 @@ Sits between the human's command source and the leader's base:
 the pair is healthy the human's command passes unchanged, the moment it
 arrives; when it is not (controller silent, not active, not engaged, on its
 fallback too long, a robot's odometry stale, D outside the band by more than
-a margin: :mod:`carry_follower.guard`), the guard sends a stop at the
+a margin: :mod:`carry_follower.control.guard`), the guard sends a stop at the
 leader's own limits instead, and keeps sending it at ``rate`` while the
 human is silent.  It computes D from ``leader/odom`` and ``follower/odom``
 itself and reads the controller's status record
@@ -28,8 +28,8 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from .. import status as st
-from ..guard import (PASS, REASONS, SLOW, STOP, CarryGuard, GuardInputError,
+from ..control import status as st
+from ..control.guard import (PASS, REASONS, SLOW, STOP, CarryGuard, GuardInputError,
                      parse_status)
 from ..params import (ControllerParams, GuardParams, LeaderParams,
                       ParameterError)

@@ -1,7 +1,7 @@
 """``fault_relay``: faults between the simulators and the controller.
 
 Sits on the three streams a carrying robot depends on and passes them on
-through the core's fault channels (:mod:`carry_follower.faults`, the spec
+through the core's fault channels (:mod:`carry_follower.simulation.faults`, the spec
 file of the ``faults_file`` parameter):
 
 * ``leader/odom`` -> ``faults/leader/odom`` and ``follower/odom`` ->
@@ -33,7 +33,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from ..faults import (TORQUE_STREAM, DeliveryQueue, FaultChannels, FaultSpec,
+from ..simulation.faults import (TORQUE_STREAM, DeliveryQueue, FaultChannels, FaultSpec,
                       FaultSpecError, State, load_faults)
 from ..params import ParameterError
 from ..ros.cdr import OdometryEncoder, odometry_view

@@ -1,10 +1,10 @@
 """``follower_controller``: the RHC follower (paper section IV).
 
 Subscribes to ``leader/odom`` and ``follower/odom``, runs the core's
-:class:`~carry_follower.controller.FollowerController` every ``T_s`` and
+:class:`~carry_follower.control.controller.FollowerController` every ``T_s`` and
 publishes ``follower/wheel_torques`` (``std_msgs/Float64MultiArray`` in
 ``wheel_joints`` order), a per-step status record on ``~/status`` (see
-:mod:`carry_follower.status`) and ``/diagnostics``.
+:mod:`carry_follower.control.status`) and ``/diagnostics``.
 
 Safety: messages with NaN/Inf, a bad quaternion, the wrong frame or
 magnitudes no robot has are rejected (throttled warning, counted by
@@ -30,9 +30,9 @@ step used at the instant its torque was published; ``cycle_latency_s``,
 from the instant the timer was due to that publish; ``late_cycles`` and
 ``skipped_cycles``, a watchdog's running counts of timer firings more than
 20 % of ``T_s`` late and of control instants passed without a firing
-(:mod:`carry_follower.watchdog`).
+(:mod:`carry_follower.control.watchdog`).
 
-Inputs go through the core's :class:`~carry_follower.inputs.InputConditioner`
+Inputs go through the core's :class:`~carry_follower.control.inputs.InputConditioner`
 (``inputs.*`` parameters): noisy states are filtered where a noise is
 declared, both robots are predicted forward to the control instant, and the
 band is tightened by the margin the declared noise and the leader state's
@@ -61,7 +61,7 @@ every ``diagnostics_period``.
 
 Markers: ``visualization_msgs/MarkerArray`` on ``~/markers`` (rings at
 D_min, D^d, D_max around the leader, both predicted paths, D as text
-coloured by margin; see :mod:`carry_follower.markers`) in
+coloured by margin; see :mod:`carry_follower.io.markers`) in
 ``markers_frame`` (default: ``frame_id``), at most ``markers_rate`` Hz
 (0: off).
 
@@ -92,10 +92,10 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
-from .. import status as st
-from ..controller import FollowerController
-from ..inputs import InputConditioner
-from ..markers import MarkerThrottle, step_markers
+from ..control import status as st
+from ..control.controller import FollowerController
+from ..control.inputs import InputConditioner
+from ..io.markers import MarkerThrottle, step_markers
 from ..params import (ControllerParams, InputParams, LeaderParams,
                       ParameterError, RobotParams, SimParams, check_band)
 from ..ros.cdr import odometry_state
@@ -104,7 +104,7 @@ from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
 from ..ros.params import declare_group_values, declare_plain, read_group
-from ..watchdog import CycleWatchdog, PhaseLockedTrigger
+from ..control.watchdog import CycleWatchdog, PhaseLockedTrigger
 from .follower_sim import DEFAULT_JOINTS
 
 BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
@@ -529,7 +529,7 @@ class FollowerControllerNode(LifecycleNode):
 
     def _maybe_phase_locked_step(self, now_ns: int) -> None:
         """Step as soon as both robots' new states are in and a period has
-        passed (:class:`~carry_follower.watchdog.PhaseLockedTrigger`)."""
+        passed (:class:`~carry_follower.control.watchdog.PhaseLockedTrigger`)."""
         if self._timer is None or self._timer.is_canceled():
             return      # not active, not braking: nothing to step
         lead, foll = self.states["leader"], self.states["follower"]

@@ -23,14 +23,14 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ..model import DiffDriveModel, integrate_plant, wheel_speeds
+from ..control.model import DiffDriveModel, integrate_plant, wheel_speeds
 from ..params import ParameterError, RobotParams
 from ..ros.cdr import JointStateEncoder, OdometryEncoder
 from ..ros.convert import Rejected, msg_to_torques, wheel_order
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
-from ..scenarios import PAPER_FOLLOWER_START
+from ..simulation.scenarios import PAPER_FOLLOWER_START
 
 DEFAULT_JOINTS = ["left_wheel_joint", "right_wheel_joint"]
 

@@ -15,14 +15,14 @@ import sys
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 
-from ..leader import LeaderModel
+from ..control.leader import LeaderModel
 from ..params import LeaderParams
 from ..ros.cdr import OdometryEncoder, twist_bytes
 from ..ros.convert import Rejected, stamp_to_ns, twist_to_cmd
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
 from ..ros.simbase import SimNodeBase
-from ..scenarios import PAPER_LEADER_START
+from ..simulation.scenarios import PAPER_LEADER_START
 
 
 class LeaderSim(SimNodeBase):

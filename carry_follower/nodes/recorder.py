@@ -1,7 +1,7 @@
 """``recorder``: write ROS 2 topics to an MCAP bag, as ``ros2 bag record`` would.
 
 ros2cli and rosbag2 are not available from PyPI, so this node does the part
-of ``ros2 bag record`` the project needs, with :class:`carry_follower.bag.BagWriter`:
+of ``ros2 bag record`` the project needs, with :class:`carry_follower.io.bag.BagWriter`:
 
 * ``topics`` empty: record every topic in the graph (hidden ones only with
   ``include_hidden``), polling ``get_topic_names_and_types`` every
@@ -46,7 +46,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-from carry_follower.bag import (
+from carry_follower.io.bag import (
     BagWriter,
     get_message_class,
     msg_definition_text,

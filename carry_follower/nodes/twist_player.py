@@ -21,7 +21,7 @@ from ..params import ParameterError
 from ..ros.convert import cmd_to_twist, ns_to_stamp
 from ..ros.spin import run_node
 from ..ros.params import declare_plain
-from ..scenarios import TwistProfile, csv_scenario, load_scenario
+from ..simulation.scenarios import TwistProfile, csv_scenario, load_scenario
 
 
 class TwistPlayer(Node):

@@ -21,7 +21,7 @@ from __future__ import annotations
 import struct
 from collections import namedtuple
 
-from ..geometry import yaw_to_quaternion
+from ..control.geometry import yaw_to_quaternion
 from .convert import Rejected, checked_state, odometry_to_state
 
 #: CDR little-endian encapsulation header (representation id 0x0001).

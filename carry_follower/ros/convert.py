@@ -15,7 +15,7 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from ..geometry import quaternion_to_yaw, yaw_to_quaternion
+from ..control.geometry import quaternion_to_yaw, yaw_to_quaternion
 
 #: A quaternion whose norm differs from 1 by more than this is rejected.
 QUAT_NORM_TOL = 1e-3

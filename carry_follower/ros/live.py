@@ -3,7 +3,7 @@
 :class:`LiveView` subscribes to the given topics on a node (raw CDR, as
 the recorder takes them) and logs every message unchanged on a channel of
 a ``foxglove-sdk`` server, with the ``ros2msg`` schema a bag carries (the
-``.msg`` text and its dependencies, :func:`carry_follower.bag.msg_definition_text`)
+``.msg`` text and its dependencies, :func:`carry_follower.io.bag.msg_definition_text`)
 and message encoding ``cdr``: Foxglove decodes them as it decodes a
 rosbag2 MCAP, so one layout serves live runs and recorded bags.
 
@@ -14,7 +14,7 @@ subprotocol ``foxglove.sdk.v1``; a client offering only
 
 from __future__ import annotations
 
-from ..bag import get_message_class, msg_definition_text, normalize_type_name
+from ..io.bag import get_message_class, msg_definition_text, normalize_type_name
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"

@@ -19,7 +19,7 @@ and sequences each control period over the real topics:
 Each wait is on the message having been *handled* by its node, so no
 message is lost, reordered or applied a step late, and the same scenario run
 twice gives identical results.  This mirrors the core simulator step for
-step (``carry_follower.sim.simulate``).
+step (``carry_follower.simulation.sim.simulate``).
 
 The nodes spin on rclpy's ``EventsExecutor`` (its ready queue lives in C++;
 the ``SingleThreadedExecutor`` rebuilds a wait set in Python for every
@@ -44,7 +44,7 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from ..params import Config
-from ..scenarios import Scenario
+from ..simulation.scenarios import Scenario
 from .convert import ns_to_stamp
 from .simbase import CLOCK_QOS
 
@@ -100,7 +100,7 @@ class LockstepRunner:
         """``leader_records`` (from ``bag_leader.recorded_leader``) replace
         the simulated leader and its Twist source by a recorded leader.
 
-        ``faults`` (a :class:`~carry_follower.faults.FaultSpec`) puts a
+        ``faults`` (a :class:`~carry_follower.simulation.faults.FaultSpec`) puts a
         ``fault_relay`` between the simulators and the controller and
         between the controller and the plant; the controller then steps on
         ``lockstep/tick``, after the relay has released what is due.
@@ -353,7 +353,7 @@ class LockstepRunner:
         states reach the relay, which releases what is due by ``t_k``; the
         controller steps on the tick; its torque goes through the relay
         (released now if due now) to the plant."""
-        from ..faults import TORQUE_STREAM
+        from ..simulation.faults import TORQUE_STREAM
         n, relay = self.nodes, self.relay
         t_ns = self.tick * self.ts_ns
         steps = n.controller.steps

@@ -1,4 +1,4 @@
-"""``visualization_msgs/MarkerArray`` from :mod:`carry_follower.markers`.
+"""``visualization_msgs/MarkerArray`` from :mod:`carry_follower.io.markers`.
 
 The rings' points depend on the band only: their ``geometry_msgs/Point``
 lists are built once per ring array and reused (the message setter still
@@ -11,7 +11,7 @@ from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..markers import MarkerSpec
+from ..io.markers import MarkerSpec
 from .convert import ns_to_stamp
 
 _KIND = {"line_strip": Marker.LINE_STRIP, "text": Marker.TEXT_VIEW_FACING}

@@ -14,10 +14,10 @@ import json
 import sys
 from pathlib import Path
 
-from ..analysis import RunData
-from ..bag import BagError, BagReader, deserialize
-from ..metrics import TIMING_KEYS
-from ..sim import print_summary
+from ..analysis.rundata import RunData
+from ..io.bag import BagError, BagReader, deserialize
+from ..analysis.metrics import TIMING_KEYS
+from ..simulation.sim import print_summary
 
 WANTED = ("/leader/odom", "/follower/odom", "/follower_controller/status")
 COMPARE_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
         Path(args.summary_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary_json).write_text(json.dumps(out, indent=2))
     if args.plots:
-        from ..plotting import plot_comparison, plot_trace
+        from ..analysis.plotting import plot_comparison, plot_trace
         paths = []
         for b, data, s in runs:
             prefix = Path(b).name.removesuffix(".mcap") + "_"

@@ -19,9 +19,9 @@ DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs"
 
 def draw(drive: str, d_min: float, d_max: float, out: Path) -> Path:
     from ..params import load_config, paper_faithful_overrides
-    from ..plotting import plot_comparison
-    from ..scenarios import load_scenario
-    from ..sim import simulate
+    from ..analysis.plotting import plot_comparison
+    from ..simulation.scenarios import load_scenario
+    from ..simulation.sim import simulate
     base = load_config(overrides={"controller.d_min": d_min,
                                   "controller.d_max": d_max})
     scenario = load_scenario(drive)
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
                     help="directory to write to (default: docs/)")
     args = ap.parse_args(argv)
-    from ..scenarios import load_scenario
+    from ..simulation.scenarios import load_scenario
     try:
         for drive in args.drives:
             load_scenario(drive)

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluate import BANDS, _drive
+from ..analysis.evaluate import BANDS, _drive
 from ..params import load_config
-from ..scenarios import HARD_SET, PAPER_SCENARIOS
-from ..sim import simulate
+from ..simulation.scenarios import HARD_SET, PAPER_SCENARIOS
+from ..simulation.sim import simulate
 
 VARIANTS = {
     "no guard": None,
@@ -91,7 +91,7 @@ KILL_AT_S = 1.5
 
 def kill_runs(duration: float = 5.0) -> dict:
     """D(t) and the leader's speed after the controller dies, per way."""
-    from ..scenarios import load_scenario
+    from ..simulation.scenarios import load_scenario
     cfg = load_config()
     scenario = load_scenario("straight")
     ways = {"no guard": (cfg, False),

@@ -72,7 +72,7 @@ from pathlib import Path
 import numpy as np
 
 from ..params import load_config
-from ..scenarios import load_scenario
+from ..simulation.scenarios import load_scenario
 
 KILL_CONTROLLER_S = 1.5
 RESTART_S = 2.5
@@ -301,7 +301,7 @@ class Watcher:
 
 
 def _twice(profile):
-    from ..scenarios import TwistProfile
+    from ..simulation.scenarios import TwistProfile
     return TwistProfile(
         t=np.concatenate([profile.t, profile.t + profile.end]),
         v=np.concatenate([profile.v, profile.v]),
@@ -317,7 +317,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from .. import status as st
+    from ..control import status as st
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  set_parameters_of, stop_all, wait_until)
     from .run_scenario import topics_for, write_params_file
@@ -596,7 +596,7 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
         os.environ.clear()
         os.environ.update(saved)
     # The recorder's bag, cut by SIGKILL.
-    from ..bag import BagReader
+    from ..io.bag import BagReader
     try:
         reader = BagReader(bag)
         fig.bag_complete = reader.complete

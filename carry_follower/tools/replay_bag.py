@@ -13,7 +13,7 @@ import argparse
 import sys
 import time
 
-from ..bag import BagError, BagReader, get_message_class
+from ..io.bag import BagError, BagReader, get_message_class
 
 
 def replay(node, reader: BagReader, topics=None, rate: float = 1.0,

@@ -29,8 +29,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from .. import scenarios as sc
-from ..faults import FaultSpec, input_overrides, spec_from_mapping
+from ..simulation import scenarios as sc
+from ..simulation.faults import FaultSpec, input_overrides, spec_from_mapping
 from ..params import load_config
 
 BANDS = ((0.40, 0.60), (0.45, 0.55))
@@ -76,7 +76,7 @@ def default_scenarios() -> list[str]:
 
 def run_case(job: tuple) -> dict:
     """One run (in a worker process)."""
-    from ..sim import simulate
+    from ..simulation.sim import simulate
     scenario, band, case, seed, params_file = job[:5]
     intent = job[5] if len(job) > 5 else None    # None: off; else delay
     fault_map, plant_factors = cases()[case]

@@ -36,11 +36,11 @@ from pathlib import Path
 
 import yaml
 
-from ..analysis import RunData, margin
+from ..analysis.rundata import RunData, margin
 from ..params import Config, ParameterError
-from ..scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
+from ..simulation.scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
                          TwistProfile)
-from ..sim import (build_arg_parser, config_from_args, faults_from_args,
+from ..simulation.sim import (build_arg_parser, config_from_args, faults_from_args,
                    plant_from_args, print_summary, scenario_from_args)
 
 #: The run's topics and types: what the recorder writes.
@@ -140,7 +140,7 @@ class Collector:
                                  self._on_status, 1000)
 
     def _on_status(self, msg) -> None:
-        from ..status import decode_many
+        from ..control.status import decode_many
         self.counts["/follower_controller/status"] += 1
         label = msg.layout.dim[0].label if msg.layout.dim else ""
         self.data.add_status(label, msg.data)
@@ -189,7 +189,7 @@ def _finish(data: RunData, args, scenario_name: str, mode: str,
         p.write_text(json.dumps(summary, indent=2))
         print(f"summary written to {p}")
     if args.plots:
-        from ..plotting import plot_trace
+        from ..analysis.plotting import plot_trace
         for p in plot_trace(data.arrays(), summary, args.plots,
                             prefix=f"{scenario_name}_"):
             print(f"wrote {p}")
@@ -210,7 +210,7 @@ def print_paper_comparison(summary: dict, args, cfg: Config) -> dict:
     """The same drive and band with the paper's method (core simulator,
     which lockstep equals), printed beside this run's figures."""
     from ..params import paper_faithful_overrides
-    from ..sim import simulate
+    from ..simulation.sim import simulate
     paper_cfg = cfg.with_overrides(paper_faithful_overrides())
     paper = simulate(paper_cfg, scenario_from_args(args),
                      args.duration).summary()
@@ -366,7 +366,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from ..status import ENGAGED, READINESS
+    from ..control.status import ENGAGED, READINESS
     from ..ros.lifecycle import LifecycleClient, LifecycleError
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
@@ -744,7 +744,7 @@ def _check_pause(args) -> None:
 def _scenario_from_bag(bag) -> tuple[Scenario, list]:
     """The recorded leader of ``bag``, with the follower starting where it
     did; returns the scenario and the leader records to replay."""
-    from ..bag import BagReader, deserialize
+    from ..io.bag import BagReader, deserialize
     from ..nodes.bag_leader import recorded_leader
     from ..ros.convert import odometry_to_state
     records = recorded_leader(bag)

@@ -86,8 +86,8 @@ def inside(args) -> int:
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  default_prefix, set_parameters_of, stop_all,
                                  wait_until, workspace_env)
-    from ..sim import config_from_args, print_summary
-    from ..status import ENGAGED
+    from ..simulation.sim import config_from_args, print_summary
+    from ..control.status import ENGAGED
     from .run_scenario import Collector, write_params_file
 
     try:
@@ -95,7 +95,7 @@ def inside(args) -> int:
     except (ValueError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from ..scenarios import load_scenario
+    from ..simulation.scenarios import load_scenario
     scenario = load_scenario(args.scenario or "straight")
     prefix = Path(args.prefix) if args.prefix else default_prefix()
     # Host A's network and /dev/shm.
@@ -186,7 +186,7 @@ def inside(args) -> int:
         def gap(store):
             t = sorted(store)
             return max((b - a for a, b in zip(t, t[1:])), default=0) * 1e-9
-        from ..status import SOURCES, decode_many
+        from ..control.status import SOURCES, decode_many
         steps = decode_many(collector.data.status_label or "",
                             collector.data.status_rows) \
             if collector.data.status_rows else {"source": []}
@@ -236,7 +236,7 @@ def inside(args) -> int:
 
 
 def build_parser():
-    from ..sim import build_arg_parser
+    from ..simulation.sim import build_arg_parser
     ap = build_arg_parser("two_hosts", __doc__.splitlines()[0])
     ap.add_argument("--domain", type=int, default=None,
                     help="ROS_DOMAIN_ID (default: from the process id)")

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from carry_follower.params import load_config
-from carry_follower.scenarios import load_scenario
-from carry_follower.sim import simulate
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
 
 SCENARIOS = ("straight", "circle", "straight_90")
 BANDS = ((0.40, 0.60), (0.45, 0.55))

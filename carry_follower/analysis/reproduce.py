@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from .metrics import RMS_AFTER_S
-from .params import Config, load_config, paper_faithful_overrides
-from .scenarios import load_scenario
-from .sim import simulate
+from ..params import Config, load_config, paper_faithful_overrides
+from ..simulation.scenarios import load_scenario
+from ..simulation.sim import simulate
 
 SCENARIOS = ("straight", "circle")
 BANDS = ((0.40, 0.60), (0.45, 0.55))

@@ -25,8 +25,8 @@ import math
 
 import numpy as np
 
-from .model import DiffDriveModel
-from .params import LeaderParams, RobotParams
+from ..control.model import DiffDriveModel
+from ..params import LeaderParams, RobotParams
 
 
 def radial_step_excursion(robot: RobotParams, leader: LeaderParams,
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     import argparse
     import sys
 
-    from .params import ParameterError, load_config
+    from ..params import ParameterError, load_config
     ap = argparse.ArgumentParser(
         prog="python -m carry_follower.feasibility",
         description="What no follower can do: the least change of D a "

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .metrics import latency_summary, summarize
-from .status import SOURCES, decode_many
+from ..control.status import SOURCES, decode_many
 
 #: Status fields of the latency budget, in latency_summary's order.
 LATENCY_FIELDS = ("readiness", "state_age_leader_s", "state_age_follower_s",

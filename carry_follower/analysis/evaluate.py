@@ -39,10 +39,10 @@ import numpy as np
 
 from .feasibility import forced_excursions, forced_out_of_band
 from .backends import LocalBackend, add_backend_args, make_backend
-from .params import (Config, ParameterError, load_config,
-                     paper_faithful_overrides, read_params_file)
-from .scenarios import HARD_SET, PAPER_SCENARIOS, load_scenario, random_drive
-from .sim import simulate
+from ..params import (Config, ParameterError, load_config,
+                      paper_faithful_overrides, read_params_file)
+from ..simulation.scenarios import HARD_SET, PAPER_SCENARIOS, load_scenario, random_drive
+from ..simulation.sim import simulate
 
 BANDS = ((0.40, 0.60), (0.45, 0.55))
 

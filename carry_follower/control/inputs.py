@@ -15,8 +15,8 @@ For each robot the :class:`InputConditioner`
    follower under its torques, the leader on a constant-twist arc), so the
    filter lags only what the model does not know (leader accelerations);
 3. predicts the newest estimate forward to the control instant: leader on a
-   constant-twist arc (:func:`carry_follower.leader.arc_step`), follower
-   with the torque model (:mod:`carry_follower.model`) under the torques
+   constant-twist arc (:func:`carry_follower.control.leader.arc_step`), follower
+   with the torque model (:mod:`carry_follower.control.model`) under the torques
    the controller applied since;
 4. computes a band margin: ``margin_sigmas`` standard deviations of the
    filtered position error of both robots (tracked from the declared noise
@@ -38,7 +38,7 @@ import numpy as np
 from .geometry import wrap_angle
 from .leader import arc_step
 from .model import DiffDriveModel, integrate_plant
-from .params import Config, InputParams, RobotParams
+from ..params import Config, InputParams, RobotParams
 
 #: The controller node's default ``stale_timeout`` [s]: older states brake.
 STALE_TIMEOUT_S = 0.5
@@ -210,7 +210,7 @@ class InputConditioner:
                fresh: tuple[bool, bool] | None = None,
                leader_command=None) -> Decision:
         """The control step at ``t_ns``: the conditioned states through
-        ``ctrl`` (a :class:`~carry_follower.controller.FollowerController`),
+        ``ctrl`` (a :class:`~carry_follower.control.controller.FollowerController`),
         or the defined brake when a state is stale or missing (stale
         follower: zero torque; stale leader: deadbeat brake on the
         follower's measured twist).  Records the torque as applied.

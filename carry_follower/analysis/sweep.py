@@ -11,9 +11,9 @@ next to ``drives:``, ``csv:`` and ``seeds:`` lists).  Every point is applied
 to the base configuration with :meth:`Config.with_overrides`, and each is
 run on every drive: scenario names of ``config/scenarios.yaml`` (``paper``
 and ``hard`` name the paper's and the hard set), leader-twist CSV files,
-and seeded random drives (:func:`carry_follower.scenarios.random_drive`).
+and seeded random drives (:func:`carry_follower.simulation.scenarios.random_drive`).
 Runs are spread over a standard-library process pool; each is the
-ROS-free :func:`carry_follower.sim.simulate`, so the numbers do not depend
+ROS-free :func:`carry_follower.simulation.sim.simulate`, so the numbers do not depend
 on the number of workers (only the step timings do).
 
 ``--scheduler tcp://HOST:PORT`` sends the runs to a Dask distributed
@@ -46,7 +46,7 @@ import yaml
 
 from .backends import add_backend_args, make_backend
 from .metrics import TIMING_KEYS
-from .params import Config, ParameterError, load_config
+from ..params import Config, ParameterError, load_config
 
 #: Summary keys written per run, in this order.
 RESULT_KEYS = ("violations", "time_outside_band_s", "d_min", "d_max",
@@ -70,7 +70,7 @@ class Drive:
         return f"random_{self.value}"
 
     def load(self):
-        from .scenarios import csv_scenario, load_scenario, random_drive
+        from ..simulation.scenarios import csv_scenario, load_scenario, random_drive
         if self.kind == "scenario":
             return load_scenario(self.value)
         if self.kind == "csv":
@@ -131,7 +131,7 @@ def check_points(base: Config, points: Sequence[Mapping[str, Any]]) -> None:
 
 def expand_drives(names: Sequence[str] = (), csvs: Sequence[str] = (),
                   seeds: Sequence[int] = ()) -> list[Drive]:
-    from .scenarios import HARD_SET, PAPER_SCENARIOS, scenario_names
+    from ..simulation.scenarios import HARD_SET, PAPER_SCENARIOS, scenario_names
     known = scenario_names()
     drives: list[Drive] = []
     for name in names:
@@ -177,7 +177,7 @@ def _init_worker(base: Config) -> None:
 
 def run_job(job: Job, base: Config | None = None) -> dict[str, Any]:
     """One simulation; the row of the result table."""
-    from .sim import simulate
+    from ..simulation.sim import simulate
     cfg = (base or _BASE).with_overrides(dict(job.overrides))
     t0 = time.perf_counter()
     summary = simulate(cfg, job.drive.load()).summary()

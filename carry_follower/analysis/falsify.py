@@ -52,8 +52,8 @@ from pathlib import Path
 import numpy as np
 
 from .backends import add_backend_args, make_backend
-from .params import CONSTRAINT_MODES, Config, ParameterError, load_config
-from .scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
+from ..params import CONSTRAINT_MODES, Config, ParameterError, load_config
+from ..simulation.scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
                         TwistProfile, csv_scenario)
 
 #: The paper's speeds (section V) and the segment lengths searched.
@@ -143,7 +143,7 @@ def margin_of(cfg: Config, scenario: Scenario, guard: bool = False) -> dict:
     """Run ``scenario`` closed loop (``guard``: with the carry guard on the
     leader's command, as ``sim`` runs by default): its margin and what
     decides it."""
-    from .sim import simulate
+    from ..simulation.sim import simulate
     s = simulate(cfg, scenario, guard=guard).summary()
     c = cfg.controller
     return {"margin_m": band_margin(s["d_min"], s["d_max"], c.d_min,

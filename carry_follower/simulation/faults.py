@@ -11,7 +11,7 @@ A :class:`Channel` applies one stream's faults: it takes ``(send time,
 message)`` and yields ``(delivery time, message)`` pairs.  It is seeded and
 deterministic: the same messages sent in the same order give the same
 deliveries, whoever sends them.  The core simulator
-(:func:`carry_follower.sim.simulate`) and the ``fault_relay`` node use the
+(:func:`carry_follower.simulation.sim.simulate`) and the ``fault_relay`` node use the
 same channels, so the two still agree under faults.
 
 Spec file (YAML; every key optional, unknown keys are an error)::

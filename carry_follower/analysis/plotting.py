@@ -1,8 +1,8 @@
 """Plots of a follower run: pure plotting, no ROS, no simulation.
 
-Input is the ``arrays`` dict of :meth:`carry_follower.sim.Trace.arrays`
+Input is the ``arrays`` dict of :meth:`carry_follower.simulation.sim.Trace.arrays`
 (or a dict of the same keys read from a bag) and the run summary of
-:func:`carry_follower.metrics.summarize`.  Every figure needs only some of
+:func:`carry_follower.analysis.metrics.summarize`.  Every figure needs only some of
 the keys; a figure whose keys are missing is skipped, so a bag without, say,
 solver timing still gets its path and distance plots.
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .params import config_dir
+from ..params import config_dir
 
 #: Profile look-ups treat times within this of a breakpoint as past it, so
 #: that a time computed as k*Ts and one read from an integer-nanosecond

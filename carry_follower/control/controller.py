@@ -19,8 +19,8 @@ from .blocking import BlockedQp, block_lengths, blocking_matrix
 from .constraints import Bounds
 from .model import DiffDriveModel, deadbeat_brake
 from .modes import make_mode
-from .params import (Config, ControllerParams, LeaderParams, ParameterError,
-                     RobotParams, check_band)
+from ..params import (Config, ControllerParams, LeaderParams, ParameterError,
+                      RobotParams, check_band)
 from .prediction import HorizonPredictor, leader_arc, leader_command_arc
 from .qp import QpSolution, RhcQp
 from .reference import Reference, feedforward_reference, paper_reference

@@ -9,7 +9,7 @@ the leader at rest until the pair has been healthy for
 counted), when
 
 * ``controller_silent``: the controller's newest status record (its
-  heartbeat, :mod:`carry_follower.status`) is older than
+  heartbeat, :mod:`carry_follower.control.status`) is older than
   ``status_timeout``, or none came yet;
 * ``controller_inactive``: the record carries a ``lifecycle_state`` field
   (lifecycle_msgs primary-state ids) and it is not 3 (active);
@@ -29,7 +29,7 @@ scaled by the remaining room over ``slowdown_zone``, and inside the zone the
 commanded speed changes at most at ``slowdown_accel``.
 
 Times are integer nanoseconds on the node's clock (wall time, or simulated
-time in a lockstep run); the core simulator (:func:`carry_follower.sim.
+time in a lockstep run); the core simulator (:func:`carry_follower.simulation.sim.
 simulate`) runs this same class, so a lockstep run with the ``carry_guard``
 node equals it.
 """
@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 from . import status as st
 from .leader import toward
-from .params import GuardParams, LeaderParams
+from ..params import GuardParams, LeaderParams
 
 #: Reasons, in the order they are reported.
 REASONS = ("controller_silent", "controller_inactive",

@@ -45,10 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .leader import LeaderModel
-from .model import DiffDriveModel, integrate_plant
-from .params import Config, ParameterError, load_config
-from .scenarios import Scenario, csv_scenario
+from ..control.leader import LeaderModel
+from ..control.model import DiffDriveModel, integrate_plant
+from ..params import Config, ParameterError, load_config
+from ..simulation.scenarios import Scenario, csv_scenario
 
 #: IPOPT's convergence tolerance (scaled NLP error) and the largest
 #: constraint violation it accepts.
@@ -210,7 +210,7 @@ def clairvoyant_bound(cfg: Config, scenario: Scenario,
     ``causal_torque`` (N, 2) is the shipped follower's torque sequence (run
     here when not given)."""
     if causal_torque is None:
-        from .sim import simulate
+        from ..simulation.sim import simulate
         causal_torque = np.asarray(simulate(cfg, scenario).torque, float)
     r = cfg.robot
     causal_torque = np.clip(np.asarray(causal_torque, float), r.torque_min,
@@ -250,7 +250,7 @@ def plot_bound(cfg: Config, scenario: Scenario, res: ClairvoyantResult,
     the band, above the leader's commands."""
     from . import plotting  # noqa: F401 - selects the headless backend
     from matplotlib.figure import Figure
-    from .sim import simulate
+    from ..simulation.sim import simulate
     tr = simulate(cfg, scenario)
     c = cfg.controller
     fig = Figure(figsize=(7.5, 5.0))

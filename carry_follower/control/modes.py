@@ -1,7 +1,7 @@
 """The constraint modes by name: the registry over ``band.py``'s interface.
 
-``band.py`` holds the interface (:class:`~carry_follower.band.StepInputs`,
-:class:`~carry_follower.band.ConstraintRows`) and the paper's own modes;
+``band.py`` holds the interface (:class:`~carry_follower.control.band.StepInputs`,
+:class:`~carry_follower.control.band.ConstraintRows`) and the paper's own modes;
 each further mode is a module that imports that interface only.  This
 module imports them all, so nothing imports back into it.
 """

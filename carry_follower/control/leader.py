@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import LeaderParams
+from ..params import LeaderParams
 
 
 def toward(current: float, target: float, max_step: float) -> float:

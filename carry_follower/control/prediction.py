@@ -203,7 +203,7 @@ class HorizonPredictor:
 
     def set_blocking(self, t: np.ndarray) -> None:
         """Also keep the maps per *blocked* torque ``U_b`` (``U = T U_b``,
-        ``T`` from :func:`~carry_follower.blocking.blocking_matrix`), for
+        ``T`` from :func:`~carry_follower.control.blocking.blocking_matrix`), for
         :meth:`linearize_blocked`."""
         self._len_ub = self._len_u @ t       # (N, 2B)
         self._th_ub = self._th_u @ t

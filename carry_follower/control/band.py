@@ -3,7 +3,7 @@
 A constraint mode turns the band ``[D_min, D_max]`` and the current states
 into :class:`ConstraintRows`: soft bounds on the predicted velocities
 ``z(k+1) .. z(k+H_p)`` and, optionally, soft rows on the predicted follower
-positions at the instants of a :class:`~carry_follower.prediction.
+positions at the instants of a :class:`~carry_follower.control.prediction.
 HorizonPredictor`.  The QP (``qp.py``) consumes nothing else, so a new mode
 is one new module with a class that has ``name``, ``position_rows`` (the
 number of position rows, fixed per mode) and :meth:`rows`, registered in

@@ -8,7 +8,7 @@ panel with the controller's ``~/markers`` in ``odom``, plots of D against
 the band, v and omega against their bounds, the wheel torques, and the
 diagnostics.  The plots take the status record's fields by index
 (``/follower_controller/status.data[i]``, ``i`` from
-:data:`carry_follower.status.STATUS_FIELDS`) and use the receive (log)
+:data:`carry_follower.control.status.STATUS_FIELDS`) and use the receive (log)
 time, so the same layout serves a live run (``run_scenario --foxglove``)
 and a recorded bag.
 """
@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-from .status import STATUS_FIELDS
+from ..control.status import STATUS_FIELDS
 
 STATUS = "/follower_controller/status"
 MARKERS = "/follower_controller/markers"

@@ -95,7 +95,7 @@ def band_rows(times: np.ndarray, spacing: float) -> np.ndarray | None:
 class BlockedQp:
     """The blocked problem, solved with DAQP (dense, dual active set):
     set up once, then :meth:`solve` every sample, with the interface of
-    :class:`~carry_follower.qp.RhcQp` (the condensed form)."""
+    :class:`~carry_follower.control.qp.RhcQp` (the condensed form)."""
 
     solver = "daqp"
     form = "blocked"

@@ -109,7 +109,7 @@ class RhcQp:
         """``pos_row_steps`` (N,): for each position row, the step its
         instant lies in (it may use the torques of steps 0..that step);
         ``None`` for no position rows.  ``predictor``: the
-        :class:`~carry_follower.prediction.HorizonPredictor` the position
+        :class:`~carry_follower.control.prediction.HorizonPredictor` the position
         rows come from (needed by the sparse form's LTV rows)."""
         self.horizon = h = int(horizon)
         self.ad, self.bd = np.asarray(ad, float), np.asarray(bd, float)
@@ -315,7 +315,7 @@ class RhcQp:
 
         With position rows: ``pos_matrix`` (N, 2H) and ``pos_lower`` /
         ``pos_upper`` (N,), bounds on ``G U`` (condensed form); or, for the
-        sparse form, ``pos_ltv`` (:class:`~carry_follower.predictive.
+        sparse form, ``pos_ltv`` (:class:`~carry_follower.control.predictive.
         LtvRows`) with ``pos_lower``/``pos_upper`` bounding ``G (U -
         U_nominal)``.  ``free`` (2H,) replaces the free response ``Phi z0``
         of the velocities (a disturbance estimate adds to it)."""

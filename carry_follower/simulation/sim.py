@@ -22,19 +22,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .controller import FollowerController, StepResult
+from ..control.controller import FollowerController, StepResult
 from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
                      FaultSpec, State, input_overrides, load_faults)
-from .geometry import odometry_roundtrip
-from .guard import CarryGuard, guard_from_config, parse_status
-from .inputs import ROBOTS, InputConditioner
-from .leader import LeaderModel
-from .metrics import summarize
-from .model import DiffDriveModel, integrate_plant
-from .params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
-                     load_config, read_params_file)
+from ..control.geometry import odometry_roundtrip
+from ..control.guard import CarryGuard, guard_from_config, parse_status
+from ..control.inputs import ROBOTS, InputConditioner
+from ..control.leader import LeaderModel
+from ..analysis.metrics import summarize
+from ..control.model import DiffDriveModel, integrate_plant
+from ..params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
+                      load_config, read_params_file)
 from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
-from . import status as st
+from ..control import status as st
 
 
 #: ``follower_sim``'s default ``torque_timeout`` [s]: then zero torque.
@@ -161,7 +161,7 @@ class Trace:
             s["band_margin_max"] = float(max(self.band_margin))
             s["discarded_states"] = int(self.discarded_states[-1])
         if self.cmd_human:
-            from .guard import removed_fraction
+            from ..control.guard import removed_fraction
             h, o = np.asarray(self.cmd_human), np.asarray(self.cmd_sent)
             s["guard_removed_v"] = removed_fraction(h[:, 0], o[:, 0], self.ts)
             s["guard_removed_omega"] = removed_fraction(h[:, 1], o[:, 1],
@@ -434,7 +434,7 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
                     help="shorthand for --constraint-mode none")
     ap.add_argument("--faults", metavar="FILE.yaml",
                     help="inject faults on the state and torque streams "
-                         "(see carry_follower/faults.py); the spec's noise "
+                         "(see carry_follower/simulation/faults.py); the spec's noise "
                          "is declared to the controller (inputs.*)")
     ap.add_argument("--undeclared-noise", action="store_true",
                     help="with --faults: do not declare the noise to the "
@@ -553,7 +553,7 @@ def main(argv=None) -> int:
         Path(args.summary_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary_json).write_text(json.dumps(summary, indent=2))
     if args.plots:
-        from .plotting import plot_trace
+        from ..analysis.plotting import plot_trace
         for p in plot_trace(trace.arrays(), trace.summary(), args.plots,
                             prefix=f"{scenario.name}_"):
             print(f"wrote {p}")

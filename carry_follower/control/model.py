@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import RobotParams
+from ..params import RobotParams
 
 
 @dataclass(frozen=True)
