@@ -28,7 +28,7 @@ TORQUES = "/follower/wheel_torques"
 DIAGNOSTICS = "/diagnostics"
 LAYOUT_FILE = "carry_follower_layout.json"
 #: Where the file lives in the source tree (installed to share/).
-SOURCE_PATH = Path(__file__).resolve().parents[1] / "foxglove" / LAYOUT_FILE
+SOURCE_PATH = Path(__file__).resolve().parents[2] / "foxglove" / LAYOUT_FILE
 
 COLORS = {"value": "#1f77b4", "edge": "#d62728", "target": "#2ca02c",
           "ref": "#9467bd", "right": "#ff7f0e", "left": "#17becf"}
