@@ -53,8 +53,9 @@ def test_falsify_cli_on_a_scheduler(scheduler, tmp_path):
                          "1", "--out", str(tmp_path), "--summary-json",
                          str(out), "--quiet", "--no-clairvoyant"]) == 0
     assert '"backend": "dask"' in out.read_text()
-    assert falsify.main(["--scheduler", "tcp://127.0.0.1:1", "--budget",
-                         "1", "--out", str(tmp_path)]) == 2
+    assert falsify.main(["--scheduler", "tcp://127.0.0.1:1",
+                         "--scheduler-timeout", "1", "--budget", "1",
+                         "--out", str(tmp_path)]) == 2
 
 
 def _short_csv(tmp_path):
@@ -112,8 +113,13 @@ def test_evaluate_and_sweep_refuse_an_unreachable_scheduler(tmp_path):
                           "--clairvoyant", "none"]) == 0
     with pytest.raises(SystemExit) as exc:
         evaluate.main(["--no-ablation", "--random", "0", "--scheduler",
-                       "tcp://127.0.0.1:1"])
+                       "tcp://127.0.0.1:1", "--scheduler-timeout", "1"])
     assert exc.value.code == 2
     assert sweep.main(["--grid", str(_grid(tmp_path)), "--csv",
                        str(_short_csv(tmp_path)), "--scheduler",
-                       "tcp://127.0.0.1:1", "--out", str(tmp_path)]) == 2
+                       "tcp://127.0.0.1:1", "--scheduler-timeout", "0.5",
+                       "--out", str(tmp_path)]) == 2
+    assert sweep.main(["--grid", str(_grid(tmp_path)), "--csv",
+                       str(_short_csv(tmp_path)), "--scheduler",
+                       "tcp://127.0.0.1:1", "--scheduler-timeout", "0",
+                       "--out", str(tmp_path)]) == 2

@@ -74,7 +74,7 @@ class DaskBackend:
 
     name = "dask"
 
-    def __init__(self, address: str):
+    def __init__(self, address: str, timeout: float = 10.0):
         try:
             from distributed import Client
         except ImportError as exc:  # pragma: no cover - pinned dependency
@@ -83,7 +83,7 @@ class DaskBackend:
                 "dask distributed; pinned in requirements.txt)") from exc
         self.address = address
         try:
-            self.client = Client(address, timeout=10)
+            self.client = Client(address, timeout=timeout)
         except (OSError, TimeoutError) as exc:
             raise ValueError(f"scheduler {address}: cannot connect ({exc})"
                              ) from None
@@ -136,11 +136,14 @@ def _collect(futures, result, progress) -> list[Any]:
     return out
 
 
-def make_backend(scheduler: str | None = None, workers: int | None = None):
-    """The Dask backend when ``scheduler`` is an address, else local
-    processes."""
+def make_backend(scheduler: str | None = None, workers: int | None = None,
+                 timeout: float = 10.0):
+    """The Dask backend when ``scheduler`` is an address (``timeout``: how
+    long to try to connect [s]), else local processes."""
     if scheduler:
-        return DaskBackend(scheduler)
+        if not timeout > 0:
+            raise ValueError(f"scheduler timeout {timeout}: must be > 0")
+        return DaskBackend(scheduler, timeout)
     return LocalBackend(workers)
 
 
@@ -154,6 +157,10 @@ def add_backend_args(ap, workers_flag: str = "--jobs") -> None:
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="run on a Dask distributed scheduler, e.g. "
                          "tcp://127.0.0.1:8786 (default: local processes)")
+    ap.add_argument("--scheduler-timeout", type=float, default=10.0,
+                    metavar="S",
+                    help="give up connecting to the scheduler after S "
+                         "seconds (default: 10)")
 
 
 def progress_printer(label: str, stream=None, every: int | None = None):

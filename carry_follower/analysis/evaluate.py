@@ -288,7 +288,8 @@ def main(argv=None) -> int:
               f"({c.ts * c.horizon:.2f} s look-ahead), overlays "
               f"{', '.join(args.params_file)}", file=sys.stderr)
     try:
-        backend = make_backend(args.scheduler, args.jobs)
+        backend = make_backend(args.scheduler, args.jobs,
+                               args.scheduler_timeout)
     except ValueError as exc:
         ap.error(str(exc))
     with backend:

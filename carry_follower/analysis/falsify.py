@@ -411,7 +411,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--budget {args.budget}: must be >= 1")
         if args.write < 0:
             raise ValueError(f"--write {args.write}: must be >= 0")
-        backend = make_backend(args.scheduler, args.workers)
+        backend = make_backend(args.scheduler, args.workers,
+                               args.scheduler_timeout)
     except (ValueError, OSError, ParameterError) as exc:
         print(f"falsify: error: {exc}", file=sys.stderr)
         return 2

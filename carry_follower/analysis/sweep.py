@@ -394,7 +394,8 @@ def main(argv=None) -> int:
             + [int(x) for x in extra.get("seeds", [])])
         if args.workers < 1:
             raise ValueError(f"--workers {args.workers}: must be >= 1")
-        backend = make_backend(args.scheduler) if args.scheduler else None
+        backend = (make_backend(args.scheduler, timeout=args.scheduler_timeout)
+                   if args.scheduler else None)
     except (ValueError, OSError, ParameterError, yaml.YAMLError) as exc:
         print(f"sweep: error: {exc}", file=sys.stderr)
         return 2
