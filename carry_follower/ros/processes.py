@@ -192,9 +192,28 @@ class NodeProcess:
 
 
 def stop_all(procs, timeout: float = 5.0) -> None:
-    """Stop in reverse start order."""
-    for p in reversed(list(procs)):
-        p.stop(timeout)
+    """Stop them together: SIGINT to each (in reverse start order), then
+    wait for all; SIGTERM, then SIGKILL, to those still running after
+    ``timeout``.  (One after the other, each node's clean shutdown, some
+    0.3 s, added up: 1.8 s for a realtime run's five nodes.)"""
+    procs = list(reversed(list(procs)))
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [p for p in procs if p.alive]
+        if not running:
+            break
+        for p in running:
+            try:
+                p.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + timeout
+        for p in running:
+            try:
+                p.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    for p in procs:
+        p.stop(timeout)   # closes the log (the process has exited)
 
 
 def check_alive(procs) -> None:
