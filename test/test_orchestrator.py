@@ -280,17 +280,23 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     bag = tmp_path / "teleop"
     out = tmp_path / "s.json"
     proc = start_tool("run_scenario", [
-        "--mode", "realtime", "--scenario", "teleop", "--duration", 14,
+        "--mode", "realtime", "--scenario", "teleop", "--duration", 12,
         "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
         # A separate process, the human, publishes a Twist sequence on
-        # leader/cmd_vel_in: the carry guard passes it to the leader.
+        # leader/cmd_vel_in: the carry guard passes it to the leader.  It
+        # starts once the guard and the recorder are matched (not after
+        # a fixed wait).
         drive = ("import rclpy, time\n"
                  "from geometry_msgs.msg import Twist\n"
                  "rclpy.init(); n = rclpy.create_node('driver')\n"
                  "p = n.create_publisher(Twist, 'leader/cmd_vel_in', 10)\n"
-                 "time.sleep(2.0)\n"
+                 "t0 = time.monotonic()\n"
+                 "while p.get_subscription_count() < 2 \\\n"
+                 "        and time.monotonic() - t0 < 5.0:\n"
+                 "    time.sleep(0.05)\n"
+                 "time.sleep(0.2)\n"
                  "for k in range(100):\n"
                  "    t = Twist(); t.linear.x = 0.3\n"
                  "    t.angular.z = 0.4 if k > 50 else 0.0\n"

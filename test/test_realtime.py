@@ -119,7 +119,7 @@ def test_run_scenario_does_not_drive_before_the_controller_engages(
     params.write_text("/**:\n  ros__parameters:\n    stale_timeout: 0.0\n")
     res = run_tool("run_scenario", [
         "--mode", "realtime", "--scenario", "straight", "--quiet",
-        "--params-file", params, "--startup-timeout", 8,
+        "--params-file", params, "--startup-timeout", 5,
         "--log-dir", tmp_path / "logs"], ws_env)
     out = res.stdout + res.stderr
     assert res.returncode == 1, out

@@ -317,7 +317,9 @@ def test_recorder_process_stopped_by_signal_leaves_a_finished_bag(ros, tmp_path,
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
     try:
         talker = ros.add(Node("talker", context=ros.context))
-        pubs = {topic: talker.create_publisher(get_type(type_name), topic, 10)
+        # Keep-last N: a reliable writer with a shorter history may drop a
+        # sample the (slower, separate) recorder has not yet acknowledged.
+        pubs = {topic: talker.create_publisher(get_type(type_name), topic, N)
                 for topic, (type_name, _) in THREE_TOPICS.items()}
         matched = ros.spin_until(
             lambda: all(p.get_subscription_count() == 1 for p in pubs.values()),
