@@ -13,6 +13,7 @@ import sys
 import pytest
 
 from carry_follower.control import status as st
+from carry_follower.ros.processes import engaged_log_ns
 
 pytestmark = pytest.mark.ros
 
@@ -128,14 +129,10 @@ def test_run_scenario_does_not_drive_before_the_controller_engages(
 
 
 def engaged_log_time(log_path) -> float:
-    """Wall time [s] of the controller's 'engaged' log line (rcutils'
-    default format: ``[INFO] [<sec.nsec>] [name]: message``)."""
-    with open(log_path, errors="replace") as fh:
-        lines = fh.read().splitlines()
-    for line in lines:
-        if "]: engaged" in line:
-            return float(line.split("[")[2].split("]")[0])
-    raise AssertionError(f"no 'engaged' line in {log_path}")
+    """Wall time [s] of the controller's 'engaged' log line."""
+    ns = engaged_log_ns(log_path)
+    assert ns is not None, f"no 'engaged' line in {log_path}"
+    return ns * 1e-9
 
 
 @pytest.mark.slow
@@ -432,3 +429,17 @@ def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
         for p in procs:
             p.stop()
     assert nices == [base, min(19, base + 7)]
+
+
+def test_engaged_log_time_reads_rcutils_console_lines(tmp_path):
+    log = tmp_path / "c.log"
+    log.write_text(
+        "[WARN] [1797545051.900000000] [follower_controller]: waiting\n"
+        "[INFO] [1797545052.1062] [follower_controller]: engaged: leader "
+        "and follower states fresh\n"
+        "[INFO] [1797545053.000000000] [follower_controller]: engaged: "
+        "a second time\n")
+    assert engaged_log_ns(log) == 1797545052_106200000
+    log.write_text("[INFO] [1797545052.5] [x]: not engaged yet\n")
+    assert engaged_log_ns(log) is None
+    assert engaged_log_ns(tmp_path / "missing.log") is None

@@ -5,6 +5,7 @@ cleanly, their output kept for error reports."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import time
@@ -261,3 +262,23 @@ def set_parameters_of(node, target: str, params: dict, spin,
     bad = [r.reason for r in results if not r.successful]
     if bad:
         raise NodeFailed(f"'{target}' refused {sorted(params)}: {bad}")
+
+
+_ENGAGED_LINE = re.compile(
+    rb"^\[INFO\] \[(\d+)\.(\d+)\] \[[^\]]*\]: engaged:")
+
+
+def engaged_log_ns(log_path: str | Path) -> int | None:
+    """The wall time [ns] at which a controller's log says it engaged
+    (rcutils' default console format, ``[INFO] [SEC.FRAC] [name]: ...``),
+    or None (no such line, or no log)."""
+    try:
+        data = Path(log_path).read_bytes()
+    except OSError:
+        return None
+    for line in data.splitlines():
+        m = _ENGAGED_LINE.match(line)
+        if m:
+            frac = m.group(2).decode()
+            return int(m.group(1)) * 10**9 + int(frac.ljust(9, "0")[:9])
+    return None

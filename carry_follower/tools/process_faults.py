@@ -60,7 +60,6 @@ import bisect
 import json
 import math
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -79,25 +78,6 @@ RESTART_S = 2.5
 #: After the restart: wait for the new controller's first QP torque (at
 #: most REENGAGE_TIMEOUT_S), then for D to stay in the band HOLD_S.
 REENGAGE_TIMEOUT_S = 30.0
-
-
-_LOG_TIME = re.compile(rb"^\[INFO\] \[(\d+)\.(\d+)\] \[[^\]]*\]: engaged:")
-
-
-def engaged_log_ns(path: Path) -> int | None:
-    """The wall time (ns) at which a controller's log says it engaged
-    (rcutils' default console format, ``[INFO] [SEC.FRAC] [name]: ...``),
-    or None."""
-    try:
-        data = path.read_bytes()
-    except OSError:
-        return None
-    for line in data.splitlines():
-        m = _LOG_TIME.match(line)
-        if m:
-            frac = m.group(2).decode()
-            return int(m.group(1)) * 10**9 + int(frac.ljust(9, "0")[:9])
-    return None
 HOLD_S = 2.0
 RECOVER_TIMEOUT_S = 12.0
 #: The controller's default stale_timeout [s] (the runs use the defaults).
@@ -319,7 +299,8 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
 
     from ..control import status as st
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
-                                 set_parameters_of, stop_all, wait_until)
+                                 engaged_log_ns, set_parameters_of,
+                                 stop_all, wait_until)
     from .run_scenario import topics_for, write_params_file
 
     fig = RunFigures(guard=guard)
