@@ -23,12 +23,16 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 setup: $(STAMP)
 
 # Tests run on pytest-xdist workers (each with its own ROS domains, see
-# test/domains.py); TEST_WORKERS=0 runs them in one process.
+# test/domains.py); TEST_WORKERS=0 runs them in one process.  A module's
+# tests go to one worker (loadfile), so its module-scoped fixtures (the
+# reproduction, the recorded lockstep bag) run once.  (loadgroup's
+# xdist_group marks are ignored under pytest 9.2 with xdist 3.8: xdist
+# renames items through an attribute pytest 9 no longer reads.)
 TEST_WORKERS ?= auto
 # The wall time printed at the end is the two passes' (set-up excluded).
 test: $(STAMP)
 	@t0=$$(date +%s.%N); \
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup -m "not wallclock" && \
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock" && \
 	$(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
 	t1=$$(date +%s.%N); \
 	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \

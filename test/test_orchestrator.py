@@ -136,9 +136,8 @@ def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
 
 # -- the bag ---------------------------------------------------------------------
 
-#: The tests on the recorded run go to one xdist worker (make test passes
-#: --dist loadgroup), so the run is recorded once.
-ON_LOCKSTEP_BAG = pytest.mark.xdist_group("lockstep_bag")
+#: The tests on the recorded run share one recording: ``make test`` sends a
+#: module's tests to one xdist worker (``--dist loadfile``).
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +152,6 @@ def lockstep_bag(tmp_path_factory):
     return d
 
 
-@ON_LOCKSTEP_BAG
 def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
     bag = lockstep_bag / "bag"
     assert (bag / "metadata.yaml").is_file()
@@ -194,7 +192,6 @@ def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
         times[-1] <= 17 * 10**9
 
 
-@ON_LOCKSTEP_BAG
 def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     out = tmp_path / "a.json"
     res = run_tool("analyze_bag", [lockstep_bag / "bag", "--summary-json",
@@ -208,7 +205,6 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     assert "bag_distance.png" in pngs and "bag_path.png" in pngs
 
 
-@ON_LOCKSTEP_BAG
 def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     other = tmp_path / "baseline.mcap"
     env = os.environ.copy()
@@ -224,7 +220,6 @@ def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     assert (tmp_path / "cmp" / "comparison.png").is_file()
 
 
-@ON_LOCKSTEP_BAG
 def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     from carry_follower.tools.analyze_bag import load_run
     env = os.environ.copy()
@@ -240,7 +235,6 @@ def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     np.testing.assert_allclose(b["d_sub"], a["d_sub"], atol=1e-9)
 
 
-@ON_LOCKSTEP_BAG
 def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor

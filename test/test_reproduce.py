@@ -21,15 +21,11 @@ def _main(argv):
     return rc, buf.getvalue()
 
 
-#: The tests on the one reproduction run go to one xdist worker (make test
-#: passes --dist loadgroup), so it runs once.
-ON_REPRODUCTION = pytest.mark.xdist_group("reproduction")
-
-
 @pytest.fixture(scope="module")
 def reproduction(tmp_path_factory):
     """``make reproduce``'s run, with its plots: (exit code, stdout, output
-    directory, reproduction.json)."""
+    directory, reproduction.json).  Once per module: ``make test`` sends a
+    module's tests to one xdist worker (``--dist loadfile``)."""
     out = tmp_path_factory.mktemp("reproduction")
     rc, stdout = _main(["--out", str(out), "--quiet"])
     data = json.loads((out / "reproduction.json").read_text())
@@ -43,7 +39,6 @@ def _row(data, scenario, band, mode):
 
 
 @pytest.mark.slow
-@ON_REPRODUCTION
 def test_json_has_the_twelve_runs(reproduction):
     rc, _, _, data = reproduction
     assert len(data["rows"]) == 12
@@ -56,7 +51,6 @@ def test_json_has_the_twelve_runs(reproduction):
 
 
 @pytest.mark.slow
-@ON_REPRODUCTION
 def test_paper_mode_keeps_every_band(reproduction):
     rc, stdout, _, data = reproduction
     for r in data["rows"]:
@@ -72,7 +66,6 @@ def test_paper_mode_keeps_every_band(reproduction):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", reproduce.SCENARIOS)
-@ON_REPRODUCTION
 def test_baseline_leaves_the_narrow_band(reproduction, scenario):
     _, _, _, data = reproduction
     base = _row(data, scenario, (0.45, 0.55), "none")
@@ -84,7 +77,6 @@ def test_baseline_leaves_the_narrow_band(reproduction, scenario):
 
 
 @pytest.mark.slow
-@ON_REPRODUCTION
 def test_paper_figures_beside_the_table(reproduction):
     _, stdout, out, data = reproduction
     wide = _row(data, "straight", (0.4, 0.6), "paper")
@@ -103,7 +95,6 @@ def test_paper_figures_beside_the_table(reproduction):
 
 
 @pytest.mark.slow
-@ON_REPRODUCTION
 def test_plots_and_links(reproduction):
     rc, _, out, _ = reproduction
     assert rc == 0
@@ -163,7 +154,6 @@ def test_bad_params_file_is_a_usage_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@ON_REPRODUCTION
 def test_default_mode_beats_the_paper_on_its_own_scenarios(reproduction):
     """The shipped mode holds every band and its RMS(D - D^d) after 2 s is
     no larger than paper mode's on each of the paper's four scenarios."""
