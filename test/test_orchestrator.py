@@ -245,7 +245,8 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
     proc = start_tool("replay_bag", [lockstep_bag / "bag", "--topics",
-                                     "/leader/odom", "--rate", 4.0],
+                                     "/leader/odom", "--rate", 4.0,
+                                     "--wait-for-subscribers", 30],
                       os.environ.copy())
     try:
         t0 = time.monotonic()
@@ -261,8 +262,9 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     assert proc.returncode == 0
     # 16 s of recording at 4x: at least 4 s of wall time.
     assert wall >= 4.0
-    # Discovery may miss the first messages; the rest arrive, in order.
-    assert len(got) > 2500
+    # Played once the listener was matched: every message arrives, in
+    # order (16 s of odometry at 200 Hz, and the one at t = 0).
+    assert len(got) == 3201, len(got)
     stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
               for m in got]
     assert stamps == sorted(stamps) and stamps[-1] == 16 * 10**9

@@ -4,7 +4,10 @@ like ``ros2 bag play``.
 The recorded CDR bytes are published as they are (no re-serialization).
 ``--topics`` picks topics, ``--rate`` scales time (2 = twice as fast),
 ``--loop`` starts over at the end.  ``/clock`` is not republished unless
-asked for with ``--topics``.
+asked for with ``--topics``.  ``--wait-for-subscribers S`` holds the first
+message until every replayed topic has a subscriber (at most S seconds):
+discovery can take seconds on a loaded machine, and what is published
+before it is lost to a volatile subscriber.
 """
 
 from __future__ import annotations
@@ -17,8 +20,11 @@ from ..io.bag import BagError, BagReader, get_message_class
 
 
 def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
-           loop: bool = False, spin=None, should_stop=lambda: False) -> int:
-    """Publish the bag's messages on ``node``; returns how many."""
+           loop: bool = False, spin=None, should_stop=lambda: False,
+           wait_for_subscribers: float = 0.0) -> int:
+    """Publish the bag's messages on ``node``; returns how many.  With
+    ``wait_for_subscribers`` > 0, first wait (at most that long [s]) until
+    every topic's publisher has a subscriber."""
     available = reader.topics()
     chosen = list(topics) if topics else [t for t in available
                                           if t != "/clock"]
@@ -28,6 +34,22 @@ def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
                        f"{sorted(available)}")
     pubs = {t: node.create_publisher(get_message_class(available[t]), t, 100)
             for t in chosen}
+    if wait_for_subscribers > 0:
+        end = time.monotonic() + wait_for_subscribers
+        while any(p.get_subscription_count() == 0 for p in pubs.values()):
+            if should_stop():
+                return 0
+            if time.monotonic() > end:
+                alone = [t for t, p in pubs.items()
+                         if p.get_subscription_count() == 0]
+                print(f"replay_bag: no subscriber after "
+                      f"{wait_for_subscribers:g} s on {alone}; playing",
+                      file=sys.stderr)
+                break
+            if spin is not None:
+                spin(0.02)
+            else:
+                time.sleep(0.02)
     sent = 0
     while True:
         start_wall = time.monotonic()
@@ -59,9 +81,18 @@ def main(argv=None) -> int:
     ap.add_argument("--topics", nargs="+", metavar="TOPIC")
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--loop", action="store_true")
+    ap.add_argument("--wait-for-subscribers", type=float, default=0.0,
+                    metavar="S",
+                    help="hold the first message until every replayed "
+                         "topic has a subscriber, at most S seconds "
+                         "(default 0: play at once)")
     args, ros_args = ap.parse_known_args(argv)
     if not args.rate > 0:
         print(f"error: --rate {args.rate}: must be > 0", file=sys.stderr)
+        return 2
+    if not args.wait_for_subscribers >= 0:
+        print(f"error: --wait-for-subscribers {args.wait_for_subscribers}: "
+              f"must be >= 0", file=sys.stderr)
         return 2
     try:
         reader = BagReader(args.bag)
@@ -76,7 +107,7 @@ def main(argv=None) -> int:
     try:
         spin = lambda t: rclpy.spin_once(node, timeout_sec=t)  # noqa: E731
         n = replay(node, reader, args.topics, args.rate, args.loop,
-                   spin=spin)
+                   spin=spin, wait_for_subscribers=args.wait_for_subscribers)
         # Let the last messages leave before the publishers go away.
         end = time.monotonic() + 0.5
         while time.monotonic() < end:
