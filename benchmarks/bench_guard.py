@@ -51,10 +51,8 @@ def main(argv=None) -> int:
     from carry_follower.control import status as st
     from carry_follower.ros.convert import (ns_to_stamp, stamp_to_ns,
                                             state_to_odometry)
-    from carry_follower.ros.processes import (NodeProcess, dds_profile_path,
-                                              default_prefix, stop_all,
-                                              wait_until, with_dds_profile,
-                                              workspace_env)
+    from carry_follower.ros.processes import (NodeProcess, default_prefix,
+                                              node_env, stop_all, wait_until)
     prefix = default_prefix()
     if prefix is None:
         print("error: run 'make setup' first (no ament prefix)",
@@ -62,8 +60,7 @@ def main(argv=None) -> int:
         return 2
     domain = args.domain if args.domain is not None else \
         1 + (os.getpid() * 7) % 100
-    env = with_dds_profile(workspace_env(prefix), dds_profile_path(prefix))
-    env["ROS_DOMAIN_ID"] = str(domain)
+    env = node_env(prefix, domain)
     saved = os.environ.copy()
     os.environ.clear()
     os.environ.update(env)

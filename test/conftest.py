@@ -68,13 +68,8 @@ def ws_env(workspace, domain_id):
     """Environment of a shell that sourced the workspace, on this test's
     ROS domain, with the package's Fast DDS profile (as run_scenario uses
     it: UDP on 127.0.0.1 only; the domain still separates tests)."""
-    from carry_follower.ros.processes import (dds_profile_path,
-                                              with_dds_profile,
-                                              workspace_env)
-    env = with_dds_profile(workspace_env(workspace),
-                           dds_profile_path(workspace))
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    return env
+    from carry_follower.ros.processes import node_env
+    return node_env(workspace, domain_id)
 
 
 #: Modules whose every test runs node processes on wall time.  (The other

@@ -67,6 +67,19 @@ def workspace_env(prefix: str | Path, base: dict | None = None) -> dict:
     return env
 
 
+def node_env(prefix: str | Path, domain: int | None = None,
+             dds_profile: bool = True, base: dict | None = None) -> dict:
+    """The environment node processes of this package run in: the
+    workspace's (:func:`workspace_env`), the package's Fast DDS profile
+    unless ``dds_profile`` is false, and ``ROS_DOMAIN_ID`` when given."""
+    env = workspace_env(prefix, base)
+    if dds_profile:
+        env = with_dds_profile(env, dds_profile_path(prefix))
+    if domain is not None:
+        env["ROS_DOMAIN_ID"] = str(domain)
+    return env
+
+
 def default_prefix() -> Path | None:
     """An ament prefix holding this package: from ``AMENT_PREFIX_PATH``, or
     the ``install/`` that ``make setup`` builds."""

@@ -142,13 +142,8 @@ class RunFigures:
 
 
 def _env_for(prefix: Path, domain: int, dds_profile: bool = True) -> dict:
-    from ..ros.processes import (dds_profile_path, with_dds_profile,
-                                 workspace_env)
-    env = workspace_env(prefix)
-    if dds_profile:
-        env = with_dds_profile(env, dds_profile_path(prefix))
-    env["ROS_DOMAIN_ID"] = str(domain)
-    return env
+    from ..ros.processes import node_env
+    return node_env(prefix, domain, dds_profile)
 
 
 class Watcher:
