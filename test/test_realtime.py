@@ -259,6 +259,15 @@ def test_profile_drops_shared_memory_and_stays_on_loopback(
                 got.clear()
                 assert wait_for(lambda: len(got) > 5, ex, 30.0), proc.tail()
                 seen[name] = _process_dds(proc.proc.pid)
+                if name == "default":
+                    # Without the profile the node maps the shared-memory
+                    # segments of the peers it matches, some of which may
+                    # come after the first samples (once seen in a loaded
+                    # run): look again for up to 5 s.
+                    def mapped():
+                        seen[name] = _process_dds(proc.proc.pid)
+                        return bool(seen[name][0])
+                    wait_for(mapped, ex, 5.0)
             finally:
                 proc.stop()
     finally:
