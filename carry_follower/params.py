@@ -280,10 +280,29 @@ class ControllerParams(_Group):
         "predict the leader toward its commanded twist (the human's command, "
         "when the caller has it fresh) at the leader's limits, instead of "
         "its measured twist held or ramped (predictive mode)"))
+    hedge_speed: float = field(default=0.0, metadata=_p(
+        "hedge against the leader's next command: move the distance target "
+        "D^d, as little as it takes and within the band, to where a step of "
+        "the leader's speed to +-hedge_speed (along its heading, at its "
+        "acceleration limit, capped at leader.v_max) is absorbable "
+        "(control/hedge.py); 0: off, the target is D^d", "m/s", 0.0, 5.0))
+    hedge_margin: float = field(default=0.005, metadata=_p(
+        "room kept beyond the least change of D such a step forces "
+        "(hedge_speed > 0)", "m", 0.0, 0.1))
+    hedge_target: bool = field(default=True, metadata=_p(
+        "hedge_speed > 0: move the distance target into the hedged band"))
+    hedge_rows: bool = field(default=False, metadata=_p(
+        "hedge_speed > 0: the constraint mode enforces the hedged band "
+        "instead of the band (the predictive band's rows, its barrier "
+        "decay from the measured distance; soft)"))
     # -- feed-forward reference (reference_mode 'feedforward') ---------------
     ff_cos_min: float = field(default=0.5, metadata=_p(
         "below this |cos alpha| the radial speed law v cos(alpha) = s fades "
         "out instead of dividing by cos(alpha)", "", 0.05, 1.0))
+    ff_phi_axis: bool = field(default=False, metadata=_p(
+        "the heading term K_phi phi aligns the follower with the leader's "
+        "line of motion (phi modulo pi), not its heading: a leader driving "
+        "backward toward the follower does not turn it off the line"))
     # -- offset-free tracking --------------------------------------------------
     disturbance_observer: bool = field(default=True, metadata=_p(
         "estimate the unmodelled acceleration of v and omega and predict "

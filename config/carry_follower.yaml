@@ -50,7 +50,12 @@
       band_relinearize_tol: 0.001    # m
       leader_ramp_s: 0.05     # s: the leader's seen acceleration carried on this long
       leader_intent: false    # predict toward the leader's command when given
+      hedge_speed: 0.0        # m/s: target room for a leader step to +-this (0: off; docs/adversary.md)
+      hedge_margin: 0.005     # m, beyond the least change of D such a step forces
+      hedge_target: true      # move D^d into the hedged band
+      hedge_rows: false       # enforce the hedged band in the constraint rows
       ff_cos_min: 0.5
+      ff_phi_axis: false      # K_phi aligns with the leader's line of motion (phi mod pi)
       disturbance_observer: true
       observer_gain: 0.5      # per gain_period
       gain_period: 0.05       # s: band_decay and observer_gain are per this period

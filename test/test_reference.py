@@ -189,3 +189,20 @@ def test_angles_near_pi_stay_wrapped():
     # The follower is rotated 2e-6 left of the leader direction, so the
     # leader appears 2e-6 to its right.
     assert_allclose(alpha, -2e-6, atol=1e-9)
+
+
+def test_ff_phi_axis_aligns_with_the_line_of_motion():
+    from carry_follower.control.reference import feedforward_reference
+    lp = np.array([0.0, 0.5, -math.pi / 2 + 0.5])   # facing the follower
+    fp = np.array([0.0, 0.0, math.pi / 2])
+    args = (lp, np.array([-0.5, 0.0]), fp, 0.5, 1.5, 1.5, -0.3, 0.5)
+    a = feedforward_reference(*args)
+    b = feedforward_reference(*args, phi_axis=True)
+    assert a.v == b.v
+    # phi = 0.5 - pi -> 0.5 modulo pi: K_phi pi less omega
+    assert b.omega - a.omega == pytest.approx(-0.3 * math.pi, abs=1e-9)
+    # |phi| <= pi/2: the same bits
+    lp2 = np.array([0.0, 0.5, math.pi / 2 + 0.4])
+    args2 = (lp2,) + args[1:]
+    assert feedforward_reference(*args2) == feedforward_reference(
+        *args2, phi_axis=True)

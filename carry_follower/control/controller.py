@@ -17,6 +17,7 @@ import numpy as np
 from .band import StepInputs
 from .blocking import BlockedQp, block_lengths, blocking_matrix
 from .constraints import Bounds
+from .hedge import HedgedTarget
 from .model import DiffDriveModel, deadbeat_brake
 from .modes import make_mode
 from ..params import (Config, ControllerParams, LeaderParams, ParameterError,
@@ -180,6 +181,14 @@ class FollowerController:
         self.intent_used = 0
         self.model = DiffDriveModel.from_params(robot)
         self.ad, self.bd = self.model.discretize(ctrl.ts)
+        #: the distance target hedged against the leader's next command
+        #: (``controller.hedge_speed``), None: the target is D^d
+        self.hedge = (HedgedTarget(
+            self.model, ctrl.ts, min(ctrl.hedge_speed, lp.v_max),
+            ctrl.hedge_margin, lp.accel_max, robot.torque_min,
+            robot.torque_max) if ctrl.hedge_speed > 0.0 else None)
+        #: the distance target of the last step [m]
+        self.d_target = ctrl.d_des
         h = ctrl.horizon
         self.predictor = HorizonPredictor(self.model, ctrl.ts, h,
                                           ctrl.band_points)
@@ -346,14 +355,23 @@ class FollowerController:
         c, r = self.ctrl, self.robot
         cmd = self._command(leader_command)
         h = c.horizon
-        if c.reference_mode == "feedforward":
-            ref = feedforward_reference(lp, lt, fp, c.d_des, c.k_rho,
-                                        c.k_alpha, c.k_phi, c.ff_cos_min)
-        else:
-            ref = paper_reference(lp, lt, fp, c.d_des, c.k_rho, c.k_alpha,
-                                  c.k_phi)
         d_lo, d_hi = (c.d_min, c.d_max) if self.band_margin == 0.0 \
             else self.effective_band()
+        d_des = c.d_des
+        if self.hedge is not None:
+            h_lo, h_hi = self.hedge.band(d_lo, d_hi, lp, lt, fp)
+            if c.hedge_target:
+                d_des = min(max(d_des, h_lo), h_hi)
+            if c.hedge_rows:
+                d_lo, d_hi = h_lo, h_hi
+        self.d_target = d_des
+        if c.reference_mode == "feedforward":
+            ref = feedforward_reference(lp, lt, fp, d_des, c.k_rho,
+                                        c.k_alpha, c.k_phi, c.ff_cos_min,
+                                        c.ff_phi_axis)
+        else:
+            ref = paper_reference(lp, lt, fp, d_des, c.k_rho, c.k_alpha,
+                                  c.k_phi)
         free = None
         if c.disturbance_observer:
             self._update_disturbance(ft)

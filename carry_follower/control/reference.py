@@ -67,7 +67,8 @@ def paper_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
 def feedforward_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
                           follower_pose: np.ndarray, d_des: float,
                           k_rho: float, k_alpha: float, k_phi: float,
-                          cos_min: float) -> Reference:
+                          cos_min: float, phi_axis: bool = False
+                          ) -> Reference:
     """The reference with the leader's motion fed forward.
 
     With ``psi`` the bearing from the follower to the leader,
@@ -87,6 +88,12 @@ def feedforward_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
     chased: ``omega_f = dpsi/dt + K_alpha alpha + K_phi phi``.  On a circle
     the distance then converges to ``D^d`` (the paper's law leaves an
     offset, fig. 20).
+
+    ``phi_axis``: ``phi`` is taken modulo ``pi`` (wrapped to ``[-pi/2,
+    pi/2]``), so the heading term aligns the follower with the leader's
+    *line* of motion, whichever way the leader faces: a leader that drives
+    backward toward the follower (``|phi| > pi/2``) then does not turn the
+    follower away from the line it has to back along.
     """
     xl, yl, thl = (float(a) for a in leader_pose)
     xf, yf, thf = (float(a) for a in follower_pose)
@@ -99,6 +106,8 @@ def feedforward_reference(leader_pose: np.ndarray, leader_twist: np.ndarray,
         psi = math.atan2(dy, dx)
         alpha = wrap_angle(psi - thf)
     phi = wrap_angle(thl - thf)
+    if phi_axis and abs(phi) > 0.5 * math.pi:
+        phi -= math.copysign(math.pi, phi)
     ca = math.cos(alpha)
     s = vl * math.cos(thl - psi) + k_rho * (rho - d_des)
     v = s * ca / max(ca * ca, cos_min * cos_min)
