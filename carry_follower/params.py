@@ -293,8 +293,9 @@ class ControllerParams(_Group):
         "hedge_speed > 0: move the distance target into the hedged band"))
     hedge_rows: bool = field(default=False, metadata=_p(
         "hedge_speed > 0: the constraint mode enforces the hedged band "
-        "instead of the band (the predictive band's rows, its barrier "
-        "decay from the measured distance; soft)"))
+        "instead of the band; the predictive band's rows narrow it per "
+        "instant along the prediction (the leader's twist held, the "
+        "follower's nominal plan), the others take it as it is now"))
     # -- feed-forward reference (reference_mode 'feedforward') ---------------
     ff_cos_min: float = field(default=0.5, metadata=_p(
         "below this |cos alpha| the radial speed law v cos(alpha) = s fades "

@@ -152,3 +152,23 @@ def test_facing_away_from_the_line_asks_for_more_room():
     turned = [1.0, 0.5, math.pi / 2 + math.radians(40)]
     assert h.target(0.5, *TIGHT, LEADER_POSE, [0.5, 0.0], turned) > \
         h.target(0.5, *TIGHT, LEADER_POSE, [0.5, 0.0], FOLLOWER_POSE) + 0.005
+
+
+def test_rows_narrow_the_band_along_the_prediction():
+    # the leader crosses the follower's front (moving sideways) and turns
+    # away from it: a reversal costs more the further it has turned, so
+    # the rows' lower edge rises over the horizon
+    c = FollowerController.from_config(config(TIGHT, hedge_speed=0.5,
+                                              hedge_rows=True))
+    lp = [1.0, 1.0, 0.0]
+    res = c.step(lp, [0.5, math.pi / 4], FOLLOWER_POSE, [0.0, 0.0])
+    lower = res.constraint_info.lower
+    d0 = res.distance
+    h = c.hedge
+    now = h.band(0.45, 0.55, lp, [0.5, math.pi / 4], FOLLOWER_POSE)[0]
+    assert now < 0.46
+    # the envelope decays from d0 toward each instant's edge: at the end
+    # of the horizon it is well above the edge the current geometry gives
+    rho = (1 - 0.4) ** 10
+    edge_end = (lower[-1] - rho * d0) / (1 - rho) - 0.002
+    assert edge_end > now + 0.01

@@ -45,6 +45,10 @@ class StepInputs:
     #: (v_max, omega_max, accel_max, alpha_max): predict toward it
     leader_command: np.ndarray | None = None
     leader_limits: tuple | None = None
+    #: the band hedged along the prediction (``hedge.HedgedTarget``):
+    #: a mode that predicts may narrow ``[d_min, d_max]`` per instant with
+    #: its ``band_ahead``; None: the band as given
+    hedge: Any = None
 
 
 @dataclass(frozen=True)

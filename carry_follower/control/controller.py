@@ -358,11 +358,15 @@ class FollowerController:
         d_lo, d_hi = (c.d_min, c.d_max) if self.band_margin == 0.0 \
             else self.effective_band()
         d_des = c.d_des
+        hedge = None
         if self.hedge is not None:
             h_lo, h_hi = self.hedge.band(d_lo, d_hi, lp, lt, fp)
             if c.hedge_target:
                 d_des = min(max(d_des, h_lo), h_hi)
-            if c.hedge_rows:
+            if c.hedge_rows and self.mode.position_rows:
+                # the rows narrow the band per instant, along the prediction
+                hedge = self.hedge
+            elif c.hedge_rows:
                 d_lo, d_hi = h_lo, h_hi
         self.d_target = d_des
         if c.reference_mode == "feedforward":
@@ -396,7 +400,8 @@ class FollowerController:
                 leader_pose=lp, leader_twist=lt, follower_pose=fp,
                 follower_twist=ft, d_min=d_lo, d_max=d_hi,
                 u_nominal=u_nom, disturbance=w, leader_accel=la,
-                leader_command=cmd, leader_limits=self.leader_limits))
+                leader_command=cmd, leader_limits=self.leader_limits,
+                hedge=hedge))
             bounds = rows.bounds
             sol: QpSolution = self.qp.solve(
                 ft, zref, bounds.lower, bounds.upper, rows.pos_matrix,

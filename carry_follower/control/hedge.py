@@ -91,14 +91,23 @@ class HedgedTarget:
         ``+-speed`` is absorbable: ``[D_min + margin - e_low, D_max - margin
         - e_high]``; where that is narrower than :data:`MIN_WIDTH` (or
         empty), that width about its middle, within the band."""
-        dx = float(leader_pose[0]) - float(follower_pose[0])
-        dy = float(leader_pose[1]) - float(follower_pose[1])
+        return self.band_at(d_min, d_max, leader_pose[0], leader_pose[1],
+                            leader_pose[2], leader_twist[0],
+                            follower_pose[0], follower_pose[1],
+                            follower_pose[2])
+
+    def band_at(self, d_min, d_max, lx, ly, lth, lv, fx, fy, fth
+                ) -> tuple[float, float]:
+        """:meth:`band` for the leader at ``(lx, ly)`` heading ``lth`` at
+        speed ``lv`` and the follower at ``(fx, fy)`` heading ``fth``."""
+        dx = float(lx) - float(fx)
+        dy = float(ly) - float(fy)
         if math.hypot(dx, dy) < 1e-9:
             return d_min, d_max
         psi = math.atan2(dy, dx)
-        c = math.cos(float(leader_pose[2]) - psi)
-        f = math.cos(psi - float(follower_pose[2]))
-        v0 = float(leader_twist[0]) * c
+        c = math.cos(float(lth) - psi)
+        f = math.cos(psi - float(fth))
+        v0 = float(lv) * c
         e = (self.excursion(v0, self.speed * c, c, f),
              self.excursion(v0, -self.speed * c, c, f))
         lo = d_min + self.margin - min(0.0, *e)
@@ -107,6 +116,28 @@ class HedgedTarget:
             mid = min(max(0.5 * (lo + hi), d_min), d_max)
             lo, hi = mid - 0.5 * MIN_WIDTH, mid + 0.5 * MIN_WIDTH
         return max(lo, d_min), min(hi, d_max)
+
+    def band_ahead(self, d_min: float, d_max: float, leader_pose,
+                   leader_twist, times, leader_xy, follower_xy,
+                   follower_heading, probes: int = 3):
+        """:meth:`band` along a prediction: at ``probes`` of the instants
+        ``times`` (the first, the last, evenly between), with the leader at
+        ``leader_xy`` heading ``theta_l + omega_l t`` (its twist held) and
+        the follower at ``follower_xy`` heading ``follower_heading``;
+        linear in time between them.  ``(lo, hi)``, each ``(N,)``."""
+        n = len(times)
+        idx = np.unique(np.linspace(0, n - 1, probes).round().astype(int))
+        lo = np.empty(idx.size)
+        hi = np.empty(idx.size)
+        th0, v, w = (float(leader_pose[2]), float(leader_twist[0]),
+                     float(leader_twist[1]))
+        for j, k in enumerate(idx):
+            lo[j], hi[j] = self.band_at(
+                d_min, d_max, leader_xy[k, 0], leader_xy[k, 1],
+                th0 + w * times[k], v, follower_xy[k, 0], follower_xy[k, 1],
+                follower_heading[k])
+        t = np.asarray(times)[idx]
+        return np.interp(times, t, lo), np.interp(times, t, hi)
 
     def target(self, d_des: float, d_min: float, d_max: float,
                leader_pose, leader_twist, follower_pose) -> float:

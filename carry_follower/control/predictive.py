@@ -99,7 +99,8 @@ class PredictiveMode:
                                    s.leader_accel, times, c.leader_ramp_s)
         return leader_arc(s.leader_pose, s.leader_twist, times)
 
-    def _band(self, s: StepInputs, rel: np.ndarray):
+    def _band(self, s: StepInputs, rel: np.ndarray, times=None, lead=None,
+              fol=None, headings=None):
         """Unit normals of the rows (``rel`` = follower - leader) and the
         band's envelope at them: ``(nu, lower, upper)``."""
         c = self.ctrl
@@ -115,8 +116,14 @@ class PredictiveMode:
             nu[~ok] = (-math.cos(th), -math.sin(th))
         d0 = math.hypot(s.follower_pose[0] - s.leader_pose[0],
                         s.follower_pose[1] - s.leader_pose[1])
-        a = s.d_min + c.band_geometric_margin
-        b = s.d_max - c.band_geometric_margin
+        if s.hedge is not None:
+            lo, hi = s.hedge.band_ahead(s.d_min, s.d_max, s.leader_pose,
+                                        s.leader_twist, times, lead, fol,
+                                        headings)
+        else:
+            lo, hi = s.d_min, s.d_max
+        a = lo + c.band_geometric_margin
+        b = hi - c.band_geometric_margin
         rho = self._rho
         return nu, a + rho * (d0 - a), b + rho * (d0 - b)
 
@@ -129,7 +136,8 @@ class PredictiveMode:
                                        jacobians=dense)
         lead = self._leader(s, lin.times)
         rel = lin.positions - lead
-        nu, lower, upper = self._band(s, rel)
+        nu, lower, upper = self._band(s, rel, lin.times, lead, lin.positions,
+                                      lin.headings)
         info = PredictiveInfo(times=lin.times, leader=lead,
                               follower_nominal=lin.positions, normals=nu,
                               lower=lower, upper=upper, linearization=lin)
@@ -166,7 +174,9 @@ class PredictiveMode:
         lead = self._leader(s, times)
         fol = lin.positions if idx is None else lin.positions[idx]
         rel = fol - lead
-        nu, lower, upper = self._band(s, rel)
+        nu, lower, upper = self._band(
+            s, rel, times, lead, fol,
+            lin.headings if idx is None else lin.headings[idx])
         info = PredictiveInfo(times=times, leader=lead, follower_nominal=fol,
                               normals=nu, lower=lower, upper=upper,
                               linearization=lin)
