@@ -568,7 +568,8 @@ def paper_faithful_overrides() -> dict[str, Any]:
             "controller.disturbance_observer": False,
             "controller.solver": "osqp",
             "controller.qp_form": "condensed",
-            "controller.move_blocks": 0}
+            "controller.move_blocks": 0,
+            "controller.hedge_speed": 0.0}
 
 
 def config_dir() -> Path:

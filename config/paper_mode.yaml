@@ -12,3 +12,4 @@
       solver: osqp
       qp_form: condensed
       move_blocks: 0          # one torque pair per sample, as eq. 23
+      hedge_speed: 0.0        # D^d as given, the band as given

@@ -1,5 +1,6 @@
-"""The distance target hedged against the leader's next command
-(``controller.hedge_speed``, ``control/hedge.py``)."""
+"""The distance target and band hedged against the leader's next command
+(``controller.hedge_*``, ``control/hedge.py``; the baselines here turn
+it off explicitly)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,9 @@ from carry_follower.simulation.sim import simulate
 
 ROBOT, LEADER = RobotParams(), LeaderParams()
 WIDE, TIGHT = (0.4, 0.6), (0.45, 0.55)
+#: config/hedge.yaml
+HEDGE_YAML = dict(hedge_speed=0.5, hedge_margin=0.004, hedge_target=True,
+                  hedge_rows=True, ff_phi_axis=True)
 DRIVES = Path(__file__).resolve().parents[1] / "docs" / "adversary_drives"
 # the follower behind the leader, both facing +y, 0.5 m apart
 LEADER_POSE, FOLLOWER_POSE = [1.0, 1.0, math.pi / 2], [1.0, 0.5, math.pi / 2]
@@ -81,20 +85,22 @@ def test_target_moves_only_as_far_as_a_reversal_needs():
 
 
 def test_off_is_unchanged_bit_for_bit():
-    a = run("circle", TIGHT)
-    b = run("circle", TIGHT, hedge_speed=0.0, hedge_margin=0.05)
+    # hedge_speed 0: the margin, target and rows settings do nothing
+    a = run("circle", TIGHT, hedge_speed=0.0)
+    b = run("circle", TIGHT, hedge_speed=0.0, hedge_margin=0.05,
+            hedge_target=False, hedge_rows=False)
     assert np.array_equal(np.array(a.torque), np.array(b.torque))
     assert np.array_equal(np.array(a.d_sub), np.array(b.d_sub))
 
 
 def test_changes_the_torques_only_where_a_step_would_not_fit():
     # wide band: the target stays D^d, so the torques are the same bits
-    a = run("straight", WIDE)
-    b = run("straight", WIDE, hedge_speed=0.5)
+    a = run("straight", WIDE, hedge_speed=0.0)
+    b = run("straight", WIDE, hedge_speed=0.5, hedge_rows=False)
     assert np.array_equal(np.array(a.torque), np.array(b.torque))
     # tight band at 0.5 m/s away: the follower keeps more room below
-    a = run("straight", TIGHT)
-    b = run("straight", TIGHT, hedge_speed=0.5)
+    a = run("straight", TIGHT, hedge_speed=0.0)
+    b = run("straight", TIGHT, hedge_speed=0.5, hedge_rows=False)
     assert not np.array_equal(np.array(a.torque), np.array(b.torque))
     t, da, db = (np.array(x) for x in (a.t, a.distance, b.distance))
     cruise = (t > 3.0) & (t < 8.0)
@@ -106,7 +112,7 @@ def test_controller_reports_the_target():
     c = FollowerController.from_config(config(TIGHT, hedge_speed=0.5))
     c.step(LEADER_POSE, [0.5, 0.0], FOLLOWER_POSE, [0.5, 0.0])
     assert c.d_target > 0.51
-    c = FollowerController.from_config(config(TIGHT))
+    c = FollowerController.from_config(config(TIGHT, hedge_speed=0.0))
     c.step(LEADER_POSE, [0.5, 0.0], FOLLOWER_POSE, [0.5, 0.0])
     assert c.d_target == 0.5
 
@@ -114,8 +120,9 @@ def test_controller_reports_the_target():
 def test_a_planted_reversal_is_held():
     # the hard set's reverse (0.5 -> -0.5 m/s at 3 s, back at 7 s) is
     # impossible from D^d on the tight band; hedged, it is held
-    assert min(run("reverse", TIGHT).d_sub) < 0.45
-    d = np.array(run("reverse", TIGHT, hedge_speed=0.5).d_sub)
+    assert min(run("reverse", TIGHT, hedge_speed=0.0).d_sub) < 0.45
+    d = np.array(run("reverse", TIGHT, hedge_speed=0.5,
+                     hedge_rows=False).d_sub)
     assert d.min() >= 0.45 and d.max() <= 0.55
 
 
@@ -123,11 +130,16 @@ def test_the_falsifiers_worst_drive_is_held_better():
     def margin(tr):
         d = np.array(tr.d_sub)
         return min(d.min() - TIGHT[0], TIGHT[1] - d.max())
-    base = margin(run("tight_default_worst_01.csv", TIGHT))
-    hedged = margin(run("tight_default_worst_01.csv", TIGHT,
-                        hedge_speed=0.5))
+    base = margin(run("tight_default_worst_01.csv", TIGHT, hedge_speed=0.0,
+                      ff_phi_axis=False))
+    target = margin(run("tight_default_worst_01.csv", TIGHT,
+                        hedge_speed=0.5, hedge_rows=False,
+                        ff_phi_axis=False))
+    full = margin(run("tight_default_worst_01.csv", TIGHT, **HEDGE_YAML))
     assert base < -0.013
-    assert hedged > base + 0.012
+    assert target > base + 0.012
+    # config/hedge.yaml (rows along the prediction, phi modulo pi) holds it
+    assert full > 0.003
 
 
 def test_hedged_band_rows_hold_the_reversal_and_change_the_rows():
@@ -136,7 +148,8 @@ def test_hedged_band_rows_hold_the_reversal_and_change_the_rows():
     res = c.step(LEADER_POSE, [0.5, 0.0], FOLLOWER_POSE, [0.5, 0.0])
     # the rows' lower envelope starts from the hedged edge, not D_min
     assert res.constraint_info.lower.min() > 0.50
-    c = FollowerController.from_config(config(TIGHT, hedge_speed=0.5))
+    c = FollowerController.from_config(config(TIGHT, hedge_speed=0.5,
+                                              hedge_rows=False))
     res = c.step(LEADER_POSE, [0.5, 0.0], FOLLOWER_POSE, [0.5, 0.0])
     assert res.constraint_info.lower.min() < 0.46
     d = np.array(run("reverse", TIGHT, hedge_speed=0.5, hedge_rows=True)

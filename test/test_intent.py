@@ -78,7 +78,8 @@ def test_intent_holds_the_reversal_the_held_twist_cannot():
     """`reverse` on the tight band at 20 Hz: physically out of reach when
     the follower learns of the step from the leader's odometry (one sample
     late); with the command heard when the leader hears it, held."""
-    base = Config().with_overrides(TIGHT)
+    # the hedged band holds it too (test_hedge): judged here without it
+    base = Config().with_overrides({**TIGHT, "controller.hedge_speed": 0.0})
     without = simulate(base, load_scenario("reverse")).summary()
     with_ = simulate(base.with_overrides({"controller.leader_intent": True}),
                      load_scenario("reverse")).summary()
