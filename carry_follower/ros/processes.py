@@ -189,19 +189,9 @@ class NodeProcess:
         return "\n".join(deque(text.splitlines(), maxlen=lines))
 
     def stop(self, timeout: float = 5.0) -> int | None:
-        """SIGINT (the node's own clean shutdown), then SIGTERM, SIGKILL."""
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            if not self.alive:
-                break
-            try:
-                self.proc.send_signal(sig)
-            except ProcessLookupError:
-                break
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                continue
-        self._log.close()
+        """SIGINT (the node's own clean shutdown), then SIGTERM, SIGKILL
+        (:func:`stop_all` of this one)."""
+        stop_all([self], timeout)
         return self.proc.poll()
 
 
@@ -227,7 +217,7 @@ def stop_all(procs, timeout: float = 5.0) -> None:
             except subprocess.TimeoutExpired:
                 pass
     for p in procs:
-        p.stop(timeout)   # closes the log (the process has exited)
+        p._log.close()
 
 
 def check_alive(procs) -> None:

@@ -457,12 +457,11 @@ def one_run(prefix: Path, work: Path, domain: int, *, dds_profile=True,
                 fig.kill_guard_stop_s = (held - t_kill) * 1e-9
         if guard and qp is not None:
             # Released: the guard's own report of its mode (sent at once on
-            # a change), against the new controller's first QP record, both
-            # as received here.
-            # The first QP step is the controller's own log of engaging
-            # when it has one: this process may discover the new
-            # publisher later than the guard does (seconds, on a loaded
-            # machine) and so miss the first records.
+            # a change, as received here), against the new controller's
+            # first QP step: its own log of engaging when it has one, as
+            # this process may discover the new publisher later than the
+            # guard does (seconds, on a loaded machine) and so miss the
+            # first records; else the first QP record received here.
             first = qp[0]
             engaged = engaged_log_ns(procs["follower_controller"].log_path)
             if engaged is not None and t_restart < engaged < first:

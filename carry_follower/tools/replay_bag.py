@@ -17,6 +17,7 @@ import sys
 import time
 
 from ..io.bag import BagError, BagReader, get_message_class
+from ..ros.processes import wait_until
 
 
 def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
@@ -35,21 +36,19 @@ def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
     pubs = {t: node.create_publisher(get_message_class(available[t]), t, 100)
             for t in chosen}
     if wait_for_subscribers > 0:
-        end = time.monotonic() + wait_for_subscribers
-        while any(p.get_subscription_count() == 0 for p in pubs.values()):
-            if should_stop():
-                return 0
-            if time.monotonic() > end:
-                alone = [t for t, p in pubs.items()
-                         if p.get_subscription_count() == 0]
-                print(f"replay_bag: no subscriber after "
-                      f"{wait_for_subscribers:g} s on {alone}; playing",
-                      file=sys.stderr)
-                break
-            if spin is not None:
-                spin(0.02)
-            else:
-                time.sleep(0.02)
+        matched = wait_until(
+            lambda: should_stop() or all(p.get_subscription_count() > 0
+                                         for p in pubs.values()),
+            wait_for_subscribers,
+            spin=None if spin is None else (lambda: spin(0.02)))
+        if should_stop():
+            return 0
+        if not matched:
+            alone = [t for t, p in pubs.items()
+                     if p.get_subscription_count() == 0]
+            print(f"replay_bag: no subscriber after "
+                  f"{wait_for_subscribers:g} s on {alone}; playing",
+                  file=sys.stderr)
     sent = 0
     while True:
         start_wall = time.monotonic()
