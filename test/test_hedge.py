@@ -15,17 +15,20 @@ from carry_follower.analysis.feasibility import radial_step_excursion
 from carry_follower.control.controller import FollowerController
 from carry_follower.control.hedge import HedgedTarget
 from carry_follower.control.model import DiffDriveModel
-from carry_follower.params import LeaderParams, RobotParams, load_config
+from carry_follower.params import (LeaderParams, RobotParams, load_config,
+                                   read_params_file)
 from carry_follower.simulation.scenarios import (Scenario, TwistProfile,
                                                  load_scenario)
 from carry_follower.simulation.sim import simulate
 
 ROBOT, LEADER = RobotParams(), LeaderParams()
 WIDE, TIGHT = (0.4, 0.6), (0.45, 0.55)
-#: config/hedge.yaml
-HEDGE_YAML = dict(hedge_speed=0.5, hedge_margin=0.004, hedge_target=True,
-                  hedge_rows=True, ff_phi_axis=True)
-DRIVES = Path(__file__).resolve().parents[1] / "docs" / "adversary_drives"
+ROOT = Path(__file__).resolve().parents[1]
+#: config/hedge.yaml's controller settings, read from the file itself
+HEDGE_YAML = {k.partition(".")[2]: v for k, v in
+              read_params_file(ROOT / "config" / "hedge.yaml").items()
+              if k.startswith("controller.")}
+DRIVES = ROOT / "docs" / "adversary_drives"
 # the follower behind the leader, both facing +y, 0.5 m apart
 LEADER_POSE, FOLLOWER_POSE = [1.0, 1.0, math.pi / 2], [1.0, 0.5, math.pi / 2]
 
