@@ -10,21 +10,36 @@ from carry_follower.control.watchdog import CycleWatchdog, PhaseLockedTrigger
 MS = 1_000_000
 
 
-def _run(arrivals, period_ns=10 * MS, tol=0.2):
-    """Feed ``(t, which)`` state arrivals (stamped at arrival); return the
-    step instants, the ages of the older state at each step, and the
-    watchdog."""
+def _run(arrivals, period_ns=10 * MS, tol=0.2, deadline=False):
+    """Feed ``(t, which)`` state arrivals (stamped at arrival) or ``(t,
+    which, stamp)``; return the step instants, the ages of the older state
+    at each step, and the watchdog.  ``deadline``: as the node does, a
+    timer of 1.5 periods, reset by each step, steps on the held states
+    when none came."""
     lock = PhaseLockedTrigger(period_ns, tol)
     wd = CycleWatchdog(period_ns)
     newest = {"leader": None, "follower": None}
     steps, ages = [], []
-    for t, which in arrivals:
-        newest[which] = t
-        if lock.ready(t, newest["leader"], newest["follower"]):
-            due = lock.stepped(t, newest["leader"], newest["follower"])
+    timer = None
+
+    def step(t):
+        due = lock.stepped(t, newest["leader"], newest["follower"])
+        if steps or due is not None:
             wd.fire(t, due, None)
-            steps.append(t)
+        steps.append(t)
+        if None not in newest.values():
             ages.append(t - min(newest.values()))
+    for t, which, *stamp in arrivals:
+        while deadline and timer is not None and timer <= t:
+            if not steps or timer - steps[-1] >= (1.5 - tol) * period_ns:
+                step(timer)
+            timer += int(1.5 * period_ns)
+        newest[which] = stamp[0] if stamp else t
+        if timer is None:
+            timer = t + int(1.5 * period_ns)
+        if lock.ready(t, newest["leader"], newest["follower"]):
+            step(t)
+            timer = t + int(1.5 * period_ns)
     return np.array(steps), np.array(ages), wd
 
 
@@ -95,8 +110,130 @@ def test_locked_steps_see_fresher_states_than_a_free_timer():
     assert lock_age.max() < 0.5 * MS
 
 
+def test_lateness_is_against_the_loop_s_rhythm_not_its_first_step():
+    """The first pair came 0.2 ms after its stamps, every later one 3 ms
+    after: a grid anchored at the first step would count every later step
+    late (3 ms > 20 % of 10 ms); locked to the arrivals, a few at the
+    start are, then none."""
+    arr = []
+    for k in range(300):
+        for which in ("leader", "follower"):
+            for half in (0, 5 * MS):
+                stamp = k * 10 * MS + half
+                delay = 200_000 if k == 0 else 3 * MS
+                arr.append((stamp + delay, which, stamp))
+    arr.sort()
+    steps, ages, wd = _run(arr)
+    assert len(steps) == 300
+    assert np.all(np.abs(np.diff(steps) - 10 * MS) <= 3 * MS)
+    assert 1 <= wd.late_cycles <= 10
+    # the states it stepped on were the period's first: 3 ms old
+    assert np.all(ages[1:] == 3 * MS)
+
+
+def test_a_source_whose_stamps_lag_locks_on_its_own_stamps():
+    """A remote leader whose states arrive 23 ms after their stamps, at an
+    arbitrary phase against the follower's: never a pair of one instant,
+    so the deadline steps once on the held states; from then on a step
+    every period on the newest pair, none late (the constant lag is age,
+    not lateness)."""
+    arr = []
+    for k in range(200):
+        arr.append((k * 5 * MS + 23 * MS, "leader", k * 5 * MS + 1_700_000))
+        arr.append((k * 5 * MS + 300_000, "follower", k * 5 * MS))
+    arr = sorted(a for a in arr if a[0] < 990 * MS)   # both streams on
+    steps, _, wd = _run(arr, deadline=True)
+    d = np.diff(steps)
+    assert np.all(np.abs(d[2:] - 10 * MS) <= 200_000)   # after the lock
+    # late: the start-up's deadline steps only
+    assert wd.late_cycles <= 2 and wd.skipped_cycles == 0
+    _, _, wd_start = _run([a for a in arr if a[0] < 100 * MS],
+                          deadline=True)
+    assert wd_start.late_cycles == wd.late_cycles
+    assert len(steps) >= 95
+    # without the deadline's step no pair would ever have been taken
+    assert len(_run(arr)[0]) == 0
+
+
+def test_a_burst_of_queued_states_is_one_step():
+    """Four periods of states delivered at once after a stall: one step on
+    them, not four back to back; the lock goes on at the period."""
+    arr = [(t * MS, w, t * MS) for t in (0, 10) for w in ("leader",
+                                                         "follower")]
+    arr += [(60 * MS + i, w, t * MS) for i, t in enumerate((20, 30, 40, 50))
+            for w in ("leader", "follower")]
+    arr += [(t * MS, w, t * MS) for t in (70, 80) for w in ("leader",
+                                                           "follower")]
+    arr.sort()
+    steps, _, _ = _run(arr)
+    assert list(steps // MS) == [0, 10, 60, 70, 80]
+
+
+def test_an_earlier_arrival_moves_the_grid_at_once():
+    lock = PhaseLockedTrigger(10 * MS)
+    lock.stepped(5 * MS, 0, 0)                  # first step: 5 ms late
+    assert lock.next_due_ns == 15 * MS
+    assert lock.ready(13 * MS, 10 * MS, 10 * MS)
+    assert lock.stepped(13 * MS, 10 * MS, 10 * MS) == 15 * MS
+    assert lock.next_due_ns == 23 * MS          # follows the earlier one
+    lock.stepped(27 * MS, 20 * MS, 20 * MS)     # 4 ms late: 1/8 of it
+    assert lock.next_due_ns == 33 * MS + 500_000
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError):
         PhaseLockedTrigger(0)
     with pytest.raises(ValueError):
         PhaseLockedTrigger(10, tolerance=1.0)
+    with pytest.raises(ValueError):
+        PhaseLockedTrigger(10, drift_divisor=0)
+
+
+def _aligned_firings(delays_ns, n=400, period_ns=5 * MS, seed=0):
+    """A periodic timer kept on the grid by GridAligner: each alignment's
+    one-shot wakes late by the next of ``delays_ns``, the timer's phase is
+    that instant, and each firing wakes a further 20-300 us late.  Returns
+    the firings' offsets from the grid and the aligner."""
+    from carry_follower.ros.simbase import GridAligner
+    rng = np.random.default_rng(seed)
+    a = GridAligner(period_ns)
+    delays = iter(delays_ns)
+    now = 1_234_567
+    phase = now + a.wait_ns(now) + next(delays)
+    offsets = []
+    for _ in range(n):
+        now = phase + int(rng.integers(20_000, 300_000))
+        offsets.append(a.offset_ns(now))
+        phase += period_ns
+        if a.observe(now):
+            phase = now + a.wait_ns(now) + next(delays, 100_000)
+    return np.array(offsets), a
+
+
+def test_grid_aligner_brings_a_late_timer_onto_the_grid():
+    """The first alignment woke 1.8 ms late (a busy start-up), the next
+    ones 0.1 ms: the firings end up within the wake-up of the grid."""
+    offsets, a = _aligned_firings([1_800_000, 100_000, 100_000])
+    assert offsets[:16].min() > 1_500_000       # off the grid at first
+    assert 1 <= a.attempts <= 3
+    assert np.all(np.abs(offsets[-200:]) <= 300_000)
+
+
+def test_grid_aligner_gives_up_after_its_attempts():
+    """Alignments whose wake-up alternates between 3 and 0 ms late, so
+    that no lead fits the next: it stops trying after max_attempts and the
+    timer keeps the phase it has."""
+    offsets, a = _aligned_firings([3 * MS, 0] * 50, n=2000)
+    assert a.attempts == a.max_attempts
+    tail = offsets[-500:]
+    assert np.ptp(tail) <= 300_000          # one phase, kept
+
+
+def test_grid_aligner_offsets_are_signed_from_the_nearest_instant():
+    from carry_follower.ros.simbase import GridAligner
+    a = GridAligner(5 * MS)
+    assert a.offset_ns(10 * MS + 300_000) == 300_000
+    assert a.offset_ns(10 * MS - 300_000) == -300_000
+    assert 5 * MS // 4 <= a.wait_ns(10 * MS - 100_000) <= 5 * MS + 5 * MS // 4
+    with pytest.raises(ValueError):
+        GridAligner(0)

@@ -56,19 +56,34 @@ class CycleWatchdog:
 class PhaseLockedTrigger:
     """When a control loop locked to its input states steps (ROS-free).
 
-    The loop steps as soon as *both* robots have a state stamped within
-    this period (at or after the instant it is due, less ``tolerance``, a
-    fraction of the period: the sources' timer jitter) and newer than the
-    ones its last step used:
-    so the step follows the states' arrival by its own computing time, not
-    by a free-running timer's phase against them.  The due instants keep a
-    grid of the period while the steps keep up with it; after a gap of more
-    than a period the grid restarts at the step.  Without new states the
-    caller's deadline (a timer) steps instead and calls :meth:`stepped`
-    too.  Times are integers in nanoseconds on any clock."""
+    The loop steps as soon as *both* robots have a state of the next
+    period: stamped at least ``(1 - tolerance)`` periods after the one its
+    last step used (``tolerance``, a fraction of the period, absorbs the
+    sources' timer jitter; before any was used, a pair stamped within
+    ``tolerance`` periods of each other), and arriving no earlier than
+    ``tolerance`` periods before the step is due.  So the step follows the states'
+    arrival by its own computing time, not by a free-running timer's phase
+    against them, and each robot is judged on its own stamps: a source
+    whose stamps lag its arrival (a remote robot, a delayed stream) locks
+    as well as a local one.
+
+    The due instants, on the arrival clock, are a grid of the period whose
+    phase is locked to the arrivals: a step that comes before its due
+    instant moves the grid to it at once (an arrival is late by its
+    transport, never early, so the earliest is the grid's phase), and one
+    that comes after moves it by ``1/drift_divisor`` of its lateness (a
+    source whose phase moved for good is followed in a few periods).  So
+    a cycle is *late* (for :class:`CycleWatchdog`) when its states came
+    more than the watchdog's fraction of the period after the loop's own
+    rhythm, whatever their constant transport time; after a gap of more
+    than a period the grid restarts at the step.  The age of the states
+    themselves is measured apart (the node's ``state_age_*``).  Without
+    new states the caller's deadline (a timer) steps instead and calls
+    :meth:`stepped` too.  Times are integers in nanoseconds on any clock."""
 
     period_ns: int
     tolerance: float = 0.2
+    drift_divisor: int = 8
     next_due_ns: int | None = None
     used: tuple = (None, None)
 
@@ -78,6 +93,16 @@ class PhaseLockedTrigger:
         if not 0.0 <= self.tolerance < 1.0:
             raise ValueError(f"tolerance = {self.tolerance}: must be in "
                              f"[0, 1)")
+        if self.drift_divisor < 1:
+            raise ValueError(f"drift_divisor = {self.drift_divisor}: must "
+                             f"be >= 1")
+
+    def _next_period(self, stamp: int, used: int) -> bool:
+        """Whether ``stamp`` is a state of the period after ``used``'s (or
+        of a stream that restarted behind it)."""
+        if stamp < used:
+            return True
+        return stamp - used >= (1.0 - self.tolerance) * self.period_ns
 
     def ready(self, now_ns: int, leader_stamp: int | None,
               follower_stamp: int | None) -> bool:
@@ -85,16 +110,19 @@ class PhaseLockedTrigger:
         if leader_stamp is None or follower_stamp is None:
             return False
         ul, uf = self.used
-        if (ul is not None and leader_stamp <= ul) or \
-                (uf is not None and follower_stamp <= uf):
+        if ul is None or uf is None:
+            # nothing used yet: a pair of the same instant, within the
+            # tolerance (a deadline step that used held states sets
+            # ``used``, so lagging sources lock from there)
+            if abs(leader_stamp - follower_stamp) > \
+                    self.tolerance * self.period_ns:
+                return False
+        elif not (self._next_period(leader_stamp, ul)
+                  and self._next_period(follower_stamp, uf)):
             return False
         due = self.next_due_ns
-        if due is None:
-            return True
-        # both states of this period: stamped at or after its start
-        start = due - self.tolerance * self.period_ns
-        return (now_ns >= start and leader_stamp >= start
-                and follower_stamp >= start)
+        return due is None or \
+            now_ns >= due - self.tolerance * self.period_ns
 
     def stepped(self, now_ns: int, leader_stamp: int | None = None,
                 follower_stamp: int | None = None) -> int | None:
@@ -104,7 +132,9 @@ class PhaseLockedTrigger:
         if due is None or now_ns - due > self.period_ns:
             self.next_due_ns = now_ns + self.period_ns
         else:
-            self.next_due_ns = due + self.period_ns
+            late = now_ns - due
+            shift = late if late < 0 else late // self.drift_divisor
+            self.next_due_ns = due + self.period_ns + shift
         if leader_stamp is not None or follower_stamp is not None:
             self.used = (leader_stamp, follower_stamp)
         return due

@@ -568,7 +568,10 @@ class FollowerControllerNode(LifecycleNode):
             if last is not None and 0 <= now - last < \
                     (DEADLINE_PERIODS - PHASE_TOLERANCE) * self.ts_ns:
                 return      # a state-triggered step came since: not due
-            due = self.phase_lock.stepped(now)
+            # the step uses the held states: the next must be newer
+            held = [self.states[w] for w in ("leader", "follower")]
+            due = self.phase_lock.stepped(
+                now, *(h[0] if h is not None else None for h in held))
             if self.engaged_once:
                 self.watchdog.fire(now, due, None)
             self._due_ns = now

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import math
 
+from dataclasses import dataclass, field
+
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -90,10 +92,9 @@ class SimNodeBase(Node):
             # start on the clock's grid of that period, so that simulators
             # of the same rate publish at the same instants (and a
             # controller locked to their states sees both fresh)
-            period_ns = int(round(period * 1e9))
-            now = self.get_clock().now().nanoseconds
-            wait = (period_ns - now % period_ns) * 1e-9
-            self._align_timer = self.create_timer(wait, self._start_grid)
+            self._aligner = GridAligner(int(round(period * 1e9)))
+            self._timer = None
+            self._align()
 
     def declare_body(self, child_frame_id: str, initial_pose) -> list:
         """``child_frame_id`` and ``initial_pose`` of the simulated robot;
@@ -157,15 +158,93 @@ class SimNodeBase(Node):
     def _on_clock(self, msg: Clock) -> None:
         self._advance_to(stamp_to_ns(msg.clock), publish_each=True)
 
+    def _align(self) -> None:
+        now = self.get_clock().now().nanoseconds
+        self._align_timer = self.create_timer(
+            self._aligner.wait_ns(now) * 1e-9, self._start_grid)
+
     def _start_grid(self) -> None:
         self.destroy_timer(self._align_timer)
         self._align_timer = None
-        self.create_timer(self._state_period_s, self._on_timer)
+        self._timer = self.create_timer(self._state_period_s, self._on_timer)
         self._on_timer()
 
     def _on_timer(self) -> None:
-        self._advance_to(self.get_clock().now().nanoseconds,
-                         publish_each=False)
+        now = self.get_clock().now().nanoseconds
+        a = self._aligner
+        if a.observe(now):
+            # the firings drifted off the grid (the timer's phase is the
+            # instant it was created, late by the alignment's own wake-up):
+            # start it again, that much earlier
+            self.get_logger().info(
+                f"state timer {a.last_offset_ns * 1e-3:.0f} us off the "
+                f"{a.period_ns * 1e-6:g} ms grid: re-aligned "
+                f"(attempt {a.attempts} of {a.max_attempts})")
+            self.destroy_timer(self._timer)
+            self._timer = None
+            self._align()
+        self._advance_to(now, publish_each=False)
+
+
+@dataclass
+class GridAligner:
+    """Keeps a periodic timer's firings on the clock's grid of its period
+    (ROS-free; integer nanoseconds on any clock).
+
+    A timer's phase is the instant it was created; created from a one-shot
+    timer aimed at a grid instant, it is late by that timer's wake-up
+    (0.1-1 ms seen here), and two simulators aligned so differ by as much.
+    :meth:`observe` takes each firing's time: once the smallest offset from
+    the nearest grid instant over ``window`` firings exceeds ``tolerance_ns``
+    it returns True, and the next :meth:`wait_ns` aims that much earlier
+    (``lead_ns``), at most ``max_attempts`` times.  The offset taken is the
+    window's smallest: a firing comes late by its wake-up, never early, so
+    a loaded start-up (every node starting at once) does not skew it."""
+
+    period_ns: int
+    tolerance_ns: int = 150_000
+    window: int = 16
+    max_attempts: int = 20
+    lead_ns: int = 0
+    attempts: int = 0
+    #: the smallest offset of the last full window [ns]
+    last_offset_ns: int = 0
+    offsets: list = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.period_ns <= 0:
+            raise ValueError(f"period_ns = {self.period_ns}: must be > 0")
+
+    def offset_ns(self, now_ns: int) -> int:
+        """Signed offset of ``now_ns`` from the nearest grid instant."""
+        half = self.period_ns // 2
+        return (now_ns + half) % self.period_ns - half
+
+    def wait_ns(self, now_ns: int) -> int:
+        """Time from ``now_ns`` to the next grid instant, less the lead
+        (at least a quarter period, so the aim is never in the past)."""
+        wait = self.period_ns - now_ns % self.period_ns - self.lead_ns
+        while wait < self.period_ns // 4:
+            wait += self.period_ns
+        return wait
+
+    def observe(self, now_ns: int) -> bool:
+        """Record a firing at ``now_ns``; True: re-align now."""
+        if self.attempts >= self.max_attempts:
+            return False
+        self.offsets.append(self.offset_ns(now_ns))
+        if len(self.offsets) < self.window:
+            return False
+        # a firing is late by the wake-up, never early: the earliest of
+        # the window is the timer's phase
+        off = min(self.offsets)
+        self.offsets.clear()
+        self.last_offset_ns = off
+        if abs(off) <= self.tolerance_ns:
+            return False
+        self.lead_ns += off
+        self.attempts += 1
+        return True
 
 
 def _ro(description: str):
