@@ -237,3 +237,23 @@ def test_grid_aligner_offsets_are_signed_from_the_nearest_instant():
     assert 5 * MS // 4 <= a.wait_ns(10 * MS - 100_000) <= 5 * MS + 5 * MS // 4
     with pytest.raises(ValueError):
         GridAligner(0)
+
+
+def test_a_step_late_by_half_a_period_keeps_the_lock_s_states():
+    """States at 200 Hz, a 100 Hz loop: one period's states all arrive
+    6 ms late, so that step runs on the period's second pair (5 ms later).
+    One late cycle; the next steps are back on the first pair of each
+    period, on time."""
+    arr = []
+    for k in range(100):
+        for which in ("leader", "follower"):
+            for half in (0, 5 * MS):
+                stamp = k * 10 * MS + half
+                delay = 6 * MS if k == 50 and half == 0 else 300_000
+                arr.append((stamp + delay, which, stamp))
+    arr.sort()
+    steps, ages, wd = _run(arr)
+    assert wd.late_cycles == 1
+    stepped_on = (steps - 300_000) % (10 * MS)
+    assert np.count_nonzero(stepped_on) == 1       # the late one only
+    assert ages.max() <= 300_000

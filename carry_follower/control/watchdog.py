@@ -136,5 +136,20 @@ class PhaseLockedTrigger:
             shift = late if late < 0 else late // self.drift_divisor
             self.next_due_ns = due + self.period_ns + shift
         if leader_stamp is not None or follower_stamp is not None:
-            self.used = (leader_stamp, follower_stamp)
+            self.used = tuple(self._on_grid(s, u) for s, u in zip(
+                (leader_stamp, follower_stamp), self.used))
         return due
+
+    def _on_grid(self, stamp: int | None, used: int | None) -> int | None:
+        """What to hold as used for a step on ``stamp``: the stamp itself
+        while it lies within the tolerance of the grid of periods after
+        ``used`` (so a source's own rate drift is followed), else that
+        grid's instant.  A step that came late on a source's later state
+        of the same period (its 200 Hz state 5 ms after the 100 Hz one)
+        would otherwise shift every later step by that much."""
+        if stamp is None or used is None or stamp < used:
+            return stamp
+        tol = self.tolerance * self.period_ns
+        nominal = used + self.period_ns * int(
+            (stamp - used + tol) // self.period_ns)
+        return stamp if stamp - nominal <= tol else nominal

@@ -22,6 +22,7 @@ mid-event).
 
 from __future__ import annotations
 
+import inspect
 import os
 import signal
 import sys
@@ -62,6 +63,15 @@ def _spin(node, kind: str) -> None:
         ex.shutdown()
 
 
+def _warm_logging() -> None:
+    """Pay the first log call's cost before spinning.  rclpy finds each
+    log call's caller with ``inspect.getframeinfo``, whose first call
+    maps every loaded module to its file: about 30 ms here, which was the
+    controller's first engaged step (its "engaged" line) and three skipped
+    cycles at 100 Hz.  Later calls cost about 0.2 ms."""
+    inspect.getframeinfo(inspect.currentframe())
+
+
 def run_node(factory, name: str, args=None,
              startup_errors=(ParameterError,), executor: str = "single") -> int:
     """Build the node with ``factory`` and spin it; ``startup_errors``
@@ -72,6 +82,7 @@ def run_node(factory, name: str, args=None,
     node = None
     try:
         node = factory()
+        _warm_logging()
         _spin(node, os.environ.get(EXECUTOR_ENV) or executor)
     except startup_errors as exc:
         what = "bad parameter: " if isinstance(exc, ParameterError) else ""
