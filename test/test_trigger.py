@@ -257,3 +257,16 @@ def test_a_step_late_by_half_a_period_keeps_the_lock_s_states():
     stepped_on = (steps - 300_000) % (10 * MS)
     assert np.count_nonzero(stepped_on) == 1       # the late one only
     assert ages.max() <= 300_000
+
+
+def test_a_slow_loop_on_fast_states_steps_once_a_period():
+    """20 Hz on 200 Hz states: 20 % of the period (10 ms) is two of the
+    source's state intervals, and the loop must still step every 50 ms on
+    the states of the instant, not on one 10 ms before it."""
+    arr = _streams(200, 3.0, phase_ns=100_000, jitter_ns=300_000, seed=5)
+    steps, ages, wd = _run(arr, period_ns=50 * MS)
+    d = np.diff(steps)
+    assert np.all(np.abs(d - 50 * MS) <= 1 * MS)
+    assert len(steps) == pytest.approx(60, abs=1)
+    assert wd.late_cycles == 0
+    assert ages.max() <= 1 * MS

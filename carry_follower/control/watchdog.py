@@ -57,15 +57,18 @@ class PhaseLockedTrigger:
     """When a control loop locked to its input states steps (ROS-free).
 
     The loop steps as soon as *both* robots have a state of the next
-    period: stamped at least ``(1 - tolerance)`` periods after the one its
-    last step used (``tolerance``, a fraction of the period, absorbs the
-    sources' timer jitter; before any was used, a pair stamped within
-    ``tolerance`` periods of each other), and arriving no earlier than
-    ``tolerance`` periods before the step is due.  So the step follows the states'
-    arrival by its own computing time, not by a free-running timer's phase
-    against them, and each robot is judged on its own stamps: a source
-    whose stamps lag its arrival (a remote robot, a delayed stream) locks
-    as well as a local one.
+    period, arriving no earlier than ``tolerance`` periods before the step
+    is due.  A robot's state is of the next period when it is stamped at
+    least a period, less a slack, after the one the last step used; the
+    slack absorbs the source's timer jitter and is ``tolerance`` periods,
+    but at most half the source's own state interval (the median of its
+    last stamp increments), so that a 200 Hz source's state 5 ms before
+    the instant is never taken for it at 20 Hz.  Before any state was
+    used, a pair stamped within the slack of each other starts the lock.
+    So the step follows the states' arrival by its own computing time, not
+    by a free-running timer's phase against them, and each robot is judged
+    on its own stamps: a source whose stamps lag its arrival (a remote
+    robot, a delayed stream) locks as well as a local one.
 
     The due instants, on the arrival clock, are a grid of the period whose
     phase is locked to the arrivals: a step that comes before its due
@@ -86,6 +89,8 @@ class PhaseLockedTrigger:
     drift_divisor: int = 8
     next_due_ns: int | None = None
     used: tuple = (None, None)
+    #: stamp increments kept per source for its state interval
+    interval_window: int = 16
 
     def __post_init__(self):
         if self.period_ns <= 0:
@@ -96,29 +101,52 @@ class PhaseLockedTrigger:
         if self.drift_divisor < 1:
             raise ValueError(f"drift_divisor = {self.drift_divisor}: must "
                              f"be >= 1")
+        self._seen = [None, None]
+        self._increments = ([], [])
 
-    def _next_period(self, stamp: int, used: int) -> bool:
+    def _see(self, i: int, stamp: int) -> None:
+        last = self._seen[i]
+        inc = self._increments[i]
+        if last is not None and stamp > last:
+            inc.append(stamp - last)
+            del inc[:-self.interval_window]
+        elif last is not None and stamp < last:
+            inc.clear()                 # the stream restarted
+        self._seen[i] = stamp
+
+    def slack_ns(self, i: int) -> float:
+        """The stamp slack of source ``i`` (0 leader, 1 follower)."""
+        tol = self.tolerance * self.period_ns
+        inc = self._increments[i]
+        if not inc:
+            return tol
+        return min(tol, sorted(inc)[len(inc) // 2] / 2)
+
+    def _next_period(self, i: int, stamp: int, used: int) -> bool:
         """Whether ``stamp`` is a state of the period after ``used``'s (or
         of a stream that restarted behind it)."""
         if stamp < used:
             return True
-        return stamp - used >= (1.0 - self.tolerance) * self.period_ns
+        return stamp - used >= self.period_ns - self.slack_ns(i)
 
     def ready(self, now_ns: int, leader_stamp: int | None,
               follower_stamp: int | None) -> bool:
         """Whether a step is due now with these newest state stamps."""
+        for i, stamp in enumerate((leader_stamp, follower_stamp)):
+            if stamp is not None:
+                self._see(i, stamp)
         if leader_stamp is None or follower_stamp is None:
             return False
         ul, uf = self.used
         if ul is None or uf is None:
-            # nothing used yet: a pair of the same instant, within the
-            # tolerance (a deadline step that used held states sets
-            # ``used``, so lagging sources lock from there)
+            # nothing used yet: a pair of the same instant (a deadline
+            # step that used held states sets ``used``, so lagging
+            # sources lock from there)
             if abs(leader_stamp - follower_stamp) > \
-                    self.tolerance * self.period_ns:
+                    min(self.slack_ns(0), self.slack_ns(1)):
                 return False
-        elif not (self._next_period(leader_stamp, ul)
-                  and self._next_period(follower_stamp, uf)):
+        elif not (self._next_period(0, leader_stamp, ul)
+                  and self._next_period(1, follower_stamp, uf)):
             return False
         due = self.next_due_ns
         return due is None or \
@@ -136,20 +164,22 @@ class PhaseLockedTrigger:
             shift = late if late < 0 else late // self.drift_divisor
             self.next_due_ns = due + self.period_ns + shift
         if leader_stamp is not None or follower_stamp is not None:
-            self.used = tuple(self._on_grid(s, u) for s, u in zip(
-                (leader_stamp, follower_stamp), self.used))
+            self.used = tuple(self._on_grid(i, s, u) for i, (s, u) in
+                              enumerate(zip((leader_stamp, follower_stamp),
+                                            self.used)))
         return due
 
-    def _on_grid(self, stamp: int | None, used: int | None) -> int | None:
+    def _on_grid(self, i: int, stamp: int | None,
+                 used: int | None) -> int | None:
         """What to hold as used for a step on ``stamp``: the stamp itself
-        while it lies within the tolerance of the grid of periods after
+        while it lies within the slack of the grid of periods after
         ``used`` (so a source's own rate drift is followed), else that
         grid's instant.  A step that came late on a source's later state
         of the same period (its 200 Hz state 5 ms after the 100 Hz one)
         would otherwise shift every later step by that much."""
         if stamp is None or used is None or stamp < used:
             return stamp
-        tol = self.tolerance * self.period_ns
+        slack = self.slack_ns(i)
         nominal = used + self.period_ns * int(
-            (stamp - used + tol) // self.period_ns)
-        return stamp if stamp - nominal <= tol else nominal
+            (stamp - used + slack) // self.period_ns)
+        return stamp if stamp - nominal <= slack else nominal
