@@ -270,3 +270,28 @@ def test_a_slow_loop_on_fast_states_steps_once_a_period():
     assert len(steps) == pytest.approx(60, abs=1)
     assert wd.late_cycles == 0
     assert ages.max() <= 1 * MS
+
+
+def test_grid_aligner_once_aligned_ignores_a_burst_of_late_firings():
+    """On the grid, then 150 ms in which every firing wakes 1-2 ms late
+    (load): no re-alignment.  Then the phase really moves by 2 ms (the
+    clock stepped): re-aligned after the confirming windows."""
+    from carry_follower.ros.simbase import GridAligner
+    a = GridAligner(5 * MS)
+    rng = np.random.default_rng(2)
+    t = 10 * 5 * MS
+    for k in range(64):                          # on the grid: aligned
+        assert not a.observe(t + k * 5 * MS + 50_000)
+    assert a.aligned and a.attempts == 0
+    t += 64 * 5 * MS
+    for k in range(30):                          # a burst of load
+        late = int(rng.integers(1 * MS, 2 * MS))
+        assert not a.observe(t + k * 5 * MS + late)
+    t += 30 * 5 * MS
+    for k in range(32):                          # back on the grid
+        assert not a.observe(t + k * 5 * MS + 50_000)
+    t += 32 * 5 * MS
+    fired = [a.observe(t + k * 5 * MS + 2 * MS + 50_000)
+             for k in range(16 * (a.confirm_windows + 1))]
+    assert fired.count(True) == 1 and not any(fired[:16 * 3])
+    assert a.lead_ns == 2 * MS + 50_000

@@ -148,7 +148,7 @@ class FaultRelayNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(FaultRelayNode, "fault_relay", args)
+    return run_node(FaultRelayNode, "fault_relay", args, executor="events")
 
 
 if __name__ == "__main__":

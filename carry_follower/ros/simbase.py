@@ -199,7 +199,11 @@ class GridAligner:
     it returns True, and the next :meth:`wait_ns` aims that much earlier
     (``lead_ns``), at most ``max_attempts`` times.  The offset taken is the
     window's smallest: a firing comes late by its wake-up, never early, so
-    a loaded start-up (every node starting at once) does not skew it."""
+    a loaded start-up (every node starting at once) does not skew it.
+    Once a window was within the tolerance, it takes ``confirm_windows``
+    windows in a row off the grid by the same offset to re-align: a burst
+    of load makes every firing of a window late, and re-creating the timer
+    then would cost a state and move the phase off the grid."""
 
     period_ns: int
     tolerance_ns: int = 150_000
@@ -207,9 +211,14 @@ class GridAligner:
     max_attempts: int = 20
     lead_ns: int = 0
     attempts: int = 0
+    #: windows in a row, once aligned, before a re-alignment
+    confirm_windows: int = 4
     #: the smallest offset of the last full window [ns]
     last_offset_ns: int = 0
+    #: a window has been within the tolerance (since the last re-alignment)
+    aligned: bool = False
     offsets: list = field(default_factory=list)
+    pending: list = field(default_factory=list)
 
     def __post_init__(self):
         if self.period_ns <= 0:
@@ -241,7 +250,23 @@ class GridAligner:
         self.offsets.clear()
         self.last_offset_ns = off
         if abs(off) <= self.tolerance_ns:
+            self.aligned = True
+            self.pending.clear()
             return False
+        if self.aligned:
+            # Once on the grid, a timer's phase does not drift on its own
+            # clock: a window off it is load (every firing of it late)
+            # far more often than a phase that moved.  Re-align only on
+            # ``confirm_windows`` windows in a row that agree.
+            self.pending.append(off)
+            if len(self.pending) < self.confirm_windows:
+                return False
+            if max(self.pending) - min(self.pending) > 2 * self.tolerance_ns:
+                self.pending.pop(0)
+                return False
+            off = min(self.pending, key=abs)
+            self.pending.clear()
+            self.aligned = False
         self.lead_ns += off
         self.attempts += 1
         return True

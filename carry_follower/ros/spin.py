@@ -7,14 +7,16 @@ The node's ``destroy_node`` runs with the context still valid: the
 controller publishes zero torque, the Twist source a zero Twist.  A bad
 parameter exits with code 2 and a message naming it.
 
-The control-loop nodes (simulators, controller, Twist source) spin on
+The control-loop nodes (simulators, controller, Twist source, carry
+guard, fault relay) and ``run_scenario``'s watching process spin on
 rclpy's ``EventsExecutor``: its ready queue lives in C++, and per message
 it costs about half the CPU of the ``SingleThreadedExecutor``'s wait set
 (measured with ``benchmarks/bench_dds.py``), which matters at 200 Hz
 odometry on a loaded machine.  The recorder keeps the
-``SingleThreadedExecutor`` (raw subscriptions fail in the
-``EventsExecutor`` of this rclpy).  ``CARRY_FOLLOWER_EXECUTOR=single`` or
-``events`` overrides the choice for every node.
+``SingleThreadedExecutor`` (raw subscriptions with their message info
+fail in the ``EventsExecutor`` of this rclpy).
+``CARRY_FOLLOWER_EXECUTOR=single`` or ``events`` overrides the choice for
+every node (:func:`make_executor`).
 While spinning, SIGINT/SIGTERM set a flag checked between events (an
 exception raised inside an ``EventsExecutor`` callback would leave it
 mid-event).
@@ -38,16 +40,23 @@ from ..params import ParameterError
 EXECUTOR_ENV = "CARRY_FOLLOWER_EXECUTOR"
 
 
-def _spin(node, kind: str) -> None:
+def make_executor(context, kind: str | None = None):
+    """The executor ``kind`` ('events' or 'single'; default: the
+    ``CARRY_FOLLOWER_EXECUTOR`` environment variable, else 'events') on
+    ``context``."""
+    kind = kind or os.environ.get(EXECUTOR_ENV) or "events"
     if kind == "single":
         from rclpy.executors import SingleThreadedExecutor
-        ex = SingleThreadedExecutor(context=node.context)
-    elif kind == "events":
+        return SingleThreadedExecutor(context=context)
+    if kind == "events":
         from rclpy.experimental import EventsExecutor
-        ex = EventsExecutor(context=node.context)
-    else:
-        raise ParameterError(f"{EXECUTOR_ENV} = {kind!r}: must be 'events' "
-                             f"or 'single'")
+        return EventsExecutor(context=context)
+    raise ParameterError(f"{EXECUTOR_ENV} = {kind!r}: must be 'events' "
+                         f"or 'single'")
+
+
+def _spin(node, kind: str) -> None:
+    ex = make_executor(node.context, kind)
     stop: list[int] = []
 
     def on_signal(signum, _frame):

@@ -363,11 +363,11 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                  faults=None) -> int:
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
     from ..control.status import ENGAGED, READINESS
     from ..ros.lifecycle import LifecycleClient, LifecycleError
+    from ..ros.spin import make_executor
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
                                  set_parameters_of, stop_all, wait_until,
@@ -428,7 +428,10 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         rclpy.try_shutdown(context=ctx)
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    ex = SingleThreadedExecutor(context=ctx)
+    # The EventsExecutor: this process takes every state at 200 Hz and every
+    # status record, and the SingleThreadedExecutor's wait set, rebuilt in
+    # Python for each, made it the heaviest process after the recorder.
+    ex = make_executor(ctx)
     ex.add_node(node)
     spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
     code = 0
