@@ -497,9 +497,12 @@ def test_phase_locked_trigger_steps_on_both_states_of_a_period(ros_context):
             for _ in range(3):
                 h.ex.spin_once(timeout_sec=0.005)
         stamps = [int(round(r["stamp_s"][0] * 1e9)) for r in h.status]
-        # T_s 50 ms, states every 25 ms: steps at 0, 50 and 100 ms, each
-        # on the arrival of the second state (the clock then at its stamp)
-        assert [s_ - t for s_ in stamps] == [0, 50 * ms, 100 * ms]
+        # T_s 50 ms, states every 25 ms: the deadline's record while
+        # waiting at 0, then steps at 0, 50 and 100 ms, each on the
+        # arrival of the second state (the clock then at its stamp)
+        assert [s_ - t for s_ in stamps] == [0, 0, 50 * ms, 100 * ms]
+        assert h.status[0]["readiness"][0] != 2
+        assert all(r["readiness"][0] == 2 for r in h.status[1:])
         assert all(r["state_age_leader_s"][0] == 0.0
                    and r["state_age_follower_s"][0] == 0.0
                    for r in h.status[1:])

@@ -295,3 +295,39 @@ def test_grid_aligner_once_aligned_ignores_a_burst_of_late_firings():
              for k in range(16 * (a.confirm_windows + 1))]
     assert fired.count(True) == 1 and not any(fired[:16 * 3])
     assert a.lead_ns == 2 * MS + 50_000
+
+
+def test_grid_aligner_once_aligned_lets_a_small_offset_be():
+    """Aligned, then every firing 0.2-0.4 ms late for a long while (the
+    wake-up under load, above the 150 us tolerance): not worth a state and
+    a new phase, no re-alignment."""
+    from carry_follower.ros.simbase import GridAligner
+    a = GridAligner(5 * MS)
+    for k in range(32):
+        a.observe(k * 5 * MS + 30_000)
+    assert a.aligned
+    rng = np.random.default_rng(3)
+    assert not any(a.observe((32 + k) * 5 * MS
+                             + int(rng.integers(200_000, 400_000)))
+                   for k in range(400))
+    assert a.attempts == 0
+
+
+def test_a_lagging_grid_does_not_hold_pairs_back_to_the_next_state():
+    """The first pair came 4 ms late, every later one 1 ms after its
+    stamps, with the robots' 200 Hz states 0.5 ms apart: every later step
+    is on the period's first pair, at its arrival (the grid of due
+    instants, anchored 3 ms late, only counts), never on the state after
+    it with the other robot's 5 ms old one."""
+    arr = []
+    for k in range(200):
+        for which, ph in (("leader", 0), ("follower", 500_000)):
+            for half in (0, 5 * MS):
+                stamp = k * 10 * MS + half + ph
+                delay = 4 * MS if k == 0 and half == 0 else 1 * MS
+                arr.append((stamp + delay, which, stamp))
+    arr.sort()
+    steps, ages, _ = _run(arr)
+    assert len(steps) == 200
+    assert np.all(ages[1:] <= 1_500_000)
+    assert np.all((steps[1:] - 1_500_000) % (10 * MS) == 0)

@@ -57,8 +57,8 @@ class PhaseLockedTrigger:
     """When a control loop locked to its input states steps (ROS-free).
 
     The loop steps as soon as *both* robots have a state of the next
-    period, arriving no earlier than ``tolerance`` periods before the step
-    is due.  A robot's state is of the next period when it is stamped at
+    period, at least half a period after its last step on states (a
+    deadline step without any, while waiting for them, does not count).  A robot's state is of the next period when it is stamped at
     least a period, less a slack, after the one the last step used; the
     slack absorbs the source's timer jitter and is ``tolerance`` periods,
     but at most half the source's own state interval (the median of its
@@ -88,6 +88,7 @@ class PhaseLockedTrigger:
     tolerance: float = 0.2
     drift_divisor: int = 8
     next_due_ns: int | None = None
+    last_step_ns: int | None = None
     used: tuple = (None, None)
     #: stamp increments kept per source for its state interval
     interval_window: int = 16
@@ -148,9 +149,13 @@ class PhaseLockedTrigger:
         elif not (self._next_period(0, leader_stamp, ul)
                   and self._next_period(1, follower_stamp, uf)):
             return False
-        due = self.next_due_ns
-        return due is None or \
-            now_ns >= due - self.tolerance * self.period_ns
+        # a burst of queued states is one step: half a period at least
+        # since the last step.  No more than that, and not a gate on the
+        # grid of due instants: a pair held back after a late step waits
+        # for the next state's arrival, steps late again, and the loop
+        # stays locked half a state late on the other robot's older state
+        last = self.last_step_ns
+        return last is None or 2 * (now_ns - last) >= self.period_ns
 
     def stepped(self, now_ns: int, leader_stamp: int | None = None,
                 follower_stamp: int | None = None) -> int | None:
@@ -164,6 +169,7 @@ class PhaseLockedTrigger:
             shift = late if late < 0 else late // self.drift_divisor
             self.next_due_ns = due + self.period_ns + shift
         if leader_stamp is not None or follower_stamp is not None:
+            self.last_step_ns = now_ns
             self.used = tuple(self._on_grid(i, s, u) for i, (s, u) in
                               enumerate(zip((leader_stamp, follower_stamp),
                                             self.used)))

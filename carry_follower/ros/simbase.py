@@ -172,6 +172,7 @@ class SimNodeBase(Node):
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
         a = self._aligner
+        was_aligned = a.aligned
         if a.observe(now):
             # the firings drifted off the grid (the timer's phase is the
             # instant it was created, late by the alignment's own wake-up):
@@ -183,6 +184,11 @@ class SimNodeBase(Node):
             self.destroy_timer(self._timer)
             self._timer = None
             self._align()
+        elif a.aligned and not was_aligned:
+            self.get_logger().info(
+                f"state timer on the {a.period_ns * 1e-6:g} ms grid "
+                f"({a.last_offset_ns * 1e-3:+.0f} us) after {a.attempts} "
+                f"re-alignment(s)")
         self._advance_to(now, publish_each=False)
 
 
@@ -201,7 +207,8 @@ class GridAligner:
     window's smallest: a firing comes late by its wake-up, never early, so
     a loaded start-up (every node starting at once) does not skew it.
     Once a window was within the tolerance, it takes ``confirm_windows``
-    windows in a row off the grid by the same offset to re-align: a burst
+    windows in a row off the grid by the same offset, more than
+    ``realign_ns``, to re-align: a burst
     of load makes every firing of a window late, and re-creating the timer
     then would cost a state and move the phase off the grid."""
 
@@ -211,8 +218,10 @@ class GridAligner:
     max_attempts: int = 20
     lead_ns: int = 0
     attempts: int = 0
-    #: windows in a row, once aligned, before a re-alignment
+    #: once aligned: windows in a row off by more than realign_ns before
+    #: a re-alignment
     confirm_windows: int = 4
+    realign_ns: int = 500_000
     #: the smallest offset of the last full window [ns]
     last_offset_ns: int = 0
     #: a window has been within the tolerance (since the last re-alignment)
@@ -257,7 +266,11 @@ class GridAligner:
             # Once on the grid, a timer's phase does not drift on its own
             # clock: a window off it is load (every firing of it late)
             # far more often than a phase that moved.  Re-align only on
-            # ``confirm_windows`` windows in a row that agree.
+            # ``confirm_windows`` windows in a row, off by more than
+            # ``realign_ns``, that agree.
+            if abs(off) <= self.realign_ns:
+                self.pending.clear()
+                return False
             self.pending.append(off)
             if len(self.pending) < self.confirm_windows:
                 return False
