@@ -81,7 +81,7 @@ def test_no_step_without_new_states_from_both():
     lock.stepped(0, 1, 1)
     # a period later, only the follower has a new state
     assert not lock.ready(20 * MS, 1, 15 * MS)
-    assert lock.ready(20 * MS, 19 * MS, 15 * MS)
+    assert lock.ready(20 * MS, 15 * MS, 15 * MS)
 
 
 def test_a_gap_restarts_the_grid_and_counts_late():
@@ -331,3 +331,21 @@ def test_a_lagging_grid_does_not_hold_pairs_back_to_the_next_state():
     assert len(steps) == 200
     assert np.all(ages[1:] <= 1_500_000)
     assert np.all((steps[1:] - 1_500_000) % (10 * MS) == 0)
+
+
+def test_the_pair_keeps_its_offset_when_one_source_s_stamps_wobble():
+    """20 Hz on 200 Hz states.  A follower state stamped 2.4 ms early is
+    within the slack and taken; the follower's next period then starts
+    2.4 ms earlier, so its state 5 ms before the next instant (95.1 ms)
+    would pass as well, and the lock would walk onto a follower state a
+    whole state older than the leader's.  The pair's offset refuses it
+    and the lock steps on the follower's state of the instant."""
+    lock = PhaseLockedTrigger(50 * MS)
+    for k in range(-16, 1):                  # 5 ms states: the intervals
+        lock.ready(k * 5 * MS, k * 5 * MS, k * 5 * MS)
+    lock.stepped(300_000, 0, 0)
+    assert lock.slack_ns(1) == 2.5 * MS
+    assert lock.ready(50_300_000, 50 * MS, 47_600_000)
+    lock.stepped(50_300_000, 50 * MS, 47_600_000)
+    assert not lock.ready(100_300_000, 100 * MS, 95_100_000)
+    assert lock.ready(100_400_000, 100 * MS, 100_100_000)

@@ -64,7 +64,10 @@ class PhaseLockedTrigger:
     but at most half the source's own state interval (the median of its
     last stamp increments), so that a 200 Hz source's state 5 ms before
     the instant is never taken for it at 20 Hz.  Before any state was
-    used, a pair stamped within the slack of each other starts the lock.
+    used, a pair stamped within the slack of each other starts the lock;
+    from then on the two stamps must keep their offset (followed slowly,
+    within the slack), so the lock never drifts onto one robot's state a
+    state interval older than the other's.
     So the step follows the states' arrival by its own computing time, not
     by a free-running timer's phase against them, and each robot is judged
     on its own stamps: a source whose stamps lag its arrival (a remote
@@ -90,6 +93,8 @@ class PhaseLockedTrigger:
     next_due_ns: int | None = None
     last_step_ns: int | None = None
     used: tuple = (None, None)
+    #: leader stamp - follower stamp of the lock's pairs (followed slowly)
+    pair_offset_ns: int | None = None
     #: stamp increments kept per source for its state interval
     interval_window: int = 16
 
@@ -149,6 +154,13 @@ class PhaseLockedTrigger:
         elif not (self._next_period(0, leader_stamp, ul)
                   and self._next_period(1, follower_stamp, uf)):
             return False
+        elif self.pair_offset_ns is not None and \
+                abs(leader_stamp - follower_stamp - self.pair_offset_ns) > \
+                min(self.slack_ns(0), self.slack_ns(1)):
+            # both are of the next period, but one robot's is a state
+            # older (or newer) against the other's than the lock's pair:
+            # its state of the instant is still to come
+            return False
         # a burst of queued states is one step: half a period at least
         # since the last step.  No more than that, and not a gate on the
         # grid of due instants: a pair held back after a late step waits
@@ -168,6 +180,14 @@ class PhaseLockedTrigger:
             late = now_ns - due
             shift = late if late < 0 else late // self.drift_divisor
             self.next_due_ns = due + self.period_ns + shift
+        if leader_stamp is not None and follower_stamp is not None:
+            d = leader_stamp - follower_stamp
+            ref = self.pair_offset_ns
+            if ref is None or abs(d - ref) > min(self.slack_ns(0),
+                                                 self.slack_ns(1)):
+                self.pair_offset_ns = d     # a new lock (or a deadline's)
+            else:
+                self.pair_offset_ns = ref + (d - ref) // self.drift_divisor
         if leader_stamp is not None or follower_stamp is not None:
             self.last_step_ns = now_ns
             self.used = tuple(self._on_grid(i, s, u) for i, (s, u) in
