@@ -58,7 +58,8 @@ class PhaseLockedTrigger:
 
     The loop steps as soon as *both* robots have a state of the next
     period, at least half a period after its last step on states (a
-    deadline step without any, while waiting for them, does not count).  A robot's state is of the next period when it is stamped at
+    deadline step without any, while waiting for them, does not count).
+    A robot's state is of the next period when it is stamped at
     least a period, less a slack, after the one the last step used; the
     slack absorbs the source's timer jitter and is ``tolerance`` periods,
     but at most half the source's own state interval (the median of its
@@ -109,24 +110,33 @@ class PhaseLockedTrigger:
                              f"be >= 1")
         self._seen = [None, None]
         self._increments = ([], [])
+        tol = self.tolerance * self.period_ns
+        self._slack = [tol, tol]
 
     def _see(self, i: int, stamp: int) -> None:
+        """Take source ``i``'s newest stamp; its slack changes only here."""
         last = self._seen[i]
+        if last is None or stamp == last:
+            self._seen[i] = stamp
+            return
         inc = self._increments[i]
-        if last is not None and stamp > last:
+        if stamp > last:
             inc.append(stamp - last)
             del inc[:-self.interval_window]
-        elif last is not None and stamp < last:
+        else:
             inc.clear()                 # the stream restarted
         self._seen[i] = stamp
+        tol = self.tolerance * self.period_ns
+        self._slack[i] = (min(tol, sorted(inc)[len(inc) // 2] / 2)
+                          if inc else tol)
 
     def slack_ns(self, i: int) -> float:
         """The stamp slack of source ``i`` (0 leader, 1 follower)."""
-        tol = self.tolerance * self.period_ns
-        inc = self._increments[i]
-        if not inc:
-            return tol
-        return min(tol, sorted(inc)[len(inc) // 2] / 2)
+        return self._slack[i]
+
+    def _pair_slack_ns(self) -> float:
+        """How far a pair's stamps may stray from the lock's offset."""
+        return min(self._slack)
 
     def _next_period(self, i: int, stamp: int, used: int) -> bool:
         """Whether ``stamp`` is a state of the period after ``used``'s (or
@@ -148,15 +158,14 @@ class PhaseLockedTrigger:
             # nothing used yet: a pair of the same instant (a deadline
             # step that used held states sets ``used``, so lagging
             # sources lock from there)
-            if abs(leader_stamp - follower_stamp) > \
-                    min(self.slack_ns(0), self.slack_ns(1)):
+            if abs(leader_stamp - follower_stamp) > self._pair_slack_ns():
                 return False
         elif not (self._next_period(0, leader_stamp, ul)
                   and self._next_period(1, follower_stamp, uf)):
             return False
         elif self.pair_offset_ns is not None and \
                 abs(leader_stamp - follower_stamp - self.pair_offset_ns) > \
-                min(self.slack_ns(0), self.slack_ns(1)):
+                self._pair_slack_ns():
             # both are of the next period, but one robot's is a state
             # older (or newer) against the other's than the lock's pair:
             # its state of the instant is still to come
@@ -183,8 +192,7 @@ class PhaseLockedTrigger:
         if leader_stamp is not None and follower_stamp is not None:
             d = leader_stamp - follower_stamp
             ref = self.pair_offset_ns
-            if ref is None or abs(d - ref) > min(self.slack_ns(0),
-                                                 self.slack_ns(1)):
+            if ref is None or abs(d - ref) > self._pair_slack_ns():
                 self.pair_offset_ns = d     # a new lock (or a deadline's)
             else:
                 self.pair_offset_ns = ref + (d - ref) // self.drift_divisor

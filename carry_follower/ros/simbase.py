@@ -29,7 +29,6 @@ The sub-step period comes from the same parameters the core simulator uses
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 
 from rclpy.node import Node
@@ -208,9 +207,9 @@ class GridAligner:
     a loaded start-up (every node starting at once) does not skew it.
     Once a window was within the tolerance, it takes ``confirm_windows``
     windows in a row off the grid by the same offset, more than
-    ``realign_ns``, to re-align: a burst
-    of load makes every firing of a window late, and re-creating the timer
-    then would cost a state and move the phase off the grid."""
+    ``realign_ns``, to re-align: a burst of load makes every firing of a
+    window late, and re-creating the timer then would cost a state and
+    move the phase off the grid."""
 
     period_ns: int
     tolerance_ns: int = 150_000

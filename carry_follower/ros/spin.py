@@ -40,11 +40,10 @@ from ..params import ParameterError
 EXECUTOR_ENV = "CARRY_FOLLOWER_EXECUTOR"
 
 
-def make_executor(context, kind: str | None = None):
-    """The executor ``kind`` ('events' or 'single'; default: the
-    ``CARRY_FOLLOWER_EXECUTOR`` environment variable, else 'events') on
-    ``context``."""
-    kind = kind or os.environ.get(EXECUTOR_ENV) or "events"
+def make_executor(context, default: str = "events"):
+    """The executor the ``CARRY_FOLLOWER_EXECUTOR`` environment variable
+    names, else ``default`` ('events' or 'single'), on ``context``."""
+    kind = os.environ.get(EXECUTOR_ENV) or default
     if kind == "single":
         from rclpy.executors import SingleThreadedExecutor
         return SingleThreadedExecutor(context=context)
@@ -55,8 +54,8 @@ def make_executor(context, kind: str | None = None):
                          f"or 'single'")
 
 
-def _spin(node, kind: str) -> None:
-    ex = make_executor(node.context, kind)
+def _spin(node, default: str) -> None:
+    ex = make_executor(node.context, default)
     stop: list[int] = []
 
     def on_signal(signum, _frame):
@@ -92,7 +91,7 @@ def run_node(factory, name: str, args=None,
     try:
         node = factory()
         _warm_logging()
-        _spin(node, os.environ.get(EXECUTOR_ENV) or executor)
+        _spin(node, executor)
     except startup_errors as exc:
         what = "bad parameter: " if isinstance(exc, ParameterError) else ""
         print(f"{name}: {what}{exc}", file=sys.stderr)
