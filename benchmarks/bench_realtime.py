@@ -13,10 +13,15 @@ prints the summary's timing figures with the load average around each run:
   EventsExecutor for the control loop, recorder/Twist source/watcher at
   nice +10).
 
+``20hz-fifo`` and ``100hz-fifo`` are those with the control loop on
+SCHED_FIFO (``--realtime-priority 50``).  ``--hog N`` runs N busy loops at
+normal priority beside every run (a machine that also does other work).
+
 Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
-        [--configs before,after | 20hz,100hz,100hz-timer]
+        [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer]
+        [--hog N]
 """
 
 from __future__ import annotations
@@ -40,6 +45,10 @@ CONFIGS = {
     # both with the phase-locked trigger
     "20hz": ([], {}),
     "100hz": (["--params-file", "config/100hz.yaml"], {}),
+    # the same with the control loop on SCHED_FIFO
+    "20hz-fifo": (["--realtime-priority", "50"], {}),
+    "100hz-fifo": (["--params-file", "config/100hz.yaml",
+                    "--realtime-priority", "50"], {}),
     # 100 Hz with the free-running timer instead of the phase lock
     "100hz-timer": (["--params-file", "config/100hz.yaml",
                      "--controller-param", "realtime_trigger:=timer"], {}),
@@ -63,6 +72,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--configs", default="before,after")
     ap.add_argument("--scenario", default="straight")
+    ap.add_argument("--hog", type=int, default=0, metavar="N",
+                    help="N busy loops at normal priority during each run")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
     rows = []
@@ -77,12 +88,22 @@ def main(argv=None) -> int:
             k += 1
             out = work / f"{name}_{i}.json"
             l0 = loadavg()
-            res = subprocess.run(
-                [sys.executable, "-m", "carry_follower.tools.run_scenario",
-                 "--mode", "realtime", "--scenario", args.scenario,
-                 "--duration", str(args.duration), "--dmin", "0.45",
-                 "--dmax", "0.55", "--quiet", "--summary-json", str(out),
-                 *extra], env=env, cwd=ROOT, capture_output=True, text=True)
+            hogs = [subprocess.Popen([sys.executable, "-c",
+                                      "while True: pass"])
+                    for _ in range(args.hog)]
+            try:
+                res = subprocess.run(
+                    [sys.executable, "-m",
+                     "carry_follower.tools.run_scenario",
+                     "--mode", "realtime", "--scenario", args.scenario,
+                     "--duration", str(args.duration), "--dmin", "0.45",
+                     "--dmax", "0.55", "--quiet", "--summary-json",
+                     str(out), *extra], env=env, cwd=ROOT,
+                    capture_output=True, text=True)
+            finally:
+                for h in hogs:
+                    h.kill()
+                    h.wait()
             l1 = loadavg()
             if res.returncode != 0 or not out.is_file():
                 print(f"{name} run {i + 1} failed ({res.returncode}):\n"
@@ -94,7 +115,8 @@ def main(argv=None) -> int:
                   file=sys.stderr, flush=True)
     print(f"bench_realtime: run_scenario --mode realtime --scenario "
           f"{args.scenario} --duration {args.duration:g} --dmin 0.45 "
-          f"--dmax 0.55")
+          f"--dmax 0.55" + (f", {args.hog} busy loop(s) beside"
+                            if args.hog else ""))
     w = max(len(k) for k in KEYS)
     print(f"{'':<{w}}  " + "  ".join(f"{n + ' ' + str(i):>12}"
                                      for n, i, *_ in rows))

@@ -37,6 +37,7 @@ from ..ros.cdr import odometry_view
 from ..ros.convert import (Rejected, cmd_to_twist, ns_to_stamp,
                            odometry_to_state, stamp_to_ns, twist_to_cmd)
 from ..ros.params import declare_group, declare_plain, declare_value
+from ..ros.realtime import declare_realtime_priority
 from ..ros.spin import run_node
 
 _LEVEL = {PASS: st.OK, SLOW: st.WARN, STOP: st.ERROR}
@@ -71,6 +72,7 @@ class CarryGuardNode(Node):
             "timer")
         self.frame_id = declare_plain(
             self, "frame_id", "odom", "fixed frame both odometries must use")
+        declare_realtime_priority(self)
         self.input_timeout = declare_plain(
             self, "input_timeout", 0.5,
             "reject TwistStamped commands stamped older than this [s]",

@@ -39,6 +39,7 @@ from ..params import ParameterError
 from ..ros.cdr import OdometryEncoder, odometry_view
 from ..ros.convert import Rejected, odometry_to_state
 from ..ros.params import declare_plain
+from ..ros.realtime import declare_realtime_priority
 from ..ros.spin import run_node
 
 #: Stream -> (input topic, output topic, message type).
@@ -64,6 +65,7 @@ class FaultRelayNode(Node):
         self.lockstep = declare_plain(
             self, "lockstep", False,
             "send times from stamps and ticks, release() per tick")
+        declare_realtime_priority(self)
         if spec is None:
             try:
                 spec = load_faults(path) if path else FaultSpec()

@@ -104,6 +104,7 @@ from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
 from ..ros.params import declare_group_values, declare_plain, read_group
+from ..ros.realtime import declare_realtime_priority
 from ..control.watchdog import CycleWatchdog, PhaseLockedTrigger
 from .follower_sim import DEFAULT_JOINTS
 
@@ -157,6 +158,7 @@ class FollowerControllerNode(LifecycleNode):
         self.lockstep = declare_plain(
             self, "lockstep", False,
             "step on synchronized inputs instead of a timer (simulation)")
+        declare_realtime_priority(self)
         declare_plain(
             self, "lockstep_trigger", "states",
             "with lockstep: 'states' (step when both states of k T_s are "

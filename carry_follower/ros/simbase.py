@@ -38,6 +38,7 @@ from rosgraph_msgs.msg import Clock
 from ..params import ControllerParams, ParameterError, SimParams
 from .convert import stamp_to_ns
 from .params import declare_plain, declare_value
+from .realtime import declare_realtime_priority
 
 #: QoS of the lockstep /clock: every tick must arrive.
 CLOCK_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -78,6 +79,7 @@ class SimNodeBase(Node):
             "(integration stays in sub-steps of controller.ts / "
             "sim.substeps); 0: every sub-step.  Lockstep ignores it "
             "(publish_substeps decides)", lo=0.0)
+        declare_realtime_priority(self)
         self.ts_ns = int(round(ts * 1e9))
         self._published_period: int | None = None
         self.last_ns: int | None = None

@@ -34,6 +34,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 
 from ..params import ParameterError
+from .realtime import apply_realtime_priority
 
 
 #: Environment variable choosing the node processes' executor.
@@ -90,6 +91,7 @@ def run_node(factory, name: str, args=None,
     node = None
     try:
         node = factory()
+        apply_realtime_priority(node)
         _warm_logging()
         _spin(node, executor)
     except startup_errors as exc:

@@ -409,6 +409,11 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     if args.params_file:
         ros_args += ["--params-file", str(Path(args.params_file).resolve())]
     ros_args += ["--params-file", str(params)]
+    rt_args = []
+    if args.realtime_priority:
+        # the control loop: simulators, controller, guard, fault relay
+        rt_args = ["-p", f"realtime_priority:={args.realtime_priority}"]
+        ros_args += rt_args
     if scenario is not None:
         leader_start = scenario.leader_start
         follower_start = scenario.follower_start
@@ -462,7 +467,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             spec_file = work / "faults.yaml"
             spec_file.write_text(yaml.safe_dump(faults.to_mapping()))
             procs.append(NodeProcess("fault_relay", "fault_relay", [
-                "-p", f"faults_file:={spec_file}"], env, log_dir))
+                "-p", f"faults_file:={spec_file}", *rt_args], env, log_dir))
             ctrl_remaps = [a for r in CONTROLLER_REMAPS for a in ("-r", r)]
             plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         procs.append(NodeProcess("follower_sim", "follower_sim",
@@ -659,6 +664,14 @@ def build_parser():
                     help="(realtime) run the recorder, the Twist source and "
                          "this process N nice levels below the simulators "
                          "and the controller (0: all alike)")
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    metavar="P",
+                    help="(realtime) run the simulators, the controller, the "
+                         "carry guard and the fault relay on SCHED_FIFO at "
+                         "priority P (1-99; their realtime_priority "
+                         "parameter); needs CAP_SYS_NICE, else each warns "
+                         "and runs at normal priority (default 0: normal "
+                         "scheduling)")
     ap.add_argument("--startup-timeout", type=float,
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
@@ -704,6 +717,11 @@ def main(argv=None) -> int:
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
         _check_pause(args)
+        if not 0 <= args.realtime_priority <= 99:
+            raise ValueError(f"--realtime-priority {args.realtime_priority}"
+                             f": must be in 0..99")
+        if args.realtime_priority and args.mode != "realtime":
+            raise ValueError("--realtime-priority needs --mode realtime")
         if args.scenario == "teleop":
             if args.mode != "realtime":
                 raise ValueError("--scenario teleop needs --mode realtime")
