@@ -56,7 +56,14 @@ def main(argv=None) -> int:
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=(
         rclpy.signals.SignalHandlerOptions.NO))
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # Ctrl-C and SIGTERM set a flag, turned into KeyboardInterrupt between
+    # spins: raised inside a callback, a signal can be lost.
+    signals: list[int] = []
+
+    def on_signal(signum, _frame):
+        signals.append(signum)
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     node = Node("live_view", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -73,6 +80,8 @@ def main(argv=None) -> int:
         last = time.monotonic()
         while end is None or time.monotonic() < end:
             ex.spin_once(timeout_sec=0.1)
+            if signals:
+                raise KeyboardInterrupt
             if time.monotonic() - last >= 10.0:
                 last = time.monotonic()
                 seen = sum(1 for n in live.counts.values() if n)

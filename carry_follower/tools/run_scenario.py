@@ -438,7 +438,21 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     # Python for each, made it the heaviest process after the recorder.
     ex = make_executor(ctx)
     ex.add_node(node)
-    spin = lambda: ex.spin_once(timeout_sec=0.02)  # noqa: E731
+    # Ctrl-C and SIGTERM set a flag that the spin turns into
+    # KeyboardInterrupt between events: raised inside one of the
+    # EventsExecutor's callbacks, it was lost, and a loaded run drove on.
+    signals: list[int] = []
+
+    def on_signal(signum, _frame):
+        signals.append(signum)
+    old_handlers = {sig: signal.signal(sig, on_signal)
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def spin():
+        ex.spin_once(timeout_sec=0.02)
+        if signals:
+            signals.clear()
+            raise KeyboardInterrupt
     code = 0
     interrupted = False
     extra: dict = {}
@@ -609,6 +623,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
     if args.record:
         print(f"bag written to {args.record}")
     if code == 0 and not args.log_dir:
