@@ -123,3 +123,32 @@ def test_evaluate_and_sweep_refuse_an_unreachable_scheduler(tmp_path):
                        str(_short_csv(tmp_path)), "--scheduler",
                        "tcp://127.0.0.1:1", "--scheduler-timeout", "0",
                        "--out", str(tmp_path)]) == 2
+
+
+def test_the_pool_forks_only_without_other_python_threads():
+    """In a fresh process: fork alone, forkserver beside another Python
+    thread, and the pool's results the same either way."""
+    import subprocess
+    import sys
+    code = """
+import threading
+from carry_follower.analysis.backends import LocalBackend, pool_context
+out = [pool_context().get_start_method()]
+with LocalBackend(2) as lb:
+    out.append(lb.map(abs, [-3, 2, -1]))
+stop = threading.Event()
+t = threading.Thread(target=stop.wait)
+t.start()
+try:
+    out.append(pool_context().get_start_method())
+    with LocalBackend(2) as lb:
+        out.append(lb.map(abs, [-3, 2, -1]))
+finally:
+    stop.set()
+print(out)
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == \
+        "['fork', [3, 2, 1], 'forkserver', [3, 2, 1]]"

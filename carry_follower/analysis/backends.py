@@ -25,6 +25,23 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
+def pool_context():
+    """The start method of the local pool: ``fork`` (cheap: the workers
+    inherit the imported modules) while this process runs no other Python
+    thread, else ``forkserver``: a child forked beside other Python
+    threads inherits their half-done state (one such worker crashed in
+    its garbage collector beside a Dask cluster's threads).  Native
+    threads (BLAS, a middleware) hold no Python state and are left out."""
+    import multiprocessing
+    import threading
+    methods = multiprocessing.get_all_start_methods()
+    if threading.active_count() == 1 and "fork" in methods:
+        return multiprocessing.get_context("fork")
+    if "forkserver" in methods:
+        return multiprocessing.get_context("forkserver")
+    return multiprocessing.get_context("spawn")
+
+
 class LocalBackend:
     """A process pool on this machine (``workers`` = 1: this process)."""
 
@@ -61,7 +78,8 @@ class LocalBackend:
                     progress(len(out), len(jobs), out[-1])
             return out
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             mp_context=pool_context())
         futures = [self._pool.submit(fn, j) for j in jobs]
         return _collect(futures, lambda f: f.result(), progress)
 
