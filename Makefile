@@ -29,11 +29,30 @@ setup: $(STAMP)
 # xdist_group marks are ignored under pytest 9.2 with xdist 3.8: xdist
 # renames items through an attribute pytest 9 no longer reads.)
 TEST_WORKERS ?= auto
+# The wall-clock pass runs beside the parallel one where this machine lets
+# a process take SCHED_FIFO (CAP_SYS_NICE): pytest and every process it
+# starts on SCHED_FIFO priority 10, the parallel pass at nice 19, so the
+# parallel tests only take the CPU the wall-clock ones leave (the tests'
+# ROS domains split 1-80 / 81-100).  Its output is printed when both are
+# done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after the other.
+TEST_SIDE_BY_SIDE ?= auto
 # The wall time printed at the end is the two passes' (set-up excluded).
 test: $(STAMP)
-	@t0=$$(date +%s.%N); \
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock" && \
-	$(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
+	@t0=$$(date +%s.%N); mkdir -p $(OUT); \
+	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -f 10 true 2>/dev/null; then \
+	  echo "make test: the wall-clock tests on SCHED_FIFO beside the parallel pass"; \
+	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -f 10 \
+	    $(PY) -m pytest -n 0 -m wallclock > $(OUT)/test_wallclock.log 2>&1 & wpid=$$!; \
+	  CARRY_FOLLOWER_TEST_DOMAINS=1-80 nice -n 19 \
+	    $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock"; prc=$$?; \
+	  wait $$wpid; wrc=$$?; \
+	  echo "make test: the wall-clock pass ($(OUT)/test_wallclock.log):"; \
+	  cat $(OUT)/test_wallclock.log; \
+	  rc=$$(( prc != 0 || wrc != 0 )); \
+	else \
+	  $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock" && \
+	  $(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
+	fi; \
 	t1=$$(date +%s.%N); \
 	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \
 	exit $$rc
