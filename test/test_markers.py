@@ -114,3 +114,30 @@ def test_message_form():
     again = conv.to_msg(specs, 2_000_000_000)
     assert again.markers[0].points[3] == msg.markers[0].points[3]
     assert conv.delete_all(0).markers[0].action == Marker.DELETEALL
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_cdr_form_is_what_rclpy_sends(seed):
+    """``to_cdr`` against rclpy's serialization of ``to_msg``: the same
+    length and the same message read back (rclpy leaves its alignment
+    padding unset, so the padding bytes alone may differ)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    from carry_follower.ros.markers import MarkerConverter
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    fpred = rng.normal(size=(n, 2)) if seed % 3 else None
+    lpred = rng.normal(size=(n, 2)) if seed % 4 else \
+        np.full((n, 2), np.nan)
+    dist = float(rng.uniform(0.3, 0.7)) if seed % 5 else float("nan")
+    specs = mk.step_markers(rng.normal(size=2), rng.normal(size=2),
+                            (0.45, 0.5, 0.55), dist, fpred, lpred,
+                            segments=int(rng.integers(3, 80)))
+    conv = MarkerConverter("odom" if seed % 2 else "a_longer_frame")
+    stamp = int(rng.integers(0, 2 ** 40))
+    ours = conv.to_cdr(specs, stamp)
+    theirs = serialize_message(conv.to_msg(specs, stamp))
+    assert len(ours) == len(theirs)
+    assert deserialize_message(ours, MarkerArray) == \
+        deserialize_message(theirs, MarkerArray)

@@ -711,7 +711,7 @@ class FollowerControllerNode(LifecycleNode):
         else:
             dist = float(np.hypot(lp[0] - fp[0], lp[1] - fp[1]))
             fpred = lpred = None
-        self.marker_pub.publish(self.marker_conv.to_msg(
+        self.marker_pub.publish(self.marker_conv.to_cdr(
             step_markers(lp, fp, (c.d_min, c.d_des, c.d_max), dist,
                          fpred, lpred), now_ns))
 
