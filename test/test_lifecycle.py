@@ -168,6 +168,10 @@ def test_markers_each_marked_step(ros):
             p.step()
         assert len(got) == 3  # 10 Hz of a 20 Hz loop
         msg = got[-1]
+        if isinstance(msg, bytes):      # published as CDR
+            from rclpy.serialization import deserialize_message
+            from visualization_msgs.msg import MarkerArray
+            msg = deserialize_message(msg, MarkerArray)
         assert {m.ns for m in msg.markers} == set(mk.KINDS)
         assert all(m.header.frame_id == "map" for m in msg.markers)
         c = p.node.core.ctrl
