@@ -76,7 +76,7 @@ evaluate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
-	$(PY) benchmarks/bench_realtime.py --configs 20hz,100hz --duration 60
+	$(PY) benchmarks/bench_realtime.py --configs 20hz,100hz,20hz-fifo,100hz-fifo --duration 60
 
 process-faults: $(STAMP)
 	$(PY) -m carry_follower.tools.process_faults --runs 6 --compare
