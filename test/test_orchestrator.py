@@ -360,7 +360,7 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
                                        "circle", "--record", bag,
                                        "--progress-period", 0.5], ws_env)
     try:
-        read_until(proc, "t=   5.")  # mid-drive in both modes
+        read_until(proc, "t=   2.")  # mid-drive in both modes
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
     finally:

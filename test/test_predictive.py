@@ -268,6 +268,16 @@ def test_disturbance_observer_removes_the_friction_offset():
 
 # -- solvers ------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=None)
+def _drive_torques(cfg: Config, name: str) -> tuple[int, np.ndarray]:
+    """``(solver failures, torques)`` of the core simulator on ``name``;
+    the solver test and the QP-form test share OSQP's condensed run."""
+    tr = simulate(cfg, load_scenario(name))
+    torque = np.asarray(tr.torque)
+    torque.flags.writeable = False
+    return tr.summary()["solver_failures"], torque
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["paper", "predictive"])
 @pytest.mark.parametrize("name", PAPER_SCENARIOS + HARD_SET)
@@ -275,12 +285,16 @@ def test_daqp_and_osqp_give_the_same_torques(name, mode):
     over = paper_faithful_overrides() if mode == "paper" else {}
     torques = {}
     for solver in ("osqp", "daqp"):
+        # (OSQP's form pinned to the one "auto" takes at this horizon,
+        # so the run is the QP-form test's condensed one)
         cfg = load_config(overrides={**over, "controller.solver": solver,
+                                     "controller.constraint_mode": mode,
                                      "controller.d_min": 0.45,
-                                     "controller.d_max": 0.55})
-        tr = simulate(cfg, load_scenario(name))
-        assert tr.summary()["solver_failures"] == 0
-        torques[solver] = np.asarray(tr.torque)
+                                     "controller.d_max": 0.55,
+                                     **({"controller.qp_form": "condensed"}
+                                        if solver == "osqp" else {})})
+        failures, torques[solver] = _drive_torques(cfg, name)
+        assert failures == 0
     assert np.max(np.abs(torques["osqp"] - torques["daqp"])) <= 1e-6
 
 
@@ -365,9 +379,8 @@ def test_sparse_and_condensed_give_the_same_torques(name, mode):
                                      "controller.constraint_mode": mode,
                                      "controller.d_min": band[0],
                                      "controller.d_max": band[1]})
-        tr = simulate(cfg, load_scenario(name))
-        assert tr.summary()["solver_failures"] == 0
-        torques[form] = np.asarray(tr.torque)
+        failures, torques[form] = _drive_torques(cfg, name)
+        assert failures == 0
     assert np.max(np.abs(torques["condensed"] - torques["sparse"])) <= 1e-6
 
 
