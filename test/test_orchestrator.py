@@ -245,7 +245,7 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
     proc = start_tool("replay_bag", [lockstep_bag / "bag", "--topics",
-                                     "/leader/odom", "--rate", 4.0,
+                                     "/leader/odom", "--rate", 8.0,
                                      "--wait-for-subscribers", 30],
                       os.environ.copy())
     try:
@@ -260,8 +260,8 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
         node.destroy_node()
         ex.shutdown()
     assert proc.returncode == 0
-    # 16 s of recording at 4x: at least 4 s of wall time.
-    assert wall >= 4.0
+    # 16 s of recording at 8x: at least 2 s of wall time.
+    assert wall >= 2.0
     # Played once the listener was matched: every message arrives, in
     # order (16 s of odometry at 200 Hz, and the one at t = 0).
     assert len(got) == 3201, len(got)
