@@ -8,8 +8,10 @@ checks them, which is cheap beside building them).
 (XCDR1, little endian, as rmw_fastrtps does) for ``Publisher.publish``:
 building the ~400 ``Point`` objects and converting them took ~1 ms per
 array, more than the controller's QP; the points go out as one numpy
-buffer.  ``test/test_markers.py`` holds it byte for byte against rclpy's
-serialization of :meth:`MarkerConverter.to_msg`.
+buffer.  ``test/test_markers.py`` holds it against rclpy's serialization
+of :meth:`MarkerConverter.to_msg`: the same length, and the same message
+read back (rclpy leaves its alignment padding unset, so only those bytes
+may differ).
 """
 
 from __future__ import annotations

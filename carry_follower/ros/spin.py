@@ -19,7 +19,8 @@ fail in the ``EventsExecutor`` of this rclpy).
 every node (:func:`make_executor`).
 While spinning, SIGINT/SIGTERM set a flag checked between events (an
 exception raised inside an ``EventsExecutor`` callback would leave it
-mid-event).
+mid-event).  A node that declared ``realtime_priority`` gets its process's
+threads on SCHED_FIFO once built (:mod:`carry_follower.ros.realtime`).
 """
 
 from __future__ import annotations
