@@ -31,11 +31,10 @@ setup: $(STAMP)
 TEST_WORKERS ?= auto
 # The wall-clock pass runs beside the parallel one where this machine lets
 # a process take SCHED_FIFO (CAP_SYS_NICE): pytest and every process it
-# starts on SCHED_FIFO priority 10, which runs before any time-shared
-# task, so the parallel tests only take the CPU the wall-clock ones leave
-# (the tests' ROS domains split 1-80 / 81-100).  Its output is printed
-# when both are done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after
-# the other.
+# starts on SCHED_FIFO priority 10, the parallel pass at nice 19, so the
+# parallel tests only take the CPU the wall-clock ones leave (the tests'
+# ROS domains split 1-80 / 81-100).  Its output is printed when both are
+# done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after the other.
 TEST_SIDE_BY_SIDE ?= auto
 # The wall time printed at the end is the two passes' (set-up excluded).
 test: $(STAMP)
@@ -44,7 +43,7 @@ test: $(STAMP)
 	  echo "make test: the wall-clock tests on SCHED_FIFO beside the parallel pass"; \
 	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -f 10 \
 	    $(PY) -m pytest -n 0 -m wallclock > $(OUT)/test_wallclock.log 2>&1 & wpid=$$!; \
-	  CARRY_FOLLOWER_TEST_DOMAINS=1-80 \
+	  CARRY_FOLLOWER_TEST_DOMAINS=1-80 nice -n 19 \
 	    $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock"; prc=$$?; \
 	  wait $$wpid; wrc=$$?; \
 	  echo "make test: the wall-clock pass ($(OUT)/test_wallclock.log):"; \
