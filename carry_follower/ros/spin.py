@@ -56,14 +56,25 @@ def make_executor(context, default: str = "events"):
                          f"or 'single'")
 
 
-def _spin(node, default: str) -> None:
-    ex = make_executor(node.context, default)
-    stop: list[int] = []
+def stop_on_signals() -> tuple[list[int], dict]:
+    """SIGINT and SIGTERM from now on append their number to the returned
+    list instead of raising where they land (raised inside an executor's
+    callback, a ``KeyboardInterrupt`` leaves an ``EventsExecutor``
+    mid-event or is lost); the spinning loop checks the list between
+    spins.  Also returns the handlers replaced, by signal, for a caller
+    that puts them back."""
+    got: list[int] = []
 
     def on_signal(signum, _frame):
-        stop.append(signum)
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+        got.append(signum)
+    old = {sig: signal.signal(sig, on_signal)
+           for sig in (signal.SIGINT, signal.SIGTERM)}
+    return got, old
+
+
+def _spin(node, default: str) -> None:
+    ex = make_executor(node.context, default)
+    stop, _ = stop_on_signals()
     ex.add_node(node)
     try:
         while not stop and rclpy.ok(context=node.context):

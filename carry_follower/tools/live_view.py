@@ -15,7 +15,6 @@ otherwise.  Runs until Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 
@@ -53,17 +52,13 @@ def main(argv=None) -> int:
     from rclpy.node import Node
 
     from ..ros.live import LiveView
+    from ..ros.spin import stop_on_signals
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=(
         rclpy.signals.SignalHandlerOptions.NO))
     # Ctrl-C and SIGTERM set a flag, turned into KeyboardInterrupt between
     # spins: raised inside a callback, a signal can be lost.
-    signals: list[int] = []
-
-    def on_signal(signum, _frame):
-        signals.append(signum)
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    signals, _ = stop_on_signals()
     node = Node("live_view", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)

@@ -367,7 +367,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
 
     from ..control.status import ENGAGED, READINESS
     from ..ros.lifecycle import LifecycleClient, LifecycleError
-    from ..ros.spin import make_executor
+    from ..ros.spin import make_executor, stop_on_signals
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
                                  set_parameters_of, stop_all, wait_until,
@@ -441,12 +441,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     # Ctrl-C and SIGTERM set a flag that the spin turns into
     # KeyboardInterrupt between events: raised inside one of the
     # EventsExecutor's callbacks, it was lost, and a loaded run drove on.
-    signals: list[int] = []
-
-    def on_signal(signum, _frame):
-        signals.append(signum)
-    old_handlers = {sig: signal.signal(sig, on_signal)
-                    for sig in (signal.SIGINT, signal.SIGTERM)}
+    signals, old_handlers = stop_on_signals()
 
     def spin():
         ex.spin_once(timeout_sec=0.02)
@@ -733,9 +728,10 @@ def main(argv=None) -> int:
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
         _check_pause(args)
-        if not 0 <= args.realtime_priority <= 99:
+        from ..ros.realtime import PRIORITY_MAX
+        if not 0 <= args.realtime_priority <= PRIORITY_MAX:
             raise ValueError(f"--realtime-priority {args.realtime_priority}"
-                             f": must be in 0..99")
+                             f": must be in 0..{PRIORITY_MAX}")
         if args.realtime_priority and args.mode != "realtime":
             raise ValueError("--realtime-priority needs --mode realtime")
         if args.scenario == "teleop":
