@@ -43,6 +43,37 @@ def _cdr_string(text: str) -> bytes:
     return _U32.pack(len(raw)) + raw
 
 
+class CdrWriter:
+    """A message's CDR bytes built part by part, each aligned as CDR wants
+    it (offsets counted from after the encapsulation header), for messages
+    whose layout varies from one to the next (``MarkerArray``)."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = [_ENCAP_LE]
+        self.n = 0
+
+    def put(self, data: bytes, align: int = 1) -> None:
+        pad = _pad(self.n, align)
+        if pad:
+            self.parts.append(bytes(pad))
+            self.n += pad
+        self.parts.append(data)
+        self.n += len(data)
+
+    def string(self, text: str) -> None:
+        self.put(_cdr_string(text), 4)
+
+    def count(self, n: int) -> None:
+        """A sequence's length."""
+        self.put(_U32.pack(n), 4)
+
+    def stamp(self, sec: int, nsec: int) -> None:
+        self.put(_STAMP.pack(sec, nsec), 4)
+
+    def bytes(self) -> bytes:
+        return b"".join(self.parts)
+
+
 class OdometryEncoder:
     """``nav_msgs/msg/Odometry`` bytes for fixed frame names."""
 

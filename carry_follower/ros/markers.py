@@ -25,46 +25,15 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..io.markers import MarkerSpec
+from .cdr import CdrWriter
 from .convert import ns_to_stamp
 
 _KIND = {"line_strip": Marker.LINE_STRIP, "text": Marker.TEXT_VIEW_FACING}
 
-_ENCAP_LE = b"\x00\x01\x00\x00"
-_U32 = struct.Struct("<I")
-_STAMP = struct.Struct("<iI")
 _IDS = struct.Struct("<iii")
 _POSE_SCALE = struct.Struct("<10d")
 #: color (4 float32), lifetime (0 s, 0 ns), frame_locked (false)
 _COLOR_LIFE = struct.Struct("<4f2i?")
-
-
-class _Cdr:
-    """CDR body with alignment counted from after the encapsulation."""
-
-    def __init__(self) -> None:
-        self.parts: list[bytes] = [_ENCAP_LE]
-        self.n = 0
-
-    def put(self, data: bytes, align: int = 1) -> None:
-        pad = (-self.n) % align
-        if pad:
-            self.parts.append(bytes(pad))
-            self.n += pad
-        self.parts.append(data)
-        self.n += len(data)
-
-    def string(self, text: str) -> None:
-        raw = text.encode("utf-8") + b"\x00"
-        self.put(_U32.pack(len(raw)) + raw, 4)
-
-    def count(self, n: int) -> None:
-        self.put(_U32.pack(n), 4)
-
-    def stamp(self, sec: int, nsec: int) -> None:
-        self.put(_STAMP.pack(sec, nsec), 4)
-
-    def bytes(self) -> bytes:
-        return b"".join(self.parts)
 
 
 class MarkerConverter:
@@ -108,7 +77,7 @@ class MarkerConverter:
             m.points = self._point_list(spec.points)
         return m
 
-    def _marker_cdr(self, w: _Cdr, spec: MarkerSpec, sec: int,
+    def _marker_cdr(self, w: CdrWriter, spec: MarkerSpec, sec: int,
                     nsec: int) -> None:
         w.stamp(sec, nsec)
         w.string(self.frame_id)
@@ -153,7 +122,7 @@ class MarkerConverter:
     def to_cdr(self, specs, stamp_ns: int) -> bytes:
         """:meth:`to_msg` as the CDR bytes rmw_fastrtps would send."""
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        w = _Cdr()
+        w = CdrWriter()
         w.count(len(specs))
         for spec in specs:
             self._marker_cdr(w, spec, sec, nsec)
