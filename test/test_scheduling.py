@@ -17,7 +17,11 @@ import pytest
 from carry_follower.params import ParameterError
 from carry_follower.ros.realtime import set_fifo_priority
 
+from test_orchestrator import read_until
+
 ROOT = Path(__file__).resolve().parents[1]
+#: runs a command without CAP_SYS_NICE (root included)
+NO_SYS_NICE = ("setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice")
 
 #: Runs in a child (the test process itself stays time-shared): a thread
 #: before, the priority, a thread after; prints every thread's policy and
@@ -56,8 +60,7 @@ def test_every_thread_and_every_later_one_on_fifo():
 
 
 def test_refused_without_cap_sys_nice():
-    got = _child(17, prefix=("setpriv", "--inh-caps=-sys_nice",
-                             "--bounding-set=-sys_nice"))
+    got = _child(17, prefix=NO_SYS_NICE)
     assert got == {"refused": "Operation not permitted"}
 
 
@@ -94,55 +97,27 @@ def _policies(pid: int) -> set:
     return out
 
 
-def _start_sim(extra, domain_env):
-    return subprocess.Popen(
-        [sys.executable, "-m", "carry_follower.nodes.leader_sim",
-         "--ros-args", *extra], env=domain_env, cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _wait_for_line(proc, text, timeout=30.0) -> str:
-    seen = []
-    deadline = time.monotonic() + timeout
-    os.set_blocking(proc.stdout.fileno(), False)
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if line:
-            seen.append(line)
-            if text in line:
-                return "".join(seen)
-        elif proc.poll() is not None:
-            break
-        else:
-            time.sleep(0.02)
-    raise AssertionError(f"no {text!r} in:\n{''.join(seen)}")
-
-
 @pytest.mark.ros
 @pytest.mark.parametrize("refused", [False, True])
 def test_node_process_runs_its_threads_on_fifo_or_says_it_cannot(
         domain_id, refused):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
                PYTHONUNBUFFERED="1")
-    cmd = ["-p", "realtime_priority:=23"]
-    if refused:
-        proc = subprocess.Popen(
-            ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice",
-             sys.executable, "-m", "carry_follower.nodes.leader_sim",
-             "--ros-args", *cmd], env=env, cwd=ROOT, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True)
-    else:
-        proc = _start_sim(cmd, env)
+    prefix = NO_SYS_NICE if refused else ()
+    proc = subprocess.Popen(
+        [*prefix, sys.executable, "-m", "carry_follower.nodes.leader_sim",
+         "--ros-args", "-p", "realtime_priority:=23"], env=env, cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         if refused:
-            out = _wait_for_line(proc, "SCHED_FIFO refused")
+            out = read_until(proc, "SCHED_FIFO refused", timeout=30.0)
             assert "running at normal priority" in out
             # and it runs on, time-shared
             time.sleep(0.3)
             assert proc.poll() is None
             assert _policies(proc.pid) == {(os.SCHED_OTHER, 0)}
         else:
-            out = _wait_for_line(proc, "SCHED_FIFO priority 23 on")
+            read_until(proc, "SCHED_FIFO priority 23 on", timeout=30.0)
             pol = _policies(proc.pid)
             assert pol == {(os.SCHED_FIFO, 23)}, pol
             assert len(os.listdir(f"/proc/{proc.pid}/task")) > 1
