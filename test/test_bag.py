@@ -8,6 +8,7 @@ CDR with its own deserializer.
 from __future__ import annotations
 
 import array
+import math
 import dataclasses
 import os
 import shutil
@@ -654,3 +655,59 @@ def test_fast_message_path_writes_the_library_s_bytes(tmp_path, monkeypatch,
     # same bag name in both (the metadata names the file)
     assert write(tmp_path / "fast" / "bag", True) \
         == write(tmp_path / "slow" / "bag", False)
+
+
+def _odometry(i: int):
+    from nav_msgs.msg import Odometry
+    m = Odometry()
+    m.header.frame_id, m.child_frame_id = "odom", "base_link"
+    m.header.stamp.sec, m.header.stamp.nanosec = i // 10, (i % 10) * 10**8
+    m.pose.pose.position.x, m.pose.pose.position.y = 0.1 * i, -0.02 * i
+    m.pose.pose.orientation.z = math.sin(0.01 * i)
+    m.pose.pose.orientation.w = math.cos(0.01 * i)
+    m.twist.twist.linear.x, m.twist.twist.angular.z = 0.3, -0.1 * i
+    return m
+
+
+def test_load_run_reads_the_odometry_as_its_messages_say(tmp_path):
+    """analyze_bag's loader decodes the odometry from its CDR bytes: the
+    same states as odometry_to_state on the deserialized messages, and the
+    same rejections (a zero quaternion, NaN) skipped."""
+    from rclpy.serialization import serialize_message
+    from carry_follower.ros.convert import Rejected, odometry_to_state
+    from carry_follower.analysis.rundata import RunData
+    from carry_follower.tools.analyze_bag import load_run
+    path = tmp_path / "o.mcap"
+    msgs = {"/leader/odom": [_odometry(i) for i in range(30)],
+            "/follower/odom": [_odometry(i) for i in range(30)]}
+    msgs["/follower/odom"][7].pose.pose.orientation.z = 0.0
+    msgs["/follower/odom"][7].pose.pose.orientation.w = 0.0
+    msgs["/leader/odom"][9].pose.pose.position.x = math.nan
+    with BagWriter(path) as w:
+        for topic, seq in msgs.items():
+            w.add_topic(topic, "nav_msgs/msg/Odometry")
+            for i, m in enumerate(seq):
+                w.write(topic, serialize_message(m), i * 10**8)
+    got, want = load_run(path), RunData()
+    for who in ("leader", "follower"):
+        for m in msgs[f"/{who}/odom"]:
+            try:
+                want.add_odom(who, *odometry_to_state(m))
+            except Rejected:
+                pass
+    assert len(want.leader) == len(want.follower) == 29
+    assert got.leader == want.leader and got.follower == want.follower
+
+
+def test_load_run_refuses_odometry_topics_of_another_type(tmp_path):
+    from geometry_msgs.msg import Twist
+    from rclpy.serialization import serialize_message
+    from carry_follower.tools.analyze_bag import load_run
+    path = tmp_path / "t.mcap"
+    with BagWriter(path) as w:
+        w.add_topic("/leader/odom", "geometry_msgs/msg/Twist")
+        w.add_topic("/follower/odom", "nav_msgs/msg/Odometry")
+        w.write("/leader/odom", serialize_message(Twist()), 1)
+        w.write("/follower/odom", serialize_message(_odometry(1)), 1)
+    with pytest.raises(BagError, match="/leader/odom.*expected nav_msgs/msg/Odometry"):
+        load_run(path)

@@ -23,6 +23,7 @@ This module does not import rclpy; :func:`deserialize` imports it lazily.
 from __future__ import annotations
 
 import atexit
+import functools
 import heapq
 import importlib
 import importlib.util
@@ -954,8 +955,17 @@ def _split_index(path: Path) -> tuple[int, str]:
 # --------------------------------------------------------------------------
 
 def get_message_class(type_name: str) -> type:
-    """The Python message class of ``pkg/msg/Type``."""
-    type_name = normalize_type_name(type_name)
+    """The Python message class of ``pkg/msg/Type``.
+
+    Looked up once per type name: without ``rosidl_runtime_py`` (the PyPI
+    ROS wheels lack it) every failed import of it searched the whole
+    ``sys.path`` again, about 0.25 ms, which was most of the cost of
+    :func:`deserialize` on a bag's messages."""
+    return _message_class(normalize_type_name(type_name))
+
+
+@functools.lru_cache(maxsize=None)
+def _message_class(type_name: str) -> type:
     try:
         from rosidl_runtime_py.utilities import get_message
     except ImportError:

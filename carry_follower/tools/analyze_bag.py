@@ -15,11 +15,12 @@ import sys
 from pathlib import Path
 
 from ..analysis.rundata import RunData
-from ..io.bag import BagError, BagReader, deserialize
+from ..io.bag import BagError, BagReader, deserialize, normalize_type_name
 from ..analysis.metrics import TIMING_KEYS
 from ..simulation.sim import print_summary
 
 WANTED = ("/leader/odom", "/follower/odom", "/follower_controller/status")
+ODOMETRY = "nav_msgs/msg/Odometry"
 COMPARE_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
                 "d_rms_error", "steps", "solver_failures", "slack_max",
                 "step_time_median_us")
@@ -27,22 +28,29 @@ COMPARE_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
 
 def load_run(path, reader: BagReader | None = None) -> RunData:
     """A :class:`RunData` from a bag (bare .mcap or rosbag2 directory)."""
-    from ..ros.convert import Rejected, odometry_to_state
+    from ..ros.cdr import odometry_state
+    from ..ros.convert import Rejected
     reader = BagReader(path) if reader is None else reader
     topics = reader.topics()
     missing = [t for t in WANTED[:2] if t not in topics]
     if missing:
         raise BagError(f"{path}: no {', '.join(missing)} recorded "
                        f"(topics: {sorted(topics)})")
+    wrong = {t: topics[t] for t in WANTED[:2]
+             if normalize_type_name(topics[t]) != ODOMETRY}
+    if wrong:
+        raise BagError(f"{path}: {wrong}: expected {ODOMETRY}")
     data = RunData()
     for topic, type_name, _, cdr in reader.messages(WANTED):
-        msg = deserialize(type_name, cdr)
         if topic == "/follower_controller/status":
+            msg = deserialize(type_name, cdr)
             label = msg.layout.dim[0].label if msg.layout.dim else ""
             data.add_status(label, msg.data)
             continue
         try:
-            stamp, pose, twist = odometry_to_state(msg)
+            # straight from the CDR bytes: the checks and the result of
+            # odometry_to_state on the message, without its objects
+            stamp, pose, twist = odometry_state(cdr)
         except Rejected:
             continue
         data.add_odom("leader" if topic == "/leader/odom" else "follower",
