@@ -144,3 +144,36 @@ def test_run_scenario_refuses_a_bad_priority():
                              cwd=ROOT)
         assert res.returncode == 2, res.stderr
         assert msg in res.stderr
+
+
+# -- numpy's BLAS threads in the node processes ---------------------------------
+
+#: Prints the node module's OPENBLAS_NUM_THREADS and the thread count of
+#: numpy's OpenBLAS (the library numpy's wheel bundles), or None where
+#: numpy is built on another BLAS.
+_BLAS_CHILD = """
+import ctypes, glob, json, os
+import carry_follower.nodes.{node}
+import numpy
+libs = glob.glob(os.path.join(os.path.dirname(numpy.__file__), "..",
+                              "numpy.libs", "libscipy_openblas*"))
+n = ctypes.CDLL(libs[0]).scipy_openblas_get_num_threads64_() if libs else None
+print(json.dumps([os.environ.get("OPENBLAS_NUM_THREADS"), n]))
+"""
+
+
+@pytest.mark.parametrize("node, preset, expected", [
+    ("leader_sim", None, "1"), ("follower_controller", None, "1"),
+    ("follower_sim", "2", "2")])
+def test_node_processes_keep_numpy_on_one_blas_thread(node, preset, expected):
+    """Every node module limits OpenBLAS to one thread before numpy loads,
+    unless the environment already chose a number."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    res = subprocess.run([sys.executable, "-c", _BLAS_CHILD.format(node=node)],
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    var, threads = json.loads(res.stdout)
+    assert var == expected
+    assert threads in (None, int(expected))
