@@ -375,3 +375,39 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
                if t == "/follower/wheel_torques"]
     assert len(torques) > 10 and any(abs(x) > 0 for x in torques[-2])
     assert torques[-1] == [0.0, 0.0]
+
+
+class _Child:
+    """What stop_all needs of a node process, around any command."""
+
+    def __init__(self, name, code, tmp_path):
+        self.name = name
+        self._log = open(tmp_path / f"{name}.log", "wb")
+        self.proc = subprocess.Popen([sys.executable, "-c", code],
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+
+    @property
+    def alive(self):
+        return self.proc.poll() is None
+
+
+def test_stop_all_names_the_nodes_that_outlive_their_signal(tmp_path, capfd):
+    from carry_follower.ros.processes import stop_all
+    ready = tmp_path / "ready"
+    stubborn = ("import pathlib, signal, time\n"
+                "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                f"pathlib.Path({str(ready)!r}).touch()\n"
+                "time.sleep(60)\n")
+    polite = "import time\ntime.sleep(60)\n"
+    kids = [_Child("polite", polite, tmp_path),
+            _Child("stubborn", stubborn, tmp_path)]
+    deadline = time.monotonic() + 30
+    while not ready.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    stop_all(kids, timeout=1.0)
+    err = capfd.readouterr().err
+    assert kids[0].proc.returncode != 0 and kids[1].proc.returncode == \
+        -signal.SIGTERM
+    assert "warning: stubborn still running 1 s after SIGINT: sending " \
+           "SIGTERM" in err
+    assert "polite" not in err and "SIGKILL" not in err

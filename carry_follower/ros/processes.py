@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -201,10 +202,18 @@ def stop_all(procs, timeout: float = 5.0) -> None:
     ``timeout``.  (One after the other, each node's clean shutdown, some
     0.3 s, added up: 1.8 s for a realtime run's five nodes.)"""
     procs = list(reversed(list(procs)))
+    previous = None
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
         running = [p for p in procs if p.alive]
         if not running:
             break
+        if previous is not None:
+            # A node that outlives its clean shutdown is a fault to see,
+            # not to hide behind the harder signal.
+            print(f"warning: {', '.join(p.name for p in running)} still "
+                  f"running {timeout:g} s after {previous.name}: sending "
+                  f"{sig.name}", file=sys.stderr)
+        previous = sig
         for p in running:
             try:
                 p.proc.send_signal(sig)
