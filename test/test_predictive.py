@@ -30,6 +30,15 @@ WIDE, TIGHT = (0.4, 0.6), (0.45, 0.55)
 
 
 @functools.lru_cache(maxsize=None)
+def _simulated(cfg: Config, name: str, plant=None):
+    """The core simulator's run of ``cfg`` on scenario ``name``, once per
+    module for every test that drives the same configuration (the band
+    tests' default runs are the solver test's DAQP runs)."""
+    sc = random_drive(int(name[7:])) if name.startswith("random_") \
+        else load_scenario(name)
+    return simulate(cfg, sc, plant=plant)
+
+
 def run(name: str, band, plant_key=None, factor=1.0, **over):
     cfg = load_config(overrides={"controller.d_min": band[0],
                                  "controller.d_max": band[1],
@@ -39,9 +48,7 @@ def run(name: str, band, plant_key=None, factor=1.0, **over):
     if plant_key is not None:
         plant = cfg.robot.replace(
             **{plant_key: getattr(cfg.robot, plant_key) * factor})
-    sc = random_drive(int(name[7:])) if name.startswith("random_") \
-        else load_scenario(name)
-    return simulate(cfg, sc, plant=plant)
+    return _simulated(cfg, name, plant)
 
 
 # -- the linearized prediction ------------------------------------------------
@@ -271,8 +278,9 @@ def test_disturbance_observer_removes_the_friction_offset():
 @functools.lru_cache(maxsize=None)
 def _drive_torques(cfg: Config, name: str) -> tuple[int, np.ndarray]:
     """``(solver failures, torques)`` of the core simulator on ``name``;
-    the solver test and the QP-form test share OSQP's condensed run."""
-    tr = simulate(cfg, load_scenario(name))
+    the solver test and the QP-form test share OSQP's condensed run, the
+    solver test and the band test the default (DAQP) one."""
+    tr = _simulated(cfg, name)
     torque = np.asarray(tr.torque)
     torque.flags.writeable = False
     return tr.summary()["solver_failures"], torque
