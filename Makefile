@@ -8,6 +8,16 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.carry_follower-setup
 OUT    ?= out
 
+# Every Python process of a target (pytest workers, node processes, command
+# lines) compiles this package's modules once and then reuses the bytecode,
+# kept in .venv/pycache, out of the source tree: also where
+# PYTHONDONTWRITEBYTECODE is set to keep trees clean (it is on some
+# machines; without bytecode each process compiled every module it
+# imported again, and pytest its rewritten test modules: 3 s of CPU per
+# collection).
+export PYTHONPYCACHEPREFIX ?= $(abspath $(VENV))/pycache
+unexport PYTHONDONTWRITEBYTECODE
+
 .PHONY: setup test demo reproduce evaluate falsify bench robustness process-faults two-hosts clean
 .DEFAULT_GOAL := demo
 
@@ -37,6 +47,9 @@ TEST_WORKERS ?= auto
 # done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after the other.
 TEST_SIDE_BY_SIDE ?= auto
 # The wall time printed at the end is the two passes' (set-up excluded).
+# numpy's OpenBLAS on one thread, as in the node processes
+# (carry_follower/nodes/__init__.py): the workers already fill the cores.
+test: export OPENBLAS_NUM_THREADS ?= 1
 test: $(STAMP)
 	@t0=$$(date +%s.%N); mkdir -p $(OUT); \
 	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -f 10 true 2>/dev/null; then \
