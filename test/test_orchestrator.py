@@ -87,15 +87,27 @@ def rosbags_messages(bag):
 
 # -- both modes on the paper's scenarios ---------------------------------------
 
+#: The recorded run below is this one (the default band): its summary
+#: serves both.
+RECORDED = ("straight", 0.4, 0.6)
+
+
 @pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
-def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id,
+def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id, request,
                                                 scenario, dmin, dmax):
-    out = tmp_path / "s.json"
-    res = run_tool("run_scenario", ["--mode", "lockstep", "--scenario",
-                                    scenario, "--dmin", dmin, "--dmax", dmax,
-                                    "--summary-json", out, "--quiet"])
-    assert res.returncode == 0, res.stderr
-    s = json.loads(out.read_text())
+    if (scenario, dmin, dmax) == RECORDED:
+        s = json.loads((request.getfixturevalue("lockstep_bag")
+                        / "run.json").read_text())
+        assert s["scenario"] == scenario and s["band"] == [dmin, dmax]
+    else:
+        out = tmp_path / "s.json"
+        res = run_tool("run_scenario", ["--mode", "lockstep", "--scenario",
+                                        scenario, "--dmin", dmin, "--dmax",
+                                        dmax, "--summary-json", out,
+                                        "--quiet"])
+        assert res.returncode == 0, res.stderr
+        s = json.loads(out.read_text())
+    assert s["mode"] == "lockstep"
     assert s["violations"] == 0 and s["solver_failures"] == 0
     assert dmin <= s["d_min"] and s["d_max"] <= dmax
     # Lockstep equals the core simulator on every metric.
@@ -209,9 +221,11 @@ def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     other = tmp_path / "baseline.mcap"
     env = os.environ.copy()
     env["ROS_DOMAIN_ID"] = str(next_domain_id())
+    # (a second run to set beside the first: 8 s of it compare as well)
     res = run_tool("run_scenario", ["--scenario", "straight", "--baseline",
                                     "--dmin", 0.45, "--dmax", 0.55,
-                                    "--record", other, "--quiet"], env=env)
+                                    "--duration", 8, "--record", other,
+                                    "--quiet"], env=env)
     assert res.returncode == 0, res.stderr
     res = run_tool("analyze_bag", [lockstep_bag / "bag", other, "--plots",
                                    tmp_path / "cmp"])
@@ -341,7 +355,7 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
                       ws_env)
     try:
         read_until(proc, "driving the leader")
-        time.sleep(2.0)
+        time.sleep(0.5)  # 100 of the follower's odometry messages
         os.kill(_pid_of_node("follower_sim", proc.pid), signal.SIGKILL)
         rest, _ = proc.communicate(timeout=60)
     finally:
@@ -393,21 +407,24 @@ class _Child:
 
 def test_stop_all_names_the_nodes_that_outlive_their_signal(tmp_path, capfd):
     from carry_follower.ros.processes import stop_all
-    ready = tmp_path / "ready"
-    stubborn = ("import pathlib, signal, time\n"
-                "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
-                f"pathlib.Path({str(ready)!r}).touch()\n"
-                "time.sleep(60)\n")
-    polite = "import time\ntime.sleep(60)\n"
-    kids = [_Child("polite", polite, tmp_path),
-            _Child("stubborn", stubborn, tmp_path)]
-    deadline = time.monotonic() + 30
-    while not ready.exists() and time.monotonic() < deadline:
+    code = ("import pathlib, signal, time\n"
+            "{ignore}"
+            "pathlib.Path({ready!r}).touch()\n"
+            "time.sleep(60)\n")
+    ready = [tmp_path / "polite.ready", tmp_path / "stubborn.ready"]
+    kids = [_Child("polite", code.format(ignore="", ready=str(ready[0])),
+                   tmp_path),
+            _Child("stubborn", code.format(
+                ignore="signal.signal(signal.SIGINT, signal.SIG_IGN)\n",
+                ready=str(ready[1])), tmp_path)]
+    deadline = time.monotonic() + 60
+    while not all(r.exists() for r in ready) \
+            and time.monotonic() < deadline:
         time.sleep(0.02)
-    stop_all(kids, timeout=1.0)
+    stop_all(kids, timeout=2.0)
     err = capfd.readouterr().err
     assert kids[0].proc.returncode != 0 and kids[1].proc.returncode == \
         -signal.SIGTERM
-    assert "warning: stubborn still running 1 s after SIGINT: sending " \
+    assert "warning: stubborn still running 2 s after SIGINT: sending " \
            "SIGTERM" in err
     assert "polite" not in err and "SIGKILL" not in err
