@@ -181,3 +181,21 @@ def test_cli_bad_csv_exits_2(tmp_path):
     p = _cli("--leader-twist", str(csv), "--quiet")
     assert p.returncode == 2
     assert "broken.csv" in p.stderr
+
+
+def test_command_lines_that_run_no_qp_load_no_qp_solver():
+    """run_scenario (its realtime mode drives node processes) and
+    analyze_bag share this module's options and summaries; importing them
+    loads neither the controller nor OSQP and scipy (0.2 s of CPU per
+    process), which simulate() imports when it runs."""
+    code = ("import sys, carry_follower.tools.run_scenario, "
+            "carry_follower.tools.analyze_bag; "
+            "bad = [m for m in ('osqp', 'scipy', 'daqp', "
+            "'carry_follower.control.controller') if m in sys.modules]; "
+            "assert not bad, bad; "
+            "from carry_follower.simulation.sim import simulate; "
+            "from carry_follower.params import load_config; "
+            "from carry_follower.simulation.scenarios import load_scenario; "
+            "simulate(load_config(), load_scenario('straight'), duration=0.2); "
+            "assert 'carry_follower.control.controller' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -19,10 +19,10 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..control.controller import FollowerController, StepResult
 from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
                      FaultSpec, State, input_overrides, load_faults)
 from ..control.geometry import odometry_roundtrip
@@ -35,6 +35,9 @@ from ..params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
                       load_config, read_params_file)
 from .scenarios import Scenario, csv_scenario, load_scenario, random_drive
 from ..control import status as st
+
+if TYPE_CHECKING:
+    from ..control.controller import StepResult
 
 
 #: ``follower_sim``'s default ``torque_timeout`` [s]: then zero torque.
@@ -261,6 +264,10 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         return _simulate_faults(cfg, scenario, duration, plant, progress,
                                 faults, guard, controller_dies_at,
                                 intent_delay_s)
+    # (the controller, and the QP solvers under it, only when a run needs
+    # them: the command lines that share this module's options and
+    # summaries, run_scenario and analyze_bag, start without them)
+    from ..control.controller import FollowerController
     intent = cfg.controller.leader_intent
     gd = guard_from_config(cfg) if guard else None
     ctrl = FollowerController.from_config(cfg)
@@ -300,6 +307,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels; the controller steps at every
     control instant on what was delivered by then."""
+    from ..control.controller import FollowerController
     ctrl = FollowerController.from_config(cfg)
     cond = InputConditioner.from_config(cfg)
     chans = FaultChannels(faults)
