@@ -412,8 +412,12 @@ def test_stop_all_names_the_nodes_that_outlive_their_signal(tmp_path, capfd):
             "pathlib.Path({ready!r}).touch()\n"
             "time.sleep(60)\n")
     ready = [tmp_path / "polite.ready", tmp_path / "stubborn.ready"]
-    kids = [_Child("polite", code.format(ignore="", ready=str(ready[0])),
-                   tmp_path),
+    # (SIGINT set explicitly: a child inherits an ignored SIGINT, and an
+    # xdist worker ignores it)
+    kids = [_Child("polite", code.format(
+                ignore="signal.signal(signal.SIGINT, "
+                       "signal.default_int_handler)\n",
+                ready=str(ready[0])), tmp_path),
             _Child("stubborn", code.format(
                 ignore="signal.signal(signal.SIGINT, signal.SIG_IGN)\n",
                 ready=str(ready[1])), tmp_path)]
