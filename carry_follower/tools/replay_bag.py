@@ -20,6 +20,13 @@ from ..io.bag import BagError, BagReader, get_message_class
 from ..ros.processes import wait_until
 
 
+#: Publisher history depth: how far (messages per topic) a subscriber may
+#: fall behind before a reliable publisher drops what it has not yet
+#: acknowledged (with 100, a starved listener lost 550 of 3201 odometry
+#: messages replayed at 8x on a loaded machine).
+PUBLISH_DEPTH = 1000
+
+
 def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
            loop: bool = False, spin=None, should_stop=lambda: False,
            wait_for_subscribers: float = 0.0) -> int:
@@ -33,7 +40,8 @@ def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
     if unknown:
         raise BagError(f"topics not in the bag: {unknown}; it has "
                        f"{sorted(available)}")
-    pubs = {t: node.create_publisher(get_message_class(available[t]), t, 100)
+    pubs = {t: node.create_publisher(get_message_class(available[t]), t,
+                                     PUBLISH_DEPTH)
             for t in chosen}
     if wait_for_subscribers > 0:
         matched = wait_until(
