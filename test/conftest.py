@@ -96,3 +96,38 @@ def pytest_collection_modifyitems(config, items):
             continue
         if fixtures & {"ws_env", "workspace"} or module in WALLCLOCK_MODULES:
             item.add_marker(pytest.mark.wallclock)
+
+
+# -- where the suite's CPU goes ---------------------------------------------------
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--cpu-profile", metavar="PREFIX", default=None,
+        help="append one JSON line per test to PREFIX.<pid>.jsonl: its "
+             "CPU time in this process and in the child processes it "
+             "reaped (node processes, command lines), and its wall time; "
+             "summarize with benchmarks/suite_cpu.py")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    prefix = item.config.getoption("cpu_profile")
+    if not prefix:
+        yield
+        return
+    import json
+    import resource
+
+    def cpu():
+        s = resource.getrusage(resource.RUSAGE_SELF)
+        c = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return (s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime)
+
+    (s0, c0), t0 = cpu(), time.monotonic()
+    yield
+    (s1, c1), t1 = cpu(), time.monotonic()
+    os.makedirs(os.path.dirname(os.path.abspath(prefix)), exist_ok=True)
+    with open(f"{prefix}.{os.getpid()}.jsonl", "a") as fh:
+        fh.write(json.dumps({"test": item.nodeid, "self_s": s1 - s0,
+                             "children_s": c1 - c0, "wall_s": t1 - t0})
+                 + "\n")
