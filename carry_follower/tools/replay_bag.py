@@ -21,9 +21,10 @@ from ..ros.processes import wait_until
 
 
 #: Publisher history depth: how far (messages per topic) a subscriber may
-#: fall behind before a reliable publisher drops what it has not yet
-#: acknowledged (with 100, a starved listener lost 550 of 3201 odometry
-#: messages replayed at 8x on a loaded machine).
+#: fall behind before a KEEP_LAST publisher overwrites samples it has not
+#: yet delivered.  (With 100, a starved listener once received 2651 of 3201
+#: odometry messages replayed at 8x in a loaded test run: most likely
+#: this, not reproduced since.)
 PUBLISH_DEPTH = 1000
 
 
