@@ -266,3 +266,46 @@ def test_sparse_form_needs_osqp():
         _qp(form="sparse", solver="daqp")
     with pytest.raises(ValueError, match="form"):
         _qp(form="banded")
+
+
+# ------------------------------------------------- DAQP's dense problem
+
+@pytest.mark.parametrize("h, points", [(1, 0), (3, 1), (10, 2), (17, 3)])
+def test_daqp_problem_is_osqp_problem_entry_for_entry(h, points):
+    """DAQP's problem is built dense, without OSQP or scipy: its Hessian
+    is OSQP's upper triangle of P mirrored, its general rows OSQP's rows
+    other than the torque box and S >= 0 (the position rows' G entries at
+    the set-up placeholder 1.0), its bounds those of OSQP's vectors."""
+    steps = None if points == 0 else np.repeat(np.arange(h), points)
+    o = _qp(h=h, pos_row_steps=steps)
+    d = _qp(h=h, pos_row_steps=steps, solver="daqp")
+    p_up = o._p.toarray()
+    assert np.array_equal(d._d_h, p_up + np.triu(p_up, 1).T)
+    assert np.array_equal(d._d_a, o._a[d._d_gen].toarray())
+    assert np.array_equal(d._d_box, np.setdiff1d(np.arange(o._a.shape[0]),
+                                                 d._d_gen))
+    bu, bl = d._daqp_bounds(o._l, o._u)
+    assert np.array_equal(d._d_bu, bu) and np.array_equal(d._d_bl, bl)
+    if points:
+        assert sorted(d._g_ax_flat.tolist()) == \
+            sorted(set(o._g_ax_flat.tolist()))
+    else:
+        assert not hasattr(d, "_g_ax_flat")
+
+
+def test_the_default_controller_loads_neither_osqp_nor_scipy():
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "from carry_follower.params import load_config\n"
+            "from carry_follower.control.controller import "
+            "FollowerController\n"
+            "import carry_follower.nodes.follower_controller\n"
+            "c = FollowerController.from_config(load_config())\n"
+            "assert c.qp.solver == 'daqp'\n"
+            "assert not {'osqp', 'scipy'} & set(sys.modules), "
+            "sorted({'osqp', 'scipy'} & set(sys.modules))\n"
+            "FollowerController.from_config(load_config(overrides={"
+            "'controller.solver': 'osqp'}))\n"
+            "assert {'osqp', 'scipy'} <= set(sys.modules)\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

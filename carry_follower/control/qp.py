@@ -21,7 +21,8 @@ on the predicted ``z(k+1) .. z(k+H_p)`` instead.
 
 ``P`` and ``A`` are built once (their sparsity pattern never changes); each
 step updates ``q``, ``l`` and ``u`` only, and OSQP warm-starts from the last
-solution.  After any status other than SOLVED the solution is discarded and
+solution.  With ``solver="daqp"`` the same problem is built dense, entry for
+entry, without importing OSQP or scipy.  After any status other than SOLVED the solution is discarded and
 the warm start reset.
 
 Position rows.  A constraint mode may add ``N`` rows ``G U`` on the
@@ -44,15 +45,21 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 _INF = np.inf
 #: DAQP's infinity (its DAQP_INF): bounds beyond are treated as absent.
 _DAQP_INF = 1e30
 SOLVERS = ("osqp", "daqp")
 FORMS = ("condensed", "sparse")
-_OSQP_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+
+
+def _osqp():
+    """``(osqp, scipy.sparse)``, imported by the first OSQP problem: the
+    DAQP problems, the default, are built dense and need neither (their
+    import was 0.2 s of CPU at every controller's start)."""
+    import osqp
+    import scipy.sparse as sp
+    return osqp, sp
 
 
 @dataclass(frozen=True)
@@ -136,6 +143,14 @@ class RhcQp:
         self._eps = (eps_abs, eps_rel, int(max_iter))
         self._ulo = np.full(nz, self.torque_min)
         self._uhi = np.full(nz, self.torque_max)
+        # Hessian of 1/2 x'Px: P = 2 (Gamma' Qbar Gamma + Rbar), 2 w2 I.
+        h_u = 2.0 * (self.gamma.T @ (self._qbar[:, None] * self.gamma)
+                     + np.diag(rbar))
+        if solver == "daqp":
+            self._daqp_setup(h_u, slack_l2, pos_row_steps)
+            return
+        osqp, sp = _osqp()
+        self._osqp_solved = osqp.SolverStatus.OSQP_SOLVED
         self._solver = osqp.OSQP()
         settings = dict(verbose=False, eps_abs=eps_abs, eps_rel=eps_rel,
                         max_iter=int(max_iter), polishing=bool(polish),
@@ -146,9 +161,6 @@ class RhcQp:
                                  "predictor")
             self._sparse_setup(predictor, settings)
             return
-        # Hessian of 1/2 x'Px: P = 2 (Gamma' Qbar Gamma + Rbar), 2 w2 I.
-        h_u = 2.0 * (self.gamma.T @ (self._qbar[:, None] * self.gamma)
-                     + np.diag(rbar))
         p_mat = sp.block_diag([sp.csc_matrix(h_u),
                                2.0 * slack_l2 * sp.identity(nz)],
                               format="csc")
@@ -165,6 +177,15 @@ class RhcQp:
         self._n = 2 * nz
         if self.n_pos:
             self._add_position_rows(np.asarray(pos_row_steps, int), slack_l2)
+        q0, l0, u0 = self._first_vectors()
+        self._solver.setup(P=self._p, q=q0, A=self._a, l=l0, u=u0,
+                           **settings)
+        self._buffers(q0, l0, u0)
+
+    def _first_vectors(self):
+        """The condensed form's ``q, l, u`` at set-up: zero state and
+        reference, bounds -1..1."""
+        h = self.horizon
         q0, l0, u0 = self._vectors(np.zeros(2), np.zeros((h, 2)),
                                    np.full((h, 2), -1.0), np.full((h, 2), 1.0))
         if self.n_pos:
@@ -174,36 +195,63 @@ class RhcQp:
                                  np.full(npos, -_INF), np.zeros(npos)])
             u0 = np.concatenate([u0, np.full(npos, _INF), np.full(npos, 1.0),
                                  np.full(npos, _INF)])
-        self._solver.setup(P=self._p, q=q0, A=self._a, l=l0, u=u0,
-                           **settings)
-        # per-step buffers: only the parts that change are written
+        return q0, l0, u0
+
+    def _buffers(self, q0, l0, u0) -> None:
+        """The per-step buffers: only the parts that change are written."""
+        h, npos = self.horizon, self.n_pos
+        nz = 2 * h
         self._g2t = 2.0 * self.gamma.T
         self._q, self._l, self._u = q0.copy(), l0.copy(), u0.copy()
         self._q[2 * h:] = self.slack_l1
-        if self.n_pos:
+        if npos:
             self._l[4 * nz + npos:4 * nz + 2 * npos] = -_INF
             self._u[4 * nz:4 * nz + npos] = _INF
-        if solver == "daqp":
-            self._daqp_setup(q0, l0, u0)
 
     # -- DAQP: the same problem, dense, box rows as simple bounds -------------
-    def _daqp_setup(self, q0, l0, u0) -> None:
-        """DAQP takes bounds on the variables apart from the general rows:
-        the rows of ``A`` that are the torque box and ``S >= 0`` (identity
-        rows, in variable order) become those bounds; every other row stays
-        a general row.  The problem is the one OSQP solves, entry for
-        entry, so both give the same solution to their tolerances."""
+    def _daqp_setup(self, h_u, slack_l2, pos_row_steps) -> None:
+        """The condensed problem for DAQP, built dense.  DAQP takes bounds
+        on the variables apart from the general rows: the rows of OSQP's
+        ``A`` that are the torque box and ``S >= 0`` (identity rows, in
+        variable order) become those bounds; every other row stays a
+        general row.  The problem is the one OSQP solves, entry for entry
+        (the Hessian is the upper triangle of ``P`` mirrored, as OSQP reads
+        it), so both give the same solution to their tolerances."""
         import daqp
-        nz, npos = 2 * self.horizon, self.n_pos
+        h = self.horizon
+        nz = 2 * h
+        if self.n_pos:
+            self._position_pattern(np.asarray(pos_row_steps, int))
+        npos = self.n_pos
+        q0, l0, u0 = self._first_vectors()
+        self._buffers(q0, l0, u0)
         box = list(range(2 * nz, 4 * nz))
         gen = list(range(0, 2 * nz))
         if npos:
             box += list(range(4 * nz + 2 * npos, 4 * nz + 3 * npos))
             gen += list(range(4 * nz, 4 * nz + 2 * npos))
         self._d_box, self._d_gen = np.array(box), np.array(gen)
-        p_up = self._p.toarray()
+        nvar = 2 * nz + npos
+        p_up = np.zeros((nvar, nvar))
+        p_up[:nz, :nz] = np.triu(h_u)
+        idx = np.arange(nz, nvar)
+        p_up[idx, idx] = 2.0 * slack_l2
         self._d_h = p_up + np.triu(p_up, 1).T
-        self._d_a = np.ascontiguousarray(self._a[self._d_gen].toarray())
+        # the general rows: [G I 0; G -I 0], and with position rows
+        # [M 0 I; M 0 -I], M the pattern of G (1.0 until the first solve)
+        a = np.zeros((2 * nz + 2 * npos, nvar))
+        eye = np.eye(nz)
+        a[:nz, :nz], a[:nz, nz:2 * nz] = self.gamma, eye
+        a[nz:2 * nz, :nz], a[nz:2 * nz, nz:2 * nz] = self.gamma, -eye
+        if npos:
+            marker = np.zeros((npos, nz))
+            marker[self._g_rows, self._g_cols] = 1.0
+            eye_p = np.eye(npos)
+            a[2 * nz:2 * nz + npos, :nz] = marker
+            a[2 * nz:2 * nz + npos, 2 * nz:] = eye_p
+            a[2 * nz + npos:, :nz] = marker
+            a[2 * nz + npos:, 2 * nz:] = -eye_p
+        self._d_a = a
         self._d_model = daqp.Model()
         self._d_first = (q0, l0, u0)
         self._daqp_reset()
@@ -249,23 +297,31 @@ class RhcQp:
                 "solved" if ok else f"daqp exitflag {flag}", int(flag),
                 int(info["iterations"]), float(fval))
 
-    def _add_position_rows(self, steps: np.ndarray, slack_l2: float) -> None:
-        """Append the ``N`` soft position rows and their slacks."""
-        h, npos = self.horizon, self.n_pos
-        nz = 2 * h
+    def _position_pattern(self, steps: np.ndarray) -> None:
+        """The pattern of ``G``: row ``n`` uses the torques of steps
+        ``0..steps[n]``; and, for the check of its values, the flat indices
+        of those entries (in the OSQP form's order once it adds its own)."""
+        h = self.horizon
         if np.any(steps < 0) or np.any(steps >= h):
             raise ValueError("position rows must lie within the horizon")
-        self._p = sp.block_diag([self._p, 2.0 * slack_l2 * sp.identity(
-            npos)], format="csc")
-        # pattern of G: row n uses the torques of steps 0..steps[n]
         rows, cols = [], []
         for n_, j in enumerate(steps):
             for c in range(2 * (j + 1)):
                 rows.append(n_)
                 cols.append(c)
         self._g_rows, self._g_cols = np.array(rows), np.array(cols)
-        marker = sp.csc_matrix((np.arange(1, len(rows) + 1, dtype=float),
-                                (self._g_rows, self._g_cols)),
+        self._g_ax_flat = self._g_rows * (2 * h) + self._g_cols
+
+    def _add_position_rows(self, steps: np.ndarray, slack_l2: float) -> None:
+        """Append the ``N`` soft position rows and their slacks."""
+        _, sp = _osqp()
+        h, npos = self.horizon, self.n_pos
+        nz = 2 * h
+        self._position_pattern(steps)
+        self._p = sp.block_diag([self._p, 2.0 * slack_l2 * sp.identity(
+            npos)], format="csc")
+        ids = np.arange(1, len(self._g_rows) + 1, dtype=float)
+        marker = sp.csc_matrix((ids, (self._g_rows, self._g_cols)),
                                shape=(npos, nz))
         old = self._a.shape[0]
         eye_p = sp.identity(npos, format="csc")
@@ -368,7 +424,7 @@ class RhcQp:
                                    else self._g_ax_idx)
             dt = time.perf_counter() - t0
             info = res.info
-            ok = info.status_val == _OSQP_SOLVED
+            ok = info.status_val == self._osqp_solved
             x = res.x if ok else None
             status, status_val = str(info.status), int(info.status_val)
             iters, obj_val = int(info.iter), float(info.obj_val)
@@ -429,6 +485,7 @@ class RhcQp:
         nine entries; the ones that depend on the linearization (``c_s, s_s,
         l_s, nu_n``) are rewritten every step in place.
         """
+        _, sp = _osqp()
         h, npos = self.horizon, self.n_pos
         nz = 2 * h
         ad, bd = self.ad, self.bd
@@ -629,7 +686,7 @@ class RhcQp:
                                else self._sp_ax_idx)
         dt = time.perf_counter() - t0
         info = res.info
-        ok = info.status_val == _OSQP_SOLVED
+        ok = info.status_val == self._osqp_solved
         status, status_val = str(info.status), int(info.status_val)
         iters = int(info.iter)
         x = res.x
