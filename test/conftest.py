@@ -52,14 +52,24 @@ def wait_for(cond, executor, timeout_s: float = 5.0) -> bool:
 
 
 @pytest.fixture(scope="session")
-def workspace(tmp_path_factory):
+def workspace(tmp_path_factory, worker_id):
     """This package built with colcon (a plain install, not symlinked) into
-    a temporary workspace; returns the package's install prefix."""
+    a temporary workspace; returns the package's install prefix.  Built
+    once per run: the xdist workers of a run share it (the first to come
+    builds it under a lock, the others wait for it)."""
+    import fcntl
     from carry_follower.tools.build_workspace import colcon_build
-    ws = tmp_path_factory.mktemp("ws")
-    res = colcon_build(ws / "install", ws / "build", symlink=False,
-                       log_base=ws / "log")
-    assert res.returncode == 0, res.stdout + res.stderr
+    root = tmp_path_factory.getbasetemp()
+    if worker_id != "master":
+        root = root.parent      # the run's directory, above each worker's
+    ws = root / "ws"
+    with open(root / "ws.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (ws / "built").exists():
+            res = colcon_build(ws / "install", ws / "build", symlink=False,
+                               log_base=ws / "log")
+            assert res.returncode == 0, res.stdout + res.stderr
+            (ws / "built").touch()
     return ws / "install" / "carry_follower"
 
 
