@@ -179,3 +179,21 @@ def test_one_sample_and_nan_values(tmp_path, baseline_run):
     all_nan = dict(gaps, d_sub=np.full_like(gaps["d_sub"], np.nan))
     assert "distance" in [p.stem for p in
                           plot_trace(all_nan, summary, tmp_path / "nan")]
+
+
+def test_one_render_gives_the_pixels_of_savefig(tmp_path, baseline_run,
+                                                monkeypatch):
+    """The figures are rendered once and their pixels written
+    (plotting._save); matplotlib's savefig, which lays a figure out in a
+    first draw and renders it in a second, gives the same pixels."""
+    from carry_follower.analysis import plotting
+    arrays, summary = baseline_run
+    ours = plot_trace(arrays, summary, tmp_path / "once")
+    monkeypatch.setattr(plotting, "_save", lambda fig, path: (
+        fig.savefig(path, dpi=plotting.DPI), path)[1])
+    theirs = plot_trace(arrays, summary, tmp_path / "savefig")
+    assert [p.name for p in ours] == [p.name for p in theirs] \
+        == [f"{n}.png" for n in FIGURES]
+    for a, b in zip(ours, theirs):
+        ia, ib = mpimg.imread(a), mpimg.imread(b)
+        assert ia.shape == ib.shape and np.array_equal(ia, ib), a.name
