@@ -22,9 +22,7 @@ from ..ros.processes import wait_until
 
 #: Publisher history depth: how far (messages per topic) a subscriber may
 #: fall behind before a KEEP_LAST publisher overwrites samples it has not
-#: yet delivered.  (With 100, a starved listener once received 2651 of 3201
-#: odometry messages replayed at 8x in a loaded test run: most likely
-#: this, not reproduced since.)
+#: yet delivered.
 PUBLISH_DEPTH = 1000
 
 
@@ -79,7 +77,27 @@ def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
             pubs[topic].publish(cdr)
             sent += 1
         if not loop or first is None:
+            _drain(pubs)
             return sent
+
+
+#: The longest wait at the end for the subscribers' acknowledgements [s].
+DRAIN_S = 10.0
+
+
+def _drain(pubs) -> None:
+    """Wait (at most DRAIN_S) until every reliable subscriber acknowledged
+    what was published: a publisher that goes away first takes the
+    messages a slow subscriber has not received yet with it (a starved
+    listener got 2834 of 3201 messages replayed at 8x when replay_bag
+    waited a fixed 0.5 s)."""
+    from rclpy.duration import Duration
+    deadline = time.monotonic() + DRAIN_S
+    late = [t for t, p in pubs.items() if not p.wait_for_all_acked(
+        Duration(seconds=max(0.0, deadline - time.monotonic())))]
+    if late:
+        print(f"replay_bag: not every subscriber acknowledged {late} "
+              f"within {DRAIN_S:g} s", file=sys.stderr)
 
 
 def main(argv=None) -> int:
@@ -116,10 +134,6 @@ def main(argv=None) -> int:
         spin = lambda t: rclpy.spin_once(node, timeout_sec=t)  # noqa: E731
         n = replay(node, reader, args.topics, args.rate, args.loop,
                    spin=spin, wait_for_subscribers=args.wait_for_subscribers)
-        # Let the last messages leave before the publishers go away.
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            spin(0.05)
         print(f"replayed {n} messages from {args.bag}")
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
