@@ -195,8 +195,9 @@ def test_run_scenario_faults_lockstep_equals_core(tmp_path, ws_env):
         assert s[k] == c[k], k
 
 
+# In the wall-clock pass: the band margin it asserts under 50 ms delays
+# holds only while the controller keeps up with wall time.
 @pytest.mark.slow
-@pytest.mark.timing_independent
 def test_run_scenario_faults_realtime(tmp_path, ws_env):
     f = tmp_path / "f.yaml"
     f.write_text("seed: 1\nleader_odom: {drop: 0.1, delay: 0.05, "

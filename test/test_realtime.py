@@ -135,9 +135,11 @@ def engaged_log_time(log_path) -> float:
     return ns * 1e-9
 
 
+# No timing decides this test's outcome, but it waits on wall time for
+# most of its 10-15 s: it runs in the wall-clock pass (not marked
+# timing_independent), which has that time to spare beside the parallel one.
 @pytest.mark.slow
 @pytest.mark.parametrize("profile", [True, False])
-@pytest.mark.timing_independent
 def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
     from carry_follower.io.bag import BagReader, deserialize
     bag = tmp_path / "rt.mcap"
