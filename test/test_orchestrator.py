@@ -346,10 +346,7 @@ def _pid_of_node(name: str, parent: int) -> int:
     raise AssertionError(f"no process for node {name}")
 
 
-# No timing decides the outcome of this test or of the realtime Ctrl-C
-# below, but they wait on wall time for most of their length: they run in
-# the wall-clock pass (not marked timing_independent), which has that time
-# to spare beside the parallel one.
+@pytest.mark.timing_independent
 def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
                                                              ws_env):
     bag = tmp_path / "crash.mcap"
@@ -369,9 +366,8 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
     assert any(t == "/follower/odom" for t, _, _, _ in msgs)
 
 
-@pytest.mark.parametrize("mode", [
-    pytest.param("lockstep", marks=pytest.mark.timing_independent),
-    "realtime"])
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.timing_independent
 def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
     bag = tmp_path / "stopped"
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
