@@ -22,8 +22,8 @@ on the predicted ``z(k+1) .. z(k+H_p)`` instead.
 ``P`` and ``A`` are built once (their sparsity pattern never changes); each
 step updates ``q``, ``l`` and ``u`` only, and OSQP warm-starts from the last
 solution.  With ``solver="daqp"`` the same problem is built dense, entry for
-entry, without importing OSQP or scipy.  After any status other than SOLVED the solution is discarded and
-the warm start reset.
+entry, without importing OSQP or scipy.  After any status other than SOLVED
+the solution is discarded and the warm start reset.
 
 Position rows.  A constraint mode may add ``N`` rows ``G U`` on the
 predicted follower positions (``predictive``: the band over the horizon),
