@@ -28,6 +28,12 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet -r requirements-dev.txt
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -m carry_follower.tools.build_workspace --install-base install
+	@# The package's bytecode, and the tests' as pytest rewrites them, once
+	@# here: a first make test otherwise had every process it starts
+	@# compile the same modules at once (208 s in a fresh clone, 190 s
+	@# with this step, 187 s for a second run in the same clone).
+	$(PY) -m compileall -q carry_follower install
+	-@$(PY) -m pytest --collect-only -q -p no:cacheprovider > /dev/null 2>&1
 	@touch $(STAMP)
 
 setup: $(STAMP)
