@@ -222,6 +222,8 @@ class RhcQp:
         nz = 2 * h
         if self.n_pos:
             self._position_pattern(np.asarray(pos_row_steps, int))
+            # the entries of G whose values solve() checks
+            self._g_ax_flat = self._g_rows * nz + self._g_cols
         npos = self.n_pos
         q0, l0, u0 = self._first_vectors()
         self._buffers(q0, l0, u0)
@@ -299,8 +301,7 @@ class RhcQp:
 
     def _position_pattern(self, steps: np.ndarray) -> None:
         """The pattern of ``G``: row ``n`` uses the torques of steps
-        ``0..steps[n]``; and, for the check of its values, the flat indices
-        of those entries (in the OSQP form's order once it adds its own)."""
+        ``0..steps[n]``."""
         h = self.horizon
         if np.any(steps < 0) or np.any(steps >= h):
             raise ValueError("position rows must lie within the horizon")
@@ -310,7 +311,6 @@ class RhcQp:
                 rows.append(n_)
                 cols.append(c)
         self._g_rows, self._g_cols = np.array(rows), np.array(cols)
-        self._g_ax_flat = self._g_rows * (2 * h) + self._g_cols
 
     def _add_position_rows(self, steps: np.ndarray, slack_l2: float) -> None:
         """Append the ``N`` soft position rows and their slacks."""
