@@ -275,15 +275,13 @@ def test_disturbance_observer_removes_the_friction_offset():
 
 # -- solvers ------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=None)
 def _drive_torques(cfg: Config, name: str) -> tuple[int, np.ndarray]:
-    """``(solver failures, torques)`` of the core simulator on ``name``;
-    the solver test and the QP-form test share OSQP's condensed run, the
-    solver test and the band test the default (DAQP) one."""
+    """``(solver failures, torques)`` of the core simulator's (cached) run
+    on ``name``; the solver test and the QP-form test share OSQP's
+    condensed run, the solver test and the band test the default (DAQP)
+    one."""
     tr = _simulated(cfg, name)
-    torque = np.asarray(tr.torque)
-    torque.flags.writeable = False
-    return tr.summary()["solver_failures"], torque
+    return tr.summary()["solver_failures"], np.asarray(tr.torque)
 
 
 @pytest.mark.slow
