@@ -266,9 +266,16 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
         t0 = time.monotonic()
         while proc.poll() is None and time.monotonic() - t0 < 60:
             ex.spin_once(timeout_sec=0.02)
-        for _ in range(50):
-            ex.spin_once(timeout_sec=0.02)
         wall = time.monotonic() - t0
+        # What arrived before the player exited may still wait in the
+        # reader's queue (one callback per spin_once, the worker maybe
+        # starved): take it until nothing comes for 0.5 s.
+        quiet_since, seen = time.monotonic(), len(got)
+        while time.monotonic() - quiet_since < 0.5 \
+                and time.monotonic() - t0 < 90:
+            ex.spin_once(timeout_sec=0.02)
+            if len(got) != seen:
+                quiet_since, seen = time.monotonic(), len(got)
     finally:
         reap(proc)
         node.destroy_node()
