@@ -82,6 +82,33 @@ def ws_env(workspace, domain_id):
     return node_env(workspace, domain_id)
 
 
+#: The realtime drive of the straight path on the default band [0.4, 0.6],
+#: recorded, with the package's Fast DDS profile: one run that both
+#: test_orchestrator (the band held on wall time) and test_realtime (the
+#: leader driven only once the controller engaged, the latency counters)
+#: read.  Six seconds: the start and the first corner.
+REALTIME_STRAIGHT_S = 6.0
+
+
+@pytest.fixture(scope="session")
+def realtime_straight_run(workspace, tmp_path_factory):
+    """``run_scenario --mode realtime`` on the straight path: (the finished
+    process, its directory with ``rt.mcap``, ``s.json`` and ``logs/``)."""
+    import subprocess
+    import sys
+    from carry_follower.ros.processes import node_env
+    d = tmp_path_factory.mktemp("realtime_straight")
+    env = node_env(workspace, next_domain_id())
+    res = subprocess.run(
+        [sys.executable, "-m", "carry_follower.tools.run_scenario",
+         "--mode", "realtime", "--scenario", "straight", "--dmin", "0.4",
+         "--dmax", "0.6", "--duration", str(REALTIME_STRAIGHT_S),
+         "--record", str(d / "rt.mcap"), "--summary-json", str(d / "s.json"),
+         "--quiet", "--log-dir", str(d / "logs")],
+        env=env, capture_output=True, text=True, timeout=300)
+    return res, d
+
+
 #: Modules whose every test runs node processes on wall time.  (The other
 #: wall-time tests are found by their fixtures; test_realtime's readiness
 #: and latency tests run on a synthetic clock and go with the parallel

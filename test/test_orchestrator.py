@@ -123,21 +123,24 @@ def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id, request,
 #: straight path's first corner, 4-5.5 s; the circle's change of sense at
 #: 6.3 s).  The rest of each drive repeats these on the same timing path;
 #: the whole drives run through the same nodes in lockstep above.
-REALTIME_DRIVE_S = {"straight": 6.0, "circle": 7.0}
+REALTIME_DRIVE_S = {"straight": REALTIME_STRAIGHT_S, "circle": 7.0}
 
 
 @pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
-def test_realtime_paper_scenarios_hold_the_band(tmp_path, ws_env, scenario,
-                                                dmin, dmax):
-    out = tmp_path / "s.json"
+def test_realtime_paper_scenarios_hold_the_band(request, tmp_path, ws_env,
+                                                scenario, dmin, dmax):
     duration = REALTIME_DRIVE_S[scenario]
     assert duration < load_scenario(scenario).duration
-    res = run_tool("run_scenario", ["--mode", "realtime", "--scenario",
-                                    scenario, "--dmin", dmin, "--dmax", dmax,
-                                    "--duration", duration,
-                                    "--summary-json", out, "--quiet",
-                                    "--log-dir", tmp_path / "logs"],
-                   env=ws_env)
+    if (scenario, dmin, dmax) == ("straight", 0.4, 0.6):
+        # The recorded run test_realtime reads too (conftest).
+        res, d = request.getfixturevalue("realtime_straight_run")
+        out = d / "s.json"
+    else:
+        out = tmp_path / "s.json"
+        res = run_tool("run_scenario", [
+            "--mode", "realtime", "--scenario", scenario, "--dmin", dmin,
+            "--dmax", dmax, "--duration", duration, "--summary-json", out,
+            "--quiet", "--log-dir", tmp_path / "logs"], env=ws_env)
     assert res.returncode == 0, res.stdout + res.stderr
     s = json.loads(out.read_text())
     assert s["mode"] == "realtime"

@@ -138,24 +138,28 @@ def engaged_log_time(log_path) -> float:
 # No timing decides this test's outcome, but it waits on wall time for
 # most of its 10-15 s: it runs in the wall-clock pass (not marked
 # timing_independent), which has that time to spare beside the parallel one.
+# With the profile, it reads the recorded realtime drive that
+# test_orchestrator's band test on the straight path reads too (conftest).
 @pytest.mark.slow
 @pytest.mark.parametrize("profile", [True, False])
-def test_run_scenario_drives_only_once_engaged(tmp_path, ws_env, profile):
+def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
+                                               profile):
     from carry_follower.io.bag import BagReader, deserialize
-    bag = tmp_path / "rt.mcap"
-    out = tmp_path / "s.json"
-    logs = tmp_path / "logs"
-    env = dict(ws_env)
-    extra = []
-    if not profile:
+    if profile:
+        res, d = request.getfixturevalue("realtime_straight_run")
+        bag, out, logs = d / "rt.mcap", d / "s.json", d / "logs"
+    else:
+        bag = tmp_path / "rt.mcap"
+        out = tmp_path / "s.json"
+        logs = tmp_path / "logs"
         # Fast DDS and rmw defaults, as without the package's profile.
-        extra = ["--no-dds-profile"]
+        env = dict(ws_env)
         env.pop("FASTRTPS_DEFAULT_PROFILES_FILE")
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    res = run_tool("run_scenario", [
-        "--mode", "realtime", "--scenario", "straight", "--duration", 3,
-        "--record", bag, "--summary-json", out, "--quiet",
-        "--log-dir", logs, *extra], env)
+        res = run_tool("run_scenario", [
+            "--mode", "realtime", "--scenario", "straight", "--duration", 3,
+            "--record", bag, "--summary-json", out, "--quiet",
+            "--log-dir", logs, "--no-dds-profile"], env)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "controller engaged" in res.stderr
     assert ("Fast DDS profile" in res.stderr) == profile
