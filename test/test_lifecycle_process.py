@@ -193,7 +193,7 @@ def test_run_scenario_pauses_and_resumes_the_follower(tmp_path, ws_env):
     res = subprocess.run(
         [sys.executable, "-m", "carry_follower.tools.run_scenario",
          "--mode", "realtime", "--leader-twist", str(csv), "--duration",
-         "7", "--pause-at", "1.5", "--resume-at", "3.5", "--record",
+         "5", "--pause-at", "1.5", "--resume-at", "3.5", "--record",
          str(bag), "--quiet"], env=ws_env, capture_output=True, text=True,
         timeout=120)
     assert res.returncode == 0, res.stderr

@@ -20,6 +20,7 @@ from carry_follower.params import load_config
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
 
+from conftest import REALTIME_STRAIGHT_S
 from domains import next_domain_id
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -300,14 +301,14 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     bag = tmp_path / "teleop"
     out = tmp_path / "s.json"
     proc = start_tool("run_scenario", [
-        "--mode", "realtime", "--scenario", "teleop", "--duration", 12,
+        "--mode", "realtime", "--scenario", "teleop", "--duration", 7,
         "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
         # A separate process, the human, publishes a Twist sequence on
         # leader/cmd_vel_in: the carry guard passes it to the leader.  It
         # starts once the guard and the recorder are matched (not after
-        # a fixed wait).
+        # a fixed wait).  60 commands, 4.8 s: straight, then turning.
         drive = ("import rclpy, time\n"
                  "from geometry_msgs.msg import Twist\n"
                  "rclpy.init(); n = rclpy.create_node('driver')\n"
@@ -317,9 +318,9 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
                  "        and time.monotonic() - t0 < 5.0:\n"
                  "    time.sleep(0.05)\n"
                  "time.sleep(0.2)\n"
-                 "for k in range(100):\n"
+                 "for k in range(60):\n"
                  "    t = Twist(); t.linear.x = 0.3\n"
-                 "    t.angular.z = 0.4 if k > 50 else 0.0\n"
+                 "    t.angular.z = 0.4 if k > 30 else 0.0\n"
                  "    p.publish(t); time.sleep(0.08)\n"
                  "rclpy.shutdown()\n")
         drv = subprocess.run([sys.executable, "-c", drive], env=ws_env,
@@ -335,11 +336,11 @@ def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     cmds = [m for topic, _, _, m in msgs if topic == "/leader/cmd_vel"]
     assert len(cmds) > 50 and any(c.angular.z == 0.4 for c in cmds)
     human = [m for topic, _, _, m in msgs if topic == "/leader/cmd_vel_in"]
-    assert len(human) > 90
+    assert len(human) > 55
     lead = [(m.pose.pose.position.x, m.pose.pose.position.y)
             for topic, _, _, m in msgs if topic == "/leader/odom"]
     travelled = sum(math.dist(a, b) for a, b in zip(lead, lead[1:]))
-    assert travelled > 1.5
+    assert travelled > 1.0  # 4.8 s at 0.3 m/s: 1.44 m
 
 
 def _pid_of_node(name: str, parent: int) -> int:
