@@ -204,6 +204,49 @@ def test_integrator_substep_callback_and_input_untouched():
         integrate_plant(m, x0, [0.0, 0.0], 0.05, 0)
 
 
+def _rk4_on_arrays(m, state, u, duration, substeps):
+    """RK4 on numpy arrays, as integrate_plant was written before it ran
+    on Python floats."""
+    def rhs(s, acc_a, acc_b):
+        _, _, th, v, w = s
+        return np.array([v * math.cos(th), v * math.sin(th), w,
+                         acc_a[0] * v + acc_b[0], acc_a[1] * w + acc_b[1]])
+    state = np.asarray(state, dtype=float).copy()
+    acc_a = np.array([m.a1, m.a2])
+    bu = m.B @ np.asarray(u, dtype=float)
+    h = duration / substeps
+    seen = []
+    for _ in range(substeps):
+        k1 = rhs(state, acc_a, bu)
+        k2 = rhs(state + 0.5 * h * k1, acc_a, bu)
+        k3 = rhs(state + 0.5 * h * k2, acc_a, bu)
+        k4 = rhs(state + h * k3, acc_a, bu)
+        state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        seen.append(state)
+    return state, seen
+
+
+def test_integrator_gives_the_bits_of_the_array_form():
+    """Bit for bit, on random states, torques, durations and sub-step
+    counts, both for the end state and every sub-step's: the paper mode's
+    reproduction rests on these bits."""
+    rng = np.random.default_rng(3)
+    for params in (PAPER, RobotParams(mass=5.2, viscous_friction=0.065)):
+        m = DiffDriveModel.from_params(params)
+        for _ in range(300):
+            x0 = rng.normal(size=5) * [1.0, 1.0, 3.0, 0.5, 2.0]
+            u = rng.uniform(-1.5, 1.5, size=2)
+            n = int(rng.integers(1, 12))
+            t = float(rng.uniform(1e-4, 0.1))
+            seen = []
+            out = integrate_plant(m, x0, u, t, n, on_substep=lambda i, _t, s:
+                                  seen.append(s))
+            ref, ref_seen = _rk4_on_arrays(m, x0, u, t, n)
+            assert out.tobytes() == ref.tobytes(), (x0, u, t, n)
+            assert [s.tobytes() for s in seen] \
+                == [s.tobytes() for s in ref_seen]
+
+
 def test_wheel_speeds():
     wr, wl = wheel_speeds(PAPER, 0.5, 1.0)
     assert_allclose([wr, wl], [(0.5 + 0.1) / 0.05, (0.5 - 0.1) / 0.05],

@@ -84,17 +84,6 @@ def _phi(a: float, ts: float) -> float:
     return math.expm1(x) / a
 
 
-def _rhs(state: np.ndarray, acc_a: np.ndarray, acc_b: np.ndarray) -> np.ndarray:
-    _, _, th, v, w = state
-    return np.array([
-        v * math.cos(th),
-        v * math.sin(th),
-        w,
-        acc_a[0] * v + acc_b[0],
-        acc_a[1] * w + acc_b[1],
-    ])
-
-
 def integrate_plant(model: DiffDriveModel, state: np.ndarray, u: np.ndarray,
                     duration: float, substeps: int,
                     on_substep=None) -> np.ndarray:
@@ -103,24 +92,46 @@ def integrate_plant(model: DiffDriveModel, state: np.ndarray, u: np.ndarray,
 
     ``on_substep(i, t_offset, state)`` is called after each sub-step, so the
     caller can measure the state between control instants.
+
+    The steps run on Python floats: the same IEEE operations, in the same
+    order, as the array form (``state + h / 2 * k1`` ... ``state + h / 6 *
+    (k1 + 2 k2 + 2 k3 + k4)``), so the same bits, at a fifth of its cost:
+    on five numbers, each array operation cost more than the arithmetic
+    (``test_model`` compares the two).
     """
     state = np.asarray(state, dtype=float).copy()
     if substeps < 1:
         raise ValueError(f"substeps = {substeps}: must be >= 1")
     if duration <= 0.0:
         return state
-    acc_a = np.array([model.a1, model.a2])
+    a1, a2 = float(model.a1), float(model.a2)
     bu = model.B @ np.asarray(u, dtype=float)
+    b1, b2 = float(bu[0]), float(bu[1])
     h = duration / substeps
+    h2, h6 = 0.5 * h, h / 6.0
+    cos, sin = math.cos, math.sin
+    x, y, th, v, w = map(float, state)
     for i in range(substeps):
-        k1 = _rhs(state, acc_a, bu)
-        k2 = _rhs(state + 0.5 * h * k1, acc_a, bu)
-        k3 = _rhs(state + 0.5 * h * k2, acc_a, bu)
-        k4 = _rhs(state + h * k3, acc_a, bu)
-        state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        # k = rhs(state) = [v cos th, v sin th, w, a1 v + b1, a2 w + b2]
+        k1x, k1y, k1t, k1v, k1w = (v * cos(th), v * sin(th), w,
+                                   a1 * v + b1, a2 * w + b2)
+        th2, v2, w2 = th + h2 * k1t, v + h2 * k1v, w + h2 * k1w
+        k2x, k2y, k2t, k2v, k2w = (v2 * cos(th2), v2 * sin(th2), w2,
+                                   a1 * v2 + b1, a2 * w2 + b2)
+        th3, v3, w3 = th + h2 * k2t, v + h2 * k2v, w + h2 * k2w
+        k3x, k3y, k3t, k3v, k3w = (v3 * cos(th3), v3 * sin(th3), w3,
+                                   a1 * v3 + b1, a2 * w3 + b2)
+        th4, v4, w4 = th + h * k3t, v + h * k3v, w + h * k3w
+        k4x, k4y, k4t, k4v, k4w = (v4 * cos(th4), v4 * sin(th4), w4,
+                                   a1 * v4 + b1, a2 * w4 + b2)
+        x = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+        y = y + h6 * (k1y + 2.0 * k2y + 2.0 * k3y + k4y)
+        th = th + h6 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
+        v = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        w = w + h6 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
         if on_substep is not None:
-            on_substep(i, (i + 1) * h, state)
-    return state
+            on_substep(i, (i + 1) * h, np.array([x, y, th, v, w]))
+    return np.array([x, y, th, v, w])
 
 
 def wheel_speeds(p: RobotParams, v: float, omega: float) -> tuple[float, float]:
