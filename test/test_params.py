@@ -270,3 +270,24 @@ def test_wrongly_typed_values_rejected(field, value):
     with pytest.raises(ParameterError, match=f"controller.{field}"):
         ControllerParams(**{field: value})
 
+
+
+# ------------------------------------------------------------- YAML
+
+def test_safe_load_gives_what_yaml_safe_load_gives():
+    """The C parser where PyYAML has it (this machine's has), and the same
+    values as PyYAML's own on every shipped YAML file and on the YAML 1.1
+    corners the parameter files meet."""
+    from carry_follower import params
+    assert yaml.__with_libyaml__
+    assert params._SAFE_LOADER is yaml.CSafeLoader
+    root = Path(params.default_config_path()).parent
+    files = sorted(root.rglob("*.yaml"))
+    assert len(files) >= 6
+    for f in files:
+        text = f.read_text()
+        assert params.safe_load(text) == yaml.safe_load(text), f
+    corners = "a: 1e-6\nb: 1.0e-6\nc: .inf\nd: ~\ne: on\nf: 0x1f\ng: 1_000\n"
+    assert params.safe_load(corners) == yaml.safe_load(corners)
+    with pytest.raises(yaml.YAMLError):
+        params.safe_load("a: [1, 2\n")

@@ -47,6 +47,8 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
+from ..params import safe_load
+
 #: Stream names, in the order their random generators are derived.
 STATE_STREAMS = ("leader_odom", "follower_odom")
 TORQUE_STREAM = "wheel_torques"
@@ -206,7 +208,7 @@ def spec_from_mapping(data: Any) -> FaultSpec:
 def load_faults(path: str | Path) -> FaultSpec:
     """Read and validate a fault spec file; errors name the file."""
     try:
-        data = yaml.safe_load(Path(path).read_text())
+        data = safe_load(Path(path).read_text())
     except yaml.YAMLError as exc:
         raise FaultSpecError(f"{path}: not valid YAML: {exc}") from None
     try:

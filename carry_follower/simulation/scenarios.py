@@ -13,9 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from ..params import config_dir
+from ..params import config_dir, safe_load
 
 #: Profile look-ups treat times within this of a breakpoint as past it, so
 #: that a time computed as k*Ts and one read from an integer-nanosecond
@@ -133,7 +132,7 @@ def scenario_names(path: str | Path | None = None) -> list[str]:
 
 def _read(path):
     p = Path(path) if path else config_dir() / "scenarios.yaml"
-    return yaml.safe_load(p.read_text())
+    return safe_load(p.read_text())
 
 
 def load_scenario(name: str, path: str | Path | None = None) -> Scenario:
