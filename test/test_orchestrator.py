@@ -385,7 +385,16 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
                                        "circle", "--record", bag,
                                        "--progress-period", 0.5], ws_env)
     try:
-        read_until(proc, "t=   2.")  # mid-drive in both modes
+        if mode == "realtime":
+            # Mid-drive: progress times count from the controller's first
+            # status, which a starved run sends seconds before it engages
+            # (all its torques were zero once); so after the drive began,
+            # three progress lines (0.5 s apart) more.
+            read_until(proc, "driving the leader")
+            for _ in range(3):
+                read_until(proc, "  t=")
+        else:
+            read_until(proc, "t=   2.")  # mid-drive
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
     finally:
