@@ -52,12 +52,15 @@ TEST_WORKERS ?= auto
 # ROS domains split 1-80 / 81-100).  Its output is printed when both are
 # done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after the other.
 TEST_SIDE_BY_SIDE ?= auto
+# Both passes share one colcon-built test workspace (the first to need it
+# builds it, under a lock), in a directory removed at the end.
 # The wall time printed at the end is the two passes' (set-up excluded).
 # numpy's OpenBLAS on one thread, as in the node processes
 # (carry_follower/nodes/__init__.py): the workers already fill the cores.
 test: export OPENBLAS_NUM_THREADS ?= 1
 test: $(STAMP)
 	@t0=$$(date +%s.%N); mkdir -p $(OUT); \
+	export CARRY_FOLLOWER_TEST_WS_ROOT=$$(mktemp -d); \
 	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -f 10 true 2>/dev/null; then \
 	  echo "make test: the wall-clock tests on SCHED_FIFO beside the parallel pass"; \
 	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -f 10 \
@@ -72,7 +75,7 @@ test: $(STAMP)
 	  $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock" && \
 	  $(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
 	fi; \
-	t1=$$(date +%s.%N); \
+	t1=$$(date +%s.%N); rm -rf "$$CARRY_FOLLOWER_TEST_WS_ROOT"; \
 	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \
 	exit $$rc
 

@@ -56,12 +56,18 @@ def workspace(tmp_path_factory, worker_id):
     """This package built with colcon (a plain install, not symlinked) into
     a temporary workspace; returns the package's install prefix.  Built
     once per run: the xdist workers of a run share it (the first to come
-    builds it under a lock, the others wait for it)."""
+    builds it under a lock, the others wait for it).  ``make test`` names
+    one directory for both of its passes in ``CARRY_FOLLOWER_TEST_WS_ROOT``,
+    so they share one build too."""
     import fcntl
+    from pathlib import Path
     from carry_follower.tools.build_workspace import colcon_build
     root = tmp_path_factory.getbasetemp()
     if worker_id != "master":
         root = root.parent      # the run's directory, above each worker's
+    if os.environ.get("CARRY_FOLLOWER_TEST_WS_ROOT"):
+        root = Path(os.environ["CARRY_FOLLOWER_TEST_WS_ROOT"])
+        root.mkdir(parents=True, exist_ok=True)
     ws = root / "ws"
     with open(root / "ws.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
