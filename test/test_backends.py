@@ -152,3 +152,45 @@ print(out)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == \
         "['fork', [3, 2, 1], 'forkserver', [3, 2, 1]]"
+
+
+
+def test_forked_workers_never_finalize_the_parents_garbage(tmp_path):
+    """A cycle left unreachable in the parent is finalized in the parent
+    before the pool forks, not by a worker's garbage collector (a worker
+    crashed collecting what rclpy tests had left in a pytest process)."""
+    import os
+    import subprocess
+    import sys
+    log = tmp_path / "finalized"
+    (tmp_path / "collecting_job.py").write_text(
+        "import gc, os\n"
+        "def job(_):\n"
+        "    gc.collect()\n"
+        "    return os.getpid()\n")
+    code = f"""
+import gc, os
+from carry_follower.analysis.backends import LocalBackend, pool_context
+from collecting_job import job
+
+class Cycle:
+    def __del__(self):
+        with open({str(log)!r}, "a") as fh:
+            fh.write(f"{{os.getpid()}}\\n")
+
+gc.disable()  # the cycle stays garbage until someone collects it
+a, b = Cycle(), Cycle()
+a.other, b.other = b, a
+del a, b
+assert pool_context().get_start_method() == "fork"
+with LocalBackend(2) as lb:
+    pids = lb.map(job, [0, 1, 2, 3])
+print(os.getpid(), len(set(pids) - {{os.getpid()}}))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                         text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    assert res.returncode == 0, res.stderr
+    parent, workers = res.stdout.split()
+    assert int(workers) >= 1  # the jobs ran in forked workers
+    assert log.read_text().split() == [parent, parent]

@@ -15,6 +15,7 @@ backend returns exactly what the local one does.
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -31,7 +32,11 @@ def pool_context():
     thread, else ``forkserver``: a child forked beside other Python
     threads inherits their half-done state (one such worker crashed in
     its garbage collector beside a Dask cluster's threads).  Native
-    threads (BLAS, a middleware) hold no Python state and are left out."""
+    threads (BLAS, a middleware) hold no Python state and are left out;
+    but the objects of this process are the children's too, and a forked
+    worker's garbage collector once crashed on what an earlier user of
+    rclpy left behind in the parent: :meth:`LocalBackend.map` collects the
+    parent's garbage, and freezes what is left, before it forks."""
     import multiprocessing
     import threading
     methods = multiprocessing.get_all_start_methods()
@@ -77,10 +82,24 @@ class LocalBackend:
                 if progress:
                     progress(len(out), len(jobs), out[-1])
             return out
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             mp_context=pool_context())
-        futures = [self._pool.submit(fn, j) for j in jobs]
+        if self._pool is not None:
+            futures = [self._pool.submit(fn, j) for j in jobs]
+            return _collect(futures, lambda f: f.result(), progress)
+        ctx = pool_context()
+        self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                         mp_context=ctx)
+        forks = ctx.get_start_method() == "fork"
+        if forks:
+            # The workers are forked at the first submit: the garbage of
+            # this process is finalized here, and the rest frozen, so that
+            # no worker's collector ever traverses or finalizes it.
+            gc.collect()
+            gc.freeze()
+        try:
+            futures = [self._pool.submit(fn, j) for j in jobs]
+        finally:
+            if forks:
+                gc.unfreeze()
         return _collect(futures, lambda f: f.result(), progress)
 
     def describe(self) -> str:
