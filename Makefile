@@ -66,13 +66,13 @@ test: $(STAMP)
 	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -f 10 \
 	    $(PY) -m pytest -n 0 -m wallclock > $(OUT)/test_wallclock.log 2>&1 & wpid=$$!; \
 	  CARRY_FOLLOWER_TEST_DOMAINS=1-80 nice -n 19 \
-	    $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock"; prc=$$?; \
+	    $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not wallclock"; prc=$$?; \
 	  wait $$wpid; wrc=$$?; \
 	  echo "make test: the wall-clock pass ($(OUT)/test_wallclock.log):"; \
 	  cat $(OUT)/test_wallclock.log; \
 	  rc=$$(( prc != 0 || wrc != 0 )); \
 	else \
-	  $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not wallclock" && \
+	  $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not wallclock" && \
 	  $(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
 	fi; \
 	t1=$$(date +%s.%N); rm -rf "$$CARRY_FOLLOWER_TEST_WS_ROOT"; \

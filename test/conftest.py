@@ -139,6 +139,45 @@ def pytest_collection_modifyitems(config, items):
             continue
         if fixtures & {"ws_env", "workspace"} or module in WALLCLOCK_MODULES:
             item.add_marker(pytest.mark.wallclock)
+    items[:] = schedule_order(items)
+
+
+#: The parallel pass hands out whole modules (``--dist loadfile``) in
+#: collection order (``make test`` passes ``--no-loadscope-reorder``; xdist
+#: would otherwise send the modules with the most tests first).  Pairs of
+#: one module that mostly waits (node processes, messages, timeouts) and
+#: one that computes, longest first: while the wall-clock pass drives,
+#: one worker then computes while the other waits, where two waiting
+#: workers left a core idle (41 s of idle CPU in one run); the modules not
+#: listed, short and CPU-bound, come last and even out the two workers'
+#: ends.  Walls and CPU from ``--cpu-profile`` (docs/testing.md).
+SCHEDULE = [
+    ("test_orchestrator",  # 57 s of wall, 32 s of CPU
+     "test_predictive"),   # 42 s, 24 s
+    ("test_bad_input", "test_plotting"),
+    ("test_live_view", "test_reproduce"),
+    ("test_ros_nodes", "test_backends"),
+    ("test_guard_node", "test_falsify"),
+    ("test_recorder", "test_sim"),
+    ("test_realtime", "test_constraints"),
+    ("test_docs", "test_blocking"),
+    ("test_teleop", "test_hedge"),
+]
+
+
+def schedule_order(items):
+    """``items`` grouped by module, in :data:`SCHEDULE`'s order, then the
+    other modules by their number of tests, most first; each module's own
+    order kept."""
+    by_module: dict[str, list] = {}
+    for item in items:
+        name = item.module.__name__.rpartition(".")[2] if item.module \
+            else ""
+        by_module.setdefault(name, []).append(item)
+    first = [m for pair in SCHEDULE for m in pair if m in by_module]
+    rest = sorted((m for m in by_module if m not in first),
+                  key=lambda m: -len(by_module[m]))
+    return [item for m in first + rest for item in by_module[m]]
 
 
 # -- where the suite's CPU goes ---------------------------------------------------
