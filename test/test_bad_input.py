@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ros_helpers import ros, ros_domain  # noqa: F401  (fixtures)
@@ -293,6 +293,8 @@ def test_fuzzed_parameters_through_the_service(ros):  # noqa: F811
                                          HealthCheck.too_slow])
         @given(st.lists(st.tuples(st.sampled_from(NAMES), pvalue),
                         min_size=1, max_size=3), st.booleans())
+        @example([("controller.d_min", 101.0), ("controller.d_min", 0.5)],
+                 True)
         def check(pairs, atomically):
             runs.append(1)
             c0 = node.core.ctrl
@@ -308,6 +310,13 @@ def test_fuzzed_parameters_through_the_service(ros):  # noqa: F811
                 # judges the set it would end with (a name given twice:
                 # the last value)
                 if any(p.name not in b or not isinstance(p.value, float)
+                       for p in ps):
+                    return None
+                # rclpy checks every value given against the declared
+                # range [0, BAND_MAX] (NaN is outside it), a name given
+                # twice too (hypothesis found d_min = 101 then 0.5 refused)
+                if any(not (0.0 <= p.value <= BAND_MAX or math.isclose(
+                        p.value, BAND_MAX, rel_tol=Node.PARAM_REL_TOL))
                        for p in ps):
                     return None
                 for p in {p.name: p for p in ps}.values():
