@@ -138,6 +138,10 @@ def test_analyze_bag_ignores_the_markers(live_run, tmp_path):
     assert summary["steps"] > 200
 
 
+# It reads the installed layout, but no timing decides it: in the parallel
+# pass, with the other tests of the recorded live run (which ran again in
+# the wall-clock pass for this test alone).
+@pytest.mark.timing_independent
 def test_the_shipped_layout_loads_and_plots_topics_of_the_bag(live_run,
                                                             workspace):
     from carry_follower.io.bag import BagReader
