@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-from scipy.optimize import linprog
 
 from carry_follower.analysis import clairvoyant as cv
 from carry_follower.analysis.feasibility import (forced_excursions, forced_out_of_band,
@@ -74,6 +73,7 @@ def _lp_answer(cfg, sc):
     b_ub = np.concatenate([ly - y0 - c.d_min, c.d_max - ly + y0])
     d0 = sc.leader_start[1] - sc.follower_start[1]
     r = cfg.robot
+    from scipy.optimize import linprog  # (0.3 s: not at every collection)
     res = linprog(np.r_[np.zeros(n), -1.0], A_ub=a_ub, b_ub=b_ub,
                   bounds=[(r.torque_min, r.torque_max)] * n
                   + [(None, min(d0 - c.d_min, c.d_max - d0))],
