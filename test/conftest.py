@@ -152,16 +152,17 @@ def pytest_collection_modifyitems(config, items):
 #: listed, short and CPU-bound, come last and even out the two workers'
 #: ends.  Walls and CPU from ``--cpu-profile`` (docs/testing.md).
 SCHEDULE = [
-    ("test_orchestrator",  # 57 s of wall, 32 s of CPU
-     "test_predictive"),   # 42 s, 24 s
-    ("test_bad_input", "test_plotting"),
+    ("test_orchestrator",  # 56 s of wall, 31 s of CPU
+     "test_predictive"),   # 34 s, 21 s
     ("test_live_view", "test_reproduce"),
-    ("test_ros_nodes", "test_backends"),
-    ("test_guard_node", "test_falsify"),
-    ("test_recorder", "test_sim"),
-    ("test_realtime", "test_constraints"),
-    ("test_docs", "test_blocking"),
+    ("test_ros_nodes", "test_falsify"),
+    ("test_guard_node", "test_sim"),
+    ("test_recorder", "test_constraints"),
+    ("test_realtime", "test_blocking"),
     ("test_teleop", "test_hedge"),
+    # waiting and computing by turns: the last pairs still wait
+    ("test_bad_input", "test_plotting"),
+    ("test_docs", "test_backends"),
 ]
 
 
