@@ -48,10 +48,17 @@ def paper_run():
     return _run("paper", 8.0)
 
 
-def test_plot_trace_writes_every_figure(tmp_path, baseline_run):
+@pytest.fixture(scope="module")
+def baseline_plots(baseline_run, tmp_path_factory):
+    """The baseline run's figures, into a directory plot_trace creates:
+    (that directory, the paths it returned)."""
     arrays, summary = baseline_run
-    out = tmp_path / "new" / "dir"
-    paths = plot_trace(arrays, summary, out, prefix="straight_")
+    out = tmp_path_factory.mktemp("plots") / "new" / "dir"
+    return out, plot_trace(arrays, summary, out, prefix="straight_")
+
+
+def test_plot_trace_writes_every_figure(baseline_plots):
+    out, paths = baseline_plots
     assert paths == [out / f"straight_{n}.png" for n in FIGURES]
     for p in paths:
         assert_png(p)
@@ -182,18 +189,19 @@ def test_one_sample_and_nan_values(tmp_path, baseline_run):
 
 
 def test_one_render_gives_the_pixels_of_savefig(tmp_path, baseline_run,
-                                                monkeypatch):
+                                                baseline_plots, monkeypatch):
     """The figures are rendered once and their pixels written
     (plotting._save); matplotlib's savefig, which lays a figure out in a
     first draw and renders it in a second, gives the same pixels."""
     from carry_follower.analysis import plotting
     arrays, summary = baseline_run
-    ours = plot_trace(arrays, summary, tmp_path / "once")
+    _, ours = baseline_plots
     monkeypatch.setattr(plotting, "_save", lambda fig, path: (
         fig.savefig(path, dpi=plotting.DPI), path)[1])
-    theirs = plot_trace(arrays, summary, tmp_path / "savefig")
+    theirs = plot_trace(arrays, summary, tmp_path / "savefig",
+                        prefix="straight_")
     assert [p.name for p in ours] == [p.name for p in theirs] \
-        == [f"{n}.png" for n in FIGURES]
+        == [f"straight_{n}.png" for n in FIGURES]
     for a, b in zip(ours, theirs):
         ia, ib = mpimg.imread(a), mpimg.imread(b)
         assert ia.shape == ib.shape and np.array_equal(ia, ib), a.name
