@@ -212,5 +212,6 @@ def pytest_runtest_protocol(item, nextitem):
     os.makedirs(os.path.dirname(os.path.abspath(prefix)), exist_ok=True)
     with open(f"{prefix}.{os.getpid()}.jsonl", "a") as fh:
         fh.write(json.dumps({"test": item.nodeid, "self_s": s1 - s0,
-                             "children_s": c1 - c0, "wall_s": t1 - t0})
+                             "children_s": c1 - c0, "wall_s": t1 - t0,
+                             "end_unix_s": time.time()})
                  + "\n")
