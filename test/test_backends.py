@@ -155,23 +155,43 @@ print(out)
 
 
 
-def test_forked_workers_never_finalize_the_parents_garbage(tmp_path):
+RUN_ON_LOCAL_BACKEND = """
+with LocalBackend(2) as lb:
+    pids = lb.map(job, [0, 1, 2, 3])
+"""
+RUN_ON_PROCESS_POOL = """
+with process_pool(2, setup, (7,)) as pool:
+    pids = [f.result() for f in [pool.submit(job, k) for k in range(4)]]
+"""
+
+
+@pytest.mark.parametrize("run", [RUN_ON_LOCAL_BACKEND, RUN_ON_PROCESS_POOL],
+                         ids=["local_backend", "process_pool"])
+def test_forked_workers_never_finalize_the_parents_garbage(tmp_path, run):
     """A cycle left unreachable in the parent is finalized in the parent
     before the pool forks, not by a worker's garbage collector (a worker
-    crashed collecting what rclpy tests had left in a pytest process)."""
+    crashed collecting what rclpy tests had left in a pytest process): in
+    the batch tools' backend and in the pools of sweep, robustness and
+    guard_eval (the process_pool case, with an initializer); and what it
+    still holds is frozen in the workers."""
     import os
     import subprocess
     import sys
     log = tmp_path / "finalized"
     (tmp_path / "collecting_job.py").write_text(
         "import gc, os\n"
+        "SET = []\n"
+        "def setup(value):\n"
+        "    SET.append(value)\n"
         "def job(_):\n"
         "    gc.collect()\n"
-        "    return os.getpid()\n")
+        "    assert SET in ([], [7])\n"
+        "    return os.getpid(), gc.get_freeze_count()\n")
     code = f"""
 import gc, os
-from carry_follower.analysis.backends import LocalBackend, pool_context
-from collecting_job import job
+from carry_follower.analysis.backends import (LocalBackend, pool_context,
+                                              process_pool)
+from collecting_job import job, setup
 
 class Cycle:
     def __del__(self):
@@ -183,14 +203,29 @@ a, b = Cycle(), Cycle()
 a.other, b.other = b, a
 del a, b
 assert pool_context().get_start_method() == "fork"
-with LocalBackend(2) as lb:
-    pids = lb.map(job, [0, 1, 2, 3])
-print(os.getpid(), len(set(pids) - {{os.getpid()}}))
+{run}
+print(os.getpid(), len({{p for p, _ in pids}} - {{os.getpid()}}),
+      min(n for _, n in pids), gc.get_freeze_count())
 """
     res = subprocess.run([sys.executable, "-c", code], capture_output=True,
                          text=True, timeout=120,
                          env={**os.environ, "PYTHONPATH": str(tmp_path)})
     assert res.returncode == 0, res.stderr
-    parent, workers = res.stdout.split()
+    parent, workers, frozen_in_workers, frozen_after = res.stdout.split()
     assert int(workers) >= 1  # the jobs ran in forked workers
     assert log.read_text().split() == [parent, parent]
+    # What the parent held at the fork stays out of the workers' collector;
+    # the parent's own collector has it back.
+    assert int(frozen_in_workers) > 1000
+    assert int(frozen_after) == 0
+
+
+def test_every_process_pool_of_the_package_comes_from_process_pool():
+    """One place makes the package's pools, so the fork guard above holds
+    for all of them."""
+    from pathlib import Path
+    import carry_follower
+    root = Path(carry_follower.__file__).parent
+    makers = sorted(str(p.relative_to(root)) for p in root.rglob("*.py")
+                    if "ProcessPoolExecutor(" in p.read_text())
+    assert makers == ["analysis/backends.py"]

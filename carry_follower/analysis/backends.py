@@ -35,7 +35,7 @@ def pool_context():
     threads (BLAS, a middleware) hold no Python state and are left out;
     but the objects of this process are the children's too, and a forked
     worker's garbage collector once crashed on what an earlier user of
-    rclpy left behind in the parent: :meth:`LocalBackend.map` collects the
+    rclpy left behind in the parent: :func:`process_pool` collects the
     parent's garbage, and freezes what is left, before it forks."""
     import multiprocessing
     import threading
@@ -45,6 +45,38 @@ def pool_context():
     if "forkserver" in methods:
         return multiprocessing.get_context("forkserver")
     return multiprocessing.get_context("spawn")
+
+
+def _started() -> None:
+    """The no-op whose submit starts a pool's workers."""
+
+
+def process_pool(workers: int, initializer: Callable | None = None,
+                 initargs: tuple = ()) -> ProcessPoolExecutor:
+    """A pool of ``workers`` processes on :func:`pool_context`, started.
+
+    Every process pool of the package comes from here.  A pool that forks
+    starts all its workers at its first submit: that submit (a no-op) is
+    made here, between ``gc.collect()``, which finalizes the parent's
+    garbage in the parent, and ``gc.unfreeze()``, so that what the parent
+    still holds is frozen while the workers fork and no worker's collector
+    ever traverses or finalizes it (a forked worker crashed in its
+    collector on what rclpy tests had left in a pytest process)."""
+    ctx = pool_context()
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                               initializer=initializer, initargs=initargs)
+    if ctx.get_start_method() != "fork":
+        return pool
+    gc.collect()
+    gc.freeze()
+    try:
+        pool.submit(_started).result()
+    except BaseException:
+        pool.shutdown(cancel_futures=True)
+        raise
+    finally:
+        gc.unfreeze()
+    return pool
 
 
 class LocalBackend:
@@ -82,24 +114,9 @@ class LocalBackend:
                 if progress:
                     progress(len(out), len(jobs), out[-1])
             return out
-        if self._pool is not None:
-            futures = [self._pool.submit(fn, j) for j in jobs]
-            return _collect(futures, lambda f: f.result(), progress)
-        ctx = pool_context()
-        self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                         mp_context=ctx)
-        forks = ctx.get_start_method() == "fork"
-        if forks:
-            # The workers are forked at the first submit: the garbage of
-            # this process is finalized here, and the rest frozen, so that
-            # no worker's collector ever traverses or finalizes it.
-            gc.collect()
-            gc.freeze()
-        try:
-            futures = [self._pool.submit(fn, j) for j in jobs]
-        finally:
-            if forks:
-                gc.unfreeze()
+        if self._pool is None:
+            self._pool = process_pool(self.workers)
+        futures = [self._pool.submit(fn, j) for j in jobs]
         return _collect(futures, lambda f: f.result(), progress)
 
     def describe(self) -> str:

@@ -37,14 +37,14 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import yaml
 
-from .backends import add_backend_args, make_backend
+from .backends import add_backend_args, make_backend, process_pool
 from .metrics import TIMING_KEYS
 from ..params import Config, ParameterError, load_config
 
@@ -208,8 +208,7 @@ def run_sweep(base: Config, jobs: Sequence[Job], workers: int,
             if progress:
                 progress(len(rows), len(jobs), rows[-1])
         return rows
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                             initargs=(base,)) as pool:
+    with process_pool(workers, _init_worker, (base,)) as pool:
         futures = [pool.submit(run_job, job) for job in jobs]
         for fut in as_completed(futures):
             rows.append(fut.result())

@@ -23,11 +23,11 @@ import argparse
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from ..analysis.backends import process_pool
 from ..analysis.evaluate import BANDS, _drive
 from ..params import load_config
 from ..simulation.scenarios import HARD_SET, PAPER_SCENARIOS
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
                     jobs.append((name, band, variant, extra))
     rows = []
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+    with process_pool(args.jobs) as ex:
         for k, r in enumerate(ex.map(one, jobs, chunksize=2)):
             r["group"] = group_of[r["drive"]]
             rows.append(r)

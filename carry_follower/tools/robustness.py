@@ -26,9 +26,9 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from ..analysis.backends import process_pool
 from ..simulation import scenarios as sc
 from ..simulation.faults import FaultSpec, input_overrides, spec_from_mapping
 from ..params import load_config
@@ -200,7 +200,7 @@ def main(argv=None) -> int:
           file=sys.stderr)
     t0 = time.monotonic()
     if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
+        with process_pool(args.jobs) as ex:
             rows = list(ex.map(run_case, jobs))
     else:
         rows = [run_case(j) for j in jobs]
