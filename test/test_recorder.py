@@ -117,11 +117,13 @@ def check_three_topics(path: Path) -> None:
         assert msgs == [make(i) for i in range(N)]
 
 
-def publish_three_topics(ros, pubs, *, acked: bool = True) -> None:
+def publish_three_topics(ros, pubs, *, acked: bool = True,
+                         burst: bool = False) -> None:
     for i in range(N):
         for topic, (_, make) in THREE_TOPICS.items():
             pubs[topic].publish(make(i))
-        ros.spin_for(0.002)
+        if not burst:
+            ros.spin_for(0.002)
     if acked:
         for pub in pubs.values():
             assert pub.wait_for_all_acked(Duration(seconds=5.0))
@@ -158,6 +160,69 @@ def test_records_three_named_topics_subscribed_before_publishers(ros, tmp_path):
     assert [p["reliability"] for p in offered] == ["reliable"]
     times = [t for _, _, t, _ in reader.messages()]
     assert times == sorted(times) and times[0] > 0
+
+
+def test_drain_takes_what_the_readers_hold_before_the_bag_closes(ros, tmp_path):
+    """What arrived and was acknowledged but not yet taken (the recorder
+    was not spun) goes into the bag by drain(), which the node's spin runs
+    after a stop signal; a cut drain takes nothing."""
+    from rclpy.executors import SingleThreadedExecutor
+    out = tmp_path / "drained"
+    recorder = Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=list(THREE_TOPICS)),
+        Parameter("types", value=[t for t, _ in THREE_TOPICS.values()]),
+    ])
+    ex = SingleThreadedExecutor(context=ros.context)
+    ex.add_node(recorder)
+    try:
+        talker = ros.add(Node("talker", context=ros.context))
+        pubs = {topic: talker.create_publisher(get_type(type_name), topic, N)
+                for topic, (type_name, _) in THREE_TOPICS.items()}
+        assert ros.spin_until(lambda: all(p.get_subscription_count() == 1
+                                          for p in pubs.values()))
+        publish_three_topics(ros, pubs, burst=True)   # acked, none taken
+        assert sum(recorder.message_counts.values()) == 0
+        assert recorder.drain(lambda: ex.spin_once(timeout_sec=0.05),
+                              cut=lambda: True) == 0
+        t0 = time.monotonic()
+        taken = recorder.drain(lambda: ex.spin_once(timeout_sec=0.05))
+        assert taken == N * len(THREE_TOPICS)
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        ex.remove_node(recorder)
+        ex.shutdown()
+        recorder.destroy_node()
+    check_three_topics(out)
+
+
+def test_spin_drains_a_node_after_the_stop_signal(ros):
+    """run_node's spin calls a node's drain() once a signal stopped it,
+    with a cut that a second signal trips."""
+    import threading
+    from carry_follower.ros import spin
+
+    class Draining(Node):
+        calls: list = []
+
+        def drain(self, spin_once, cut):
+            spin_once()
+            self.calls.append(cut())
+            os.kill(os.getpid(), signal.SIGINT)   # the second signal
+            self.calls.append(cut())
+
+    node = Draining("draining", context=ros.context)
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        timer.start()
+        spin._spin(node, "single")
+    finally:
+        timer.cancel()
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+        node.destroy_node()
+    assert Draining.calls == [False, True]
 
 
 def get_type(type_name: str):
@@ -325,8 +390,9 @@ def test_recorder_process_stopped_by_signal_leaves_a_finished_bag(ros, tmp_path,
             lambda: all(p.get_subscription_count() == 1 for p in pubs.values()),
             timeout_s=30.0)
         assert matched, "recorder process never subscribed"
-        publish_three_topics(ros, pubs)   # returns once the recorder acked all
-        time.sleep(0.5)
+        # Returns once the recorder's readers acked all, many of them not
+        # yet taken: the recorder takes them after the signal.
+        publish_three_topics(ros, pubs, burst=True)
         proc.send_signal(sig)
         assert proc.wait(timeout=30) == 0
     finally:

@@ -847,9 +847,10 @@ class FollowerControllerNode(LifecycleNode):
         try:
             if rclpy.ok(context=self.context):
                 self.publish_zero()
-                # the last word must arrive: wait (briefly) until every
-                # reliable subscriber holds it before the node goes
-                self.torque_pub.wait_for_all_acked(Duration(seconds=0.5))
+                # the last word must arrive: wait until every reliable
+                # subscriber holds it before the node goes (at most 2 s, for
+                # a subscriber starved of CPU on a loaded machine)
+                self.torque_pub.wait_for_all_acked(Duration(seconds=2.0))
         finally:
             return super().destroy_node()
 

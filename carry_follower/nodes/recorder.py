@@ -19,8 +19,10 @@ it, keep-last ``queue_depth``; with no publisher known yet, reliable/volatile
 (best-effort for ``/clock``), revised once publishers appear.
 
 Ctrl-C and SIGTERM end the spin (``carry_follower.ros.spin.run_node``, the
-entry point of every node); the node is then destroyed, which closes the
-bag, so the file gets its summary and ``metadata.yaml``.
+entry point of every node); the recorder then takes what its readers still
+hold until nothing has come for 0.3 s (at most 3 s; a second signal cuts
+it short), and the node is destroyed, which closes the bag, so the file
+gets its summary and ``metadata.yaml``.
 """
 
 from __future__ import annotations
@@ -377,6 +379,27 @@ class Recorder(Node):
     def recorded_topics(self) -> dict[str, str]:
         """Topic -> type of every topic subscribed to."""
         return {t: r.type_name for t, r in self._recordings.items()}
+
+    def drain(self, spin_once, quiet_s: float = 0.3, limit_s: float = 3.0,
+              cut=lambda: False) -> int:
+        """Take the messages the readers still hold: ``spin_once()`` until
+        none has come for ``quiet_s`` (at most ``limit_s``, or until
+        ``cut()``); the number taken.  Run after the stop signal, before
+        the bag closes: what a sender published last before it stopped
+        (the controller's zero torque) may have reached this process, and
+        been acknowledged, without being taken yet."""
+        start = time.monotonic()
+        total = sum(self._counts.values())
+        last, seen = start, total
+        while not cut():
+            now = time.monotonic()
+            if now - last >= quiet_s or now - start >= limit_s:
+                break
+            spin_once()
+            count = sum(self._counts.values())
+            if count != seen:
+                seen, last = count, time.monotonic()
+        return seen - total
 
     def close(self) -> None:
         """Stop recording and finish the bag (idempotent)."""

@@ -79,6 +79,12 @@ def _spin(node, default: str) -> None:
     try:
         while not stop and rclpy.ok(context=node.context):
             ex.spin_once(timeout_sec=0.1)
+        drain = getattr(node, "drain", None)
+        if stop and drain is not None and rclpy.ok(context=node.context):
+            # A node that takes what its readers still hold before it goes
+            # (the recorder) does so; a second signal cuts that short.
+            drain(lambda: ex.spin_once(timeout_sec=0.05),
+                  cut=lambda: len(stop) > 1)
     finally:
         ex.remove_node(node)
         ex.shutdown()
