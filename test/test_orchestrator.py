@@ -404,10 +404,14 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
     msgs = rosbags_messages(bag)
     status = [m for t, _, _, m in msgs if t == "/follower_controller/status"]
     assert len(status) > 10
-    # The controller's last word, in the finished bag, is zero torque.
+    # The controller's last word, in the finished bag, is zero torque, after
+    # a drive under way.  (Not always right after a driving torque: the
+    # simulators stop with it, and a controller starved of CPU on a loaded
+    # machine has braked on their stale states before its own stop.)
     torques = [list(m.data) for t, _, _, m in msgs
                if t == "/follower/wheel_torques"]
-    assert len(torques) > 10 and any(abs(x) > 0 for x in torques[-2])
+    assert len(torques) > 10
+    assert any(abs(x) > 0 for d in torques for x in d)
     assert torques[-1] == [0.0, 0.0]
 
 
