@@ -390,8 +390,8 @@ def test_recorder_process_stopped_by_signal_leaves_a_finished_bag(ros, tmp_path,
             lambda: all(p.get_subscription_count() == 1 for p in pubs.values()),
             timeout_s=30.0)
         assert matched, "recorder process never subscribed"
-        # Returns once the recorder's readers acked all, many of them not
-        # yet taken: the recorder takes them after the signal.
+        # Returns once the recorder's readers acked all; the signal follows
+        # at once, and what the recorder had not yet taken it takes then.
         publish_three_topics(ros, pubs, burst=True)
         proc.send_signal(sig)
         assert proc.wait(timeout=30) == 0

@@ -57,7 +57,7 @@ from carry_follower.io.bag import (
     qos_profiles_yaml,
 )
 from carry_follower.params import ParameterError
-from carry_follower.ros.spin import run_node
+from carry_follower.ros.spin import run_node, spin_until_quiet
 
 #: Topics whose publishers are best-effort by convention; subscribed
 #: best-effort until the actual offers are known.
@@ -388,18 +388,11 @@ class Recorder(Node):
         the bag closes: what a sender published last before it stopped
         (the controller's zero torque) may have reached this process, and
         been acknowledged, without being taken yet."""
-        start = time.monotonic()
-        total = sum(self._counts.values())
-        last, seen = start, total
-        while not cut():
-            now = time.monotonic()
-            if now - last >= quiet_s or now - start >= limit_s:
-                break
-            spin_once()
-            count = sum(self._counts.values())
-            if count != seen:
-                seen, last = count, time.monotonic()
-        return seen - total
+        def taken() -> int:
+            return sum(self._counts.values())
+        before = taken()
+        spin_until_quiet(spin_once, taken, quiet_s, limit_s, cut)
+        return taken() - before
 
     def close(self) -> None:
         """Stop recording and finish the bag (idempotent)."""

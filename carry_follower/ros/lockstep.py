@@ -47,6 +47,7 @@ from ..params import Config
 from ..simulation.scenarios import Scenario
 from .convert import ns_to_stamp
 from .simbase import CLOCK_QOS
+from .spin import spin_until_quiet
 
 #: A stage that does not complete within this wall time is an error.
 STAGE_TIMEOUT_S = 10.0
@@ -428,16 +429,9 @@ class LockstepRunner:
     def spin_until_quiet(self, counts, quiet_s: float = 0.5,
                          timeout_s: float = 10.0) -> bool:
         """Spin until ``counts()`` has not changed for ``quiet_s``."""
-        deadline = time.monotonic() + timeout_s
-        last, since = counts(), time.monotonic()
-        while time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.02)
-            now = counts()
-            if now != last:
-                last, since = now, time.monotonic()
-            elif time.monotonic() - since >= quiet_s:
-                return True
-        return False
+        return spin_until_quiet(
+            lambda: self.executor.spin_once(timeout_sec=0.02), counts,
+            quiet_s, timeout_s)
 
     def shutdown(self) -> None:
         self.stop_controller()

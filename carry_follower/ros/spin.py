@@ -29,6 +29,7 @@ import inspect
 import os
 import signal
 import sys
+import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -70,6 +71,23 @@ def stop_on_signals() -> tuple[list[int], dict]:
     old = {sig: signal.signal(sig, on_signal)
            for sig in (signal.SIGINT, signal.SIGTERM)}
     return got, old
+
+
+def spin_until_quiet(spin_once, counts, quiet_s: float, timeout_s: float,
+                     cut=lambda: False) -> bool:
+    """Call ``spin_once()`` until ``counts()`` has not changed for
+    ``quiet_s``: True; False once ``timeout_s`` has passed or ``cut()``
+    is true (checked before each spin)."""
+    deadline = time.monotonic() + timeout_s
+    last, since = counts(), time.monotonic()
+    while time.monotonic() < deadline and not cut():
+        spin_once()
+        now = counts()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return True
+    return False
 
 
 def _spin(node, default: str) -> None:
