@@ -24,7 +24,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from carry_follower.io.bag import BagReader, deserialize  # noqa: E402
-from carry_follower.nodes.recorder import Recorder  # noqa: E402
+from carry_follower.nodes.recorder import Recorder, RecorderSettings  # noqa: E402
 from carry_follower.params import ParameterError  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -133,15 +133,25 @@ def publish_three_topics(ros, pubs, *, acked: bool = True,
 # In-process
 # --------------------------------------------------------------------------
 
-def test_records_three_named_topics_subscribed_before_publishers(ros, tmp_path):
+@pytest.mark.parametrize("take_period", [0.02, 0.0], ids=["batched", "per-message"])
+def test_records_three_named_topics_subscribed_before_publishers(ros, tmp_path,
+                                                                 take_period):
     out = tmp_path / "named"
     recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
         Parameter("output", value=str(out)),
         Parameter("topics", value=list(THREE_TOPICS)),
         Parameter("types", value=[t for t, _ in THREE_TOPICS.values()]),
+        Parameter("take_period", value=take_period),
     ]))
     # Subscribed at construction, before any publisher exists.
     assert set(recorder.recorded_topics) == set(THREE_TOPICS)
+    # Batched: the executor does not wait on the subscriptions (the
+    # recorder's timer takes their messages), nor has any QoS event handler
+    # of theirs to wait on; one callback per message: both, as rclpy makes them.
+    subs = [s for s in recorder.subscriptions if s.topic_name in THREE_TOPICS]
+    assert len(subs) == len(THREE_TOPICS)
+    assert all(ros.executor.can_execute(s) == (take_period == 0) for s in subs)
+    assert all(bool(s.event_handlers) == (take_period == 0) for s in subs)
 
     talker = ros.add(Node("talker", context=ros.context))
     pubs = {topic: talker.create_publisher(get_type(type_name), topic, 10)
@@ -311,6 +321,60 @@ def test_late_best_effort_publisher_is_matched(ros, tmp_path):
     assert [list(m.data) for m in got[topic][1]] == [[float(i), -float(i)] for i in range(N)]
 
 
+def test_log_time_is_the_reception_time_not_the_take_time(ros, tmp_path):
+    """On the wall clock the log time is when the message reached the
+    process, whenever it was taken: messages held 0.3 s before the recorder
+    is spun again keep log times within a few ms of their publish times."""
+    from geometry_msgs.msg import Twist
+
+    out = tmp_path / "received.mcap"
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=["/leader/cmd_vel"]),
+        Parameter("types", value=["geometry_msgs/msg/Twist"]),
+    ]))
+    talker = ros.add(Node("talker", context=ros.context))
+    pub = talker.create_publisher(Twist, "/leader/cmd_vel", 10)
+    assert ros.spin_until(lambda: pub.get_subscription_count() == 1)
+    sent = []
+    for i in range(5):
+        sent.append(time.time_ns())
+        pub.publish(twist(i))
+    assert pub.wait_for_all_acked(Duration(seconds=5.0))
+    time.sleep(0.3)              # nothing spins: the messages wait to be taken
+    taken_after = time.time_ns()
+    assert ros.spin_until(lambda: recorder.message_counts["/leader/cmd_vel"] == 5)
+    ros.remove(recorder)
+    reader = BagReader(out)
+    logs = [t for _, _, t, _ in reader.messages(["/leader/cmd_vel"])]
+    assert len(logs) == 5
+    for sent_ns, log_ns in zip(sent, logs):
+        assert sent_ns <= log_ns < taken_after - 200_000_000
+
+
+def test_a_best_effort_publisher_on_a_reliable_topic_is_reported(ros, tmp_path):
+    """A topic subscribed reliable (its first publisher offered reliable)
+    cannot match a later best-effort publisher; the batched subscriptions
+    have no QoS event handler, so the discovery reports it, once."""
+    from std_msgs.msg import String
+
+    recorder = ros.add(Recorder(context=ros.context, parameter_overrides=[
+        Parameter("output", value=str(tmp_path / "mixed")),
+        Parameter("topics", value=["/scenario/name"]),
+        Parameter("discovery_period", value=0.1),
+    ]))
+    talker = ros.add(Node("talker", context=ros.context))
+    reliable = talker.create_publisher(String, "/scenario/name", 10)
+    assert ros.spin_until(lambda: reliable.get_subscription_count() == 1)
+    ros.spin_for(0.3)
+    assert recorder.unmatched_topics == set()
+    talker.create_publisher(
+        String, "/scenario/name",
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    assert ros.spin_until(lambda: recorder.unmatched_topics == {"/scenario/name"})
+    ros.remove(recorder)
+
+
 def test_log_time_is_sim_time_under_use_sim_time(ros, tmp_path):
     from geometry_msgs.msg import Twist
     from rosgraph_msgs.msg import Clock
@@ -357,6 +421,12 @@ def test_bad_parameters_fail_at_start_up(ros, tmp_path):
             Parameter("topics", value=["/a"]),
             Parameter("types", value=["String"]),
         ])
+    with pytest.raises(ParameterError, match="take_period"):
+        Recorder(context=ros.context, message_info=False, parameter_overrides=[
+            Parameter("output", value=str(tmp_path / "w")),
+        ])
+    with pytest.raises(ParameterError, match="take_period"):
+        RecorderSettings(output=str(tmp_path / "v"), take_period=-0.01)
     with pytest.raises(ParameterError, match="array of strings"):
         Recorder(context=ros.context, parameter_overrides=[
             Parameter("output", value=str(tmp_path / "z")),

@@ -11,9 +11,27 @@ of ``ros2 bag record`` the project needs, with :class:`carry_follower.io.bag.Bag
   it shows up in the graph.
 
 Messages are taken with ``raw=True`` and written as the CDR bytes that
-arrived (no re-serialization), with log time = this node's clock
-(``use_sim_time`` -> sim time) and publish time = the sender's source
-timestamp.  The requested QoS follows rosbag2's rule: reliable only if every
+arrived (no re-serialization), with publish time = the sender's source
+timestamp and log time = the time the message reached this process (the
+middleware's reception timestamp), or this node's clock when it is on sim
+time (``use_sim_time``) or the reception time is not known.
+
+The messages are taken in batches: every ``take_period`` seconds (0.02) a
+timer takes all that each subscription holds, straight from its handle;
+the executor never waits on the subscriptions themselves (their callback
+group keeps them out of its wait set).  A wake of rclpy's
+``SingleThreadedExecutor`` costs a few hundred microseconds of Python
+(its wait set is rebuilt each time); one wake per message made the
+recorder the costliest process of a run (about half a core at the ~800
+messages/s of a realtime drive), one wake per batch costs a fraction of
+that (``benchmarks/bench_recorder.py``).  The batched subscriptions have
+no QoS event handlers either: with them rmw_fastrtps woke the wait once
+per message all the same.  rclpy's default handler warned of a publisher
+whose QoS the subscription cannot match; the recorder's discovery makes
+that check itself (rosbag2's rule: a best-effort offer on a topic
+subscribed reliable, whose messages are then not recorded) and warns
+once per topic.  ``take_period`` 0 takes each message in its own
+callback, as the executor delivers it, with rclpy's default handlers.  The requested QoS follows rosbag2's rule: reliable only if every
 publisher offers reliable, transient_local only if every publisher offers
 it, keep-last ``queue_depth``; with no publisher known yet, reliable/volatile
 (best-effort for ``/clock``), revised once publishers appear.
@@ -39,7 +57,9 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
-from rclpy.clock import Clock, ClockType
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType, ROSClock
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -47,6 +67,7 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.subscription import Subscription
 
 from carry_follower.io.bag import (
     BagWriter,
@@ -74,6 +95,7 @@ class RecorderSettings:
     discovery_period: float = 0.5
     queue_depth: int = 1000
     include_hidden: bool = False
+    take_period: float = 0.02
 
     def __post_init__(self) -> None:
         if not self.output:
@@ -99,6 +121,8 @@ class RecorderSettings:
                 f"discovery_period = {self.discovery_period}: must be in [0.05, 10] s")
         if not 1 <= self.queue_depth <= 100_000:
             raise ParameterError(f"queue_depth = {self.queue_depth}: must be in [1, 100000]")
+        if not 0.0 <= self.take_period <= 1.0:
+            raise ParameterError(f"take_period = {self.take_period}: must be in [0, 1] s")
 
     @property
     def discover_all(self) -> bool:
@@ -129,6 +153,16 @@ def request_qos(topic: str, offers: list[QoSProfile], depth: int) -> QoSProfile:
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
+class _TakenByTheRecorder(ReentrantCallbackGroup):
+    """The recorded subscriptions' group: the executor runs the QoS event
+    handlers of its members, never their subscriptions, which it then
+    leaves out of its wait set; the recorder takes their messages on its
+    own timer (``Recorder._take_all``)."""
+
+    def can_execute(self, entity) -> bool:
+        return not isinstance(entity, Subscription)
+
+
 def is_hidden(topic: str) -> bool:
     return any(part.startswith("_") for part in topic.split("/"))
 
@@ -141,7 +175,8 @@ def default_output() -> str:
 class _Recording:
     """One recorded topic: its subscription and what is known of it."""
 
-    __slots__ = ("topic", "type_name", "subscription", "qos", "provisional", "in_bag")
+    __slots__ = ("topic", "type_name", "subscription", "qos", "provisional", "in_bag",
+                 "warned")
 
     def __init__(self, topic: str, type_name: str) -> None:
         self.topic = topic
@@ -150,22 +185,31 @@ class _Recording:
         self.qos: QoSProfile | None = None
         self.provisional = True     # subscribed before any publisher was known
         self.in_bag = False         # schema/channel written
+        self.warned = False         # an offer it cannot match was reported
 
 
 class Recorder(Node):
     """Record topics to an MCAP bag; see the module docstring.
 
-    ``message_info=False`` takes the messages without their info, so the
-    publish time written is the log time: for an in-process lockstep run on
-    rclpy's ``EventsExecutor``, which fails on raw subscriptions that ask
-    for the message info (``SystemError``), and where the sender's
-    wall-clock source timestamp would not match sim-time log times anyway.
+    ``message_info=False`` takes each message in its own callback without
+    its info, so the publish time written is the log time: for an
+    in-process lockstep run on rclpy's ``EventsExecutor``, which fails on
+    subscriptions that ask for the message info (``SystemError``), and
+    where the sender's wall-clock source timestamp would not match sim-time
+    log times anyway.  It needs ``take_period`` 0 (the ``EventsExecutor``
+    does not go by callback groups).
     """
 
     def __init__(self, message_info: bool = True, **kwargs: Any) -> None:
         super().__init__("recorder", **kwargs)
         self._message_info = bool(message_info)
         self.settings = self._read_parameters()
+        if not self._message_info and self.settings.take_period > 0:
+            raise ParameterError(
+                f"take_period = {self.settings.take_period}: must be 0 for a "
+                "recorder without message info (each message in its own callback)")
+        self._batched = self.settings.take_period > 0
+        self._group = _TakenByTheRecorder() if self._batched else None
         self._recordings: dict[str, _Recording] = {}
         self._counts: dict[str, int] = {}
         self._wanted: dict[str, str] = {}      # explicit topic -> type ('' = from graph)
@@ -192,6 +236,11 @@ class Recorder(Node):
         self._discovery_timer = self.create_timer(
             self.settings.discovery_period, self._discover,
             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._take_timer = None
+        if self._batched:
+            self._take_timer = self.create_timer(
+                self.settings.take_period, self._take_all,
+                clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._discover()
 
     # -- parameters ------------------------------------------------------------
@@ -227,6 +276,12 @@ class Recorder(Node):
         hidden = self.declare_parameter(
             "include_hidden", False, ro("Also record hidden topics (a name part "
                                         "starting with '_') when discovering"))
+        take = self.declare_parameter(
+            "take_period", 0.02, ro(
+                "Seconds between the takes of what every subscription holds (one "
+                "executor wake per batch); 0 = each message in its own callback "
+                "(one wake per message)",
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)]))
 
         def strings(param: Any) -> tuple[str, ...]:
             value = param.value
@@ -240,7 +295,8 @@ class Recorder(Node):
         return RecorderSettings(
             output=output.value or default_output(), topics=strings(topics),
             types=strings(types), discovery_period=float(period.value),
-            queue_depth=int(depth.value), include_hidden=bool(hidden.value))
+            queue_depth=int(depth.value), include_hidden=bool(hidden.value),
+            take_period=float(take.value))
 
     # -- subscriptions -----------------------------------------------------------
 
@@ -272,8 +328,13 @@ class Recorder(Node):
         callback = (functools.partial(self._on_message, rec.topic)
                     if self._message_info
                     else functools.partial(self._on_message_only, rec.topic))
+        extra: dict[str, Any] = {}
+        if self._batched:
+            extra = dict(callback_group=self._group,
+                         event_callbacks=SubscriptionEventCallbacks(
+                             use_default_callbacks=False))
         rec.subscription = self.create_subscription(
-            msg_class, rec.topic, callback, rec.qos, raw=True)
+            msg_class, rec.topic, callback, rec.qos, raw=True, **extra)
         self.get_logger().info(
             f"subscribed to {rec.topic} [{rec.type_name}] "
             f"{rec.qos.reliability.name.lower()}/{rec.qos.durability.name.lower()}"
@@ -307,12 +368,30 @@ class Recorder(Node):
         if not rec.in_bag:
             self._add_to_bag(rec, offers)
 
+    def _check_offers(self, rec: _Recording) -> None:
+        """Warn (once) of a best-effort publisher on a topic subscribed
+        reliable: the middleware does not match them, so its messages are
+        not recorded.  (The batched subscriptions have no QoS event handler
+        to say so.)"""
+        if rec.warned or rec.qos.reliability != ReliabilityPolicy.RELIABLE:
+            return
+        for info in self.get_publishers_info_by_topic(rec.topic):
+            if info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT:
+                rec.warned = True
+                self.get_logger().warning(
+                    f"{rec.topic}: publisher {info.node_namespace.rstrip('/')}/"
+                    f"{info.node_name} offers best_effort, subscribed reliable: "
+                    "its messages are not recorded")
+                return
+
     def _discover(self) -> None:
         if self._closed:
             return
         for rec in list(self._recordings.values()):
             if rec.provisional:
                 self._revise(rec)
+            elif self._batched:
+                self._check_offers(rec)
         for topic, types in self.get_topic_names_and_types():
             if topic in self._recordings or topic in self._failed or not types:
                 continue
@@ -329,21 +408,46 @@ class Recorder(Node):
     # -- messages ----------------------------------------------------------------
 
     def _on_message(self, topic: str, data: bytes, info: dict) -> None:
-        source = info.get("source_timestamp") if isinstance(info, dict) else None
-        self._record(topic, data, source)
+        self._record(topic, data, info)
 
     def _on_message_only(self, topic: str, data: bytes) -> None:
         self._record(topic, data, None)
 
-    def _record(self, topic: str, data: bytes, source: int | None) -> None:
+    def _take_all(self) -> int:
+        """Take and record every message the subscriptions hold (the batch
+        timer's callback); the number taken.  ``take_message`` on the
+        subscription's handle is what rclpy's executors call to take."""
+        if self._closed:
+            return 0
+        taken = 0
+        for rec in list(self._recordings.values()):
+            sub = rec.subscription
+            if sub is None:
+                continue
+            handle = sub.handle
+            with handle:
+                while True:
+                    got = handle.take_message(sub.msg_type, True)
+                    if got is None:
+                        break
+                    self._record(rec.topic, got[0], got[1])
+                    taken += 1
+        return taken
+
+    def _record(self, topic: str, data: bytes, info: dict | None) -> None:
         if self._closed:
             return
         rec = self._recordings[topic]
         if not rec.in_bag:
             # Subscribed before any publisher was known: the sender exists now.
             self._add_to_bag(rec, self._offers(topic))
-        now = self._now_ns()
-        self._writer.write(topic, data, now, publish_time_ns=source if source else now)
+        if info:
+            source = info.get("source_timestamp")
+            received = None if self._sim_time() else info.get("received_timestamp")
+        else:
+            source = received = None
+        log = received if received else self._now_ns()
+        self._writer.write(topic, data, log, publish_time_ns=source if source else log)
         self._counts[topic] += 1
         listeners = self._listeners.get(topic)
         if listeners is not None:
@@ -356,6 +460,10 @@ class Recorder(Node):
         lockstep run's summary) reads it from here rather than taking each
         message a second time from a subscription of its own."""
         self._listeners.setdefault(self.resolve_topic_name(topic), []).append(listener)
+
+    def _sim_time(self) -> bool:
+        clock = self._log_clock
+        return isinstance(clock, ROSClock) and clock.ros_time_is_active
 
     def _now_ns(self) -> int:
         """This node's clock in ns: ``Clock.now()`` without the ``Time``
@@ -370,6 +478,12 @@ class Recorder(Node):
     def message_counts(self) -> dict[str, int]:
         """Messages written so far, per topic (topics subscribed to, even at 0)."""
         return dict(self._counts)
+
+    @property
+    def unmatched_topics(self) -> set[str]:
+        """Topics with a publisher the subscription cannot match (reported
+        by the discovery, see ``_check_offers``)."""
+        return {t for t, r in self._recordings.items() if r.warned}
 
     @property
     def bag_path(self):
@@ -398,11 +512,15 @@ class Recorder(Node):
         """Stop recording and finish the bag (idempotent)."""
         if self._closed:
             return
+        if self._batched and self.context.ok():
+            self._take_all()     # what came since the last batch
         self._closed = True
-        try:
-            self._discovery_timer.cancel()
-        except Exception:  # noqa: BLE001 - context may already be shut down
-            pass
+        for timer in (self._discovery_timer, self._take_timer):
+            try:
+                if timer is not None:
+                    timer.cancel()
+            except Exception:  # noqa: BLE001 - context may already be shut down
+                pass
         try:
             # Topics subscribed to but never heard from are listed all the same.
             for rec in self._recordings.values():

@@ -292,11 +292,13 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 from ..nodes.recorder import Recorder
                 topics = topics_for(True)
                 nonlocal recorder
-                # Without message info: the EventsExecutor of the lockstep
-                # cannot hand it over on raw subscriptions.
+                # Without message info, each message in its own callback:
+                # the EventsExecutor of the lockstep cannot hand the info
+                # over, and does not go by the batched takes' callback group.
                 recorder = Recorder(context=context, message_info=False,
                                     parameter_overrides=[
                     Parameter("output", value=str(args.record)),
+                    Parameter("take_period", value=0.0),
                     Parameter("topics", value=list(topics)),
                     Parameter("types", value=list(topics.values())),
                     Parameter("use_sim_time", value=True)])
