@@ -46,11 +46,15 @@ setup: $(STAMP)
 # renames items through an attribute pytest 9 no longer reads.)
 TEST_WORKERS ?= auto
 # The wall-clock pass runs beside the parallel one where this machine lets
-# a process take SCHED_FIFO (CAP_SYS_NICE): pytest and every process it
-# starts on SCHED_FIFO priority 10, the parallel pass at nice 19, so the
-# parallel tests only take the CPU the wall-clock ones leave (the tests'
-# ROS domains split 1-80 / 81-100).  Its output is printed when both are
-# done.  Elsewhere, or with TEST_SIDE_BY_SIDE=0, one after the other.
+# a process take a real-time policy (CAP_SYS_NICE): pytest and every
+# process it starts on SCHED_RR priority 10, the parallel pass at nice 19,
+# so the parallel tests only take the CPU the wall-clock ones leave (the
+# tests' ROS domains split 1-80 / 81-100).  Round-robin, not FIFO: a
+# thread that spins hands the core on to the other threads of its
+# priority after its time slice (on SCHED_FIFO, two Fast DDS threads
+# spinning at start-up held both cores from every other process for 15
+# minutes).  Its output is printed when both are done.  Elsewhere, or
+# with TEST_SIDE_BY_SIDE=0, one after the other.
 TEST_SIDE_BY_SIDE ?= auto
 # Both passes share one colcon-built test workspace (the first to need it
 # builds it, under a lock), in a directory removed at the end.
@@ -61,9 +65,9 @@ test: export OPENBLAS_NUM_THREADS ?= 1
 test: $(STAMP)
 	@t0=$$(date +%s.%N); mkdir -p $(OUT); \
 	export CARRY_FOLLOWER_TEST_WS_ROOT=$$(mktemp -d); \
-	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -f 10 true 2>/dev/null; then \
-	  echo "make test: the wall-clock tests on SCHED_FIFO beside the parallel pass"; \
-	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -f 10 \
+	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -r 10 true 2>/dev/null; then \
+	  echo "make test: the wall-clock tests on SCHED_RR beside the parallel pass"; \
+	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -r 10 \
 	    $(PY) -m pytest -n 0 -m wallclock > $(OUT)/test_wallclock.log 2>&1 & wpid=$$!; \
 	  CARRY_FOLLOWER_TEST_DOMAINS=1-80 nice -n 19 \
 	    $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not wallclock"; prc=$$?; \
