@@ -48,6 +48,31 @@ def test_docs_table_is_the_named_cases():
         "with: .venv/bin/python test/bad_input_cases.py")
 
 
+def test_a_flood_of_rejected_odometry_logs_once(ros, monkeypatch):  # noqa: F811
+    """200 rejected messages within a second: one warning, and rclpy's
+    logger (which finds its caller's frame on every call, printed or
+    throttled) is called once, not 200 times."""
+    import rclpy.impl.rcutils_logger as rcutils_logger
+    calls = []
+    real = rcutils_logger._find_caller
+
+    def counting(frame):
+        calls.append(1)
+        return real(frame)
+    probe = ControllerProbe(ros.context)
+    try:
+        monkeypatch.setattr(rcutils_logger, "_find_caller", counting)
+        for i in range(200):
+            msg = probe.good("leader", T0 - i * MS)
+            msg.pose.pose.position.x = math.nan
+            probe.odom("leader", msg)
+        monkeypatch.setattr(rcutils_logger, "_find_caller", real)
+        assert probe.node.rejected == {"leader_non_finite": 200}
+        assert len(calls) == 1
+    finally:
+        probe.close()
+
+
 # -- odometry -------------------------------------------------------------------
 
 ODD = [math.nan, math.inf, -math.inf, 1e300, -1e300, 1e20, 2e6, -2e6, 150.0,

@@ -39,6 +39,7 @@ from ..ros.convert import (Rejected, cmd_to_twist, ns_to_stamp,
 from ..ros.params import declare_group, declare_plain, declare_value
 from ..ros.realtime import declare_realtime_priority
 from ..ros.spin import run_node
+from ..ros.throttle import LogThrottle
 
 _LEVEL = {PASS: st.OK, SLOW: st.WARN, STOP: st.ERROR}
 
@@ -47,6 +48,7 @@ class CarryGuardNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("carry_guard", **kwargs)
+        self.throttled = LogThrottle(self.get_logger())
         params = declare_group(self, GuardParams)
         leader = declare_group(self, LeaderParams)
         from rcl_interfaces.msg import ParameterDescriptor
@@ -130,8 +132,7 @@ class CarryGuardNode(Node):
 
     # -- inputs -----------------------------------------------------------------
     def _warn(self, what: str, exc) -> None:
-        self.get_logger().warn(f"{what} rejected: {exc}",
-                               throttle_duration_sec=1.0)
+        self.throttled.warning(f"{what}_rejected", f"{what} rejected: {exc}")
 
     def _on_odom(self, which: str, data: bytes) -> None:
         self.received[which] += 1
@@ -230,9 +231,8 @@ class CarryGuardNode(Node):
         self.last_output = out
         if out.mode != self.mode:
             if out.mode == STOP:
-                self.get_logger().warn(
-                    "stopping the leader: " + ", ".join(out.reasons),
-                    throttle_duration_sec=1.0)
+                self.throttled.warning(
+                    "stopping", "stopping the leader: " + ", ".join(out.reasons))
             elif self.mode == STOP:
                 self.get_logger().info("releasing the leader")
             self.mode = out.mode

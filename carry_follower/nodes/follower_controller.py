@@ -103,6 +103,7 @@ from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
                            torques_to_msg, twist_to_cmd, wheel_order)
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
+from ..ros.throttle import LogThrottle
 from ..ros.params import declare_group_values, declare_plain, read_group
 from ..ros.realtime import declare_realtime_priority
 from ..control.watchdog import CycleWatchdog, PhaseLockedTrigger
@@ -133,6 +134,7 @@ class FollowerControllerNode(LifecycleNode):
 
     def __init__(self, **kwargs):
         super().__init__("follower_controller", **kwargs)
+        self.throttled = LogThrottle(self.get_logger())
         self._created_s = time.monotonic()
         # Every parameter is declared now (so it can be given and seen
         # before configure); configure validates them as groups and loads
@@ -467,8 +469,7 @@ class FollowerControllerNode(LifecycleNode):
     def _reject(self, which: str, exc: Rejected) -> None:
         key = f"{which}_{exc.reason}"
         self.rejected[key] = self.rejected.get(key, 0) + 1
-        self.get_logger().warn(f"{which}/odom rejected: {exc}",
-                               throttle_duration_sec=1.0)
+        self.throttled.warning("odom_rejected", f"{which}/odom rejected: {exc}")
 
     def _on_odom(self, which: str, msg: Odometry | bytes) -> None:
         if self.inputs is None:
@@ -637,8 +638,7 @@ class FollowerControllerNode(LifecycleNode):
             # QP data it cannot represent): brake, count, carry on.
             dec = None
             self.step_errors += 1
-            self.get_logger().error(f"controller step failed: {exc}",
-                                    throttle_duration_sec=1.0)
+            self.throttled.error("step_failed", f"controller step failed: {exc}")
         rec.update(band_margin=dec.margin if dec is not None else 0.0,
                    discarded_states=self._discarded_total(),
                    intent_used=self.core.intent_used,
@@ -726,8 +726,8 @@ class FollowerControllerNode(LifecycleNode):
                 f"({time.monotonic() - self._created_s:.2f} s after the "
                 "node was created)")
         elif readiness != st.ENGAGED and self.engaged_once:
-            self.get_logger().warn(f"disengaged: {st.READINESS[readiness]}",
-                                   throttle_duration_sec=1.0)
+            self.throttled.warning("disengaged",
+                                   f"disengaged: {st.READINESS[readiness]}")
 
     def _assess(self, res) -> tuple[int, str]:
         c = self.core.ctrl

@@ -83,8 +83,8 @@ class FollowerSim(SimNodeBase):
             u = msg_to_torques(msg, self.order)
         except Rejected as exc:
             self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-            self.get_logger().warn(f"wheel_torques rejected: {exc}",
-                                   throttle_duration_sec=1.0)
+            self.throttled.warning("torque_rejected",
+                                   f"wheel_torques rejected: {exc}")
             return
         self.torque = u
         self.torque_ns = self.now_ns

@@ -58,8 +58,7 @@ class LeaderSim(SimNodeBase):
             self.cmd = twist_to_cmd(twist)
         except Rejected as exc:
             self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-            self.get_logger().warn(f"cmd_vel rejected: {exc}",
-                                   throttle_duration_sec=1.0)
+            self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
             return
         self.cmd_ns = self.now_ns
         self.cmd_count += 1
@@ -71,8 +70,7 @@ class LeaderSim(SimNodeBase):
         stamp = stamp_to_ns(msg.header.stamp)
         if stamp and self.now_ns - stamp > self.cmd_timeout * 1e9:
             self.rejected["stale"] = self.rejected.get("stale", 0) + 1
-            self.get_logger().warn("cmd_vel rejected: stale stamp",
-                                   throttle_duration_sec=1.0)
+            self.throttled.warning("cmd_stale", "cmd_vel rejected: stale stamp")
             return
         self._accept(msg.twist)
 

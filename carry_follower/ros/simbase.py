@@ -38,6 +38,7 @@ from rosgraph_msgs.msg import Clock
 from ..params import ControllerParams, ParameterError, SimParams
 from .convert import stamp_to_ns
 from .params import declare_plain, declare_value
+from .throttle import LogThrottle
 from .realtime import declare_realtime_priority
 
 #: QoS of the lockstep /clock: every tick must arrive.
@@ -53,6 +54,7 @@ class SimNodeBase(Node):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
+        self.throttled = LogThrottle(self.get_logger())
         ts = declare_value(self, "controller.ts", ControllerParams().ts,
                            _ro("control period T_s; with sim.substeps it "
                                "sets the integration sub-step [s]"))
