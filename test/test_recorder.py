@@ -459,7 +459,11 @@ def test_recorder_process_stopped_by_signal_leaves_a_finished_bag(ros, tmp_path,
         matched = ros.spin_until(
             lambda: all(p.get_subscription_count() == 1 for p in pubs.values()),
             timeout_s=30.0)
-        assert matched, "recorder process never subscribed"
+        if not matched:
+            log.seek(0)
+            counts = {t: p.get_subscription_count() for t, p in pubs.items()}
+            pytest.fail(f"recorder process never subscribed (matched: {counts}, "
+                        f"running: {proc.poll() is None}); its output:\n{log.read()}")
         # Returns once the recorder's readers acked all; the signal follows
         # at once, and what the recorder had not yet taken it takes then.
         publish_three_topics(ros, pubs, burst=True)
