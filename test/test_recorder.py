@@ -235,6 +235,40 @@ def test_spin_drains_a_node_after_the_stop_signal(ros):
     assert Draining.calls == [False, True]
 
 
+SIGNAL_WHILE_BUILT = r"""
+import os, signal, sys
+from rclpy.node import Node
+from carry_follower.ros.spin import run_node
+
+class Slow(Node):
+    def __init__(self):
+        super().__init__("built_while_signalled")
+        os.kill(os.getpid(), signal.SIGINT)    # lands inside the constructor
+        print("built", flush=True)
+
+    def drain(self, spin_once, cut):
+        print("drained", flush=True)
+
+    def destroy_node(self):
+        print("destroyed", flush=True)
+        super().destroy_node()
+
+sys.exit(run_node(Slow, "slow"))
+"""
+
+
+def test_a_signal_while_the_node_is_built_stops_it_once_built(ros_domain):  # noqa: F811
+    """SIGINT inside the node's constructor: the node is built, drained and
+    destroyed (the recorder closes its bag with what its readers hold),
+    and the process exits 0; before, the signal raised inside the
+    constructor and the node was never destroyed."""
+    res = subprocess.run([sys.executable, "-c", SIGNAL_WHILE_BUILT],
+                         capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.split() == ["built", "drained", "destroyed"], res.stdout + res.stderr
+
+
 def get_type(type_name: str):
     from carry_follower.io.bag import get_message_class
 

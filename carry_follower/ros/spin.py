@@ -1,8 +1,8 @@
 """The ``main()`` every node executable shares.
 
-SIGINT and SIGTERM become ``KeyboardInterrupt`` in the spinning thread
-(rclpy's own signal handler is not installed, because it shuts the context
-down at once and a node could then no longer publish its stop command).
+SIGINT and SIGTERM stop the spin (rclpy's own signal handler is not
+installed, because it shuts the context down at once and a node could
+then no longer publish its stop command).
 The node's ``destroy_node`` runs with the context still valid: the
 controller publishes zero torque, the Twist source a zero Twist.  A bad
 parameter exits with code 2 and a message naming it.
@@ -17,9 +17,9 @@ odometry on a loaded machine.  The recorder keeps the
 fail in the ``EventsExecutor`` of this rclpy).
 ``CARRY_FOLLOWER_EXECUTOR=single`` or ``events`` overrides the choice for
 every node (:func:`make_executor`).
-While spinning, SIGINT/SIGTERM set a flag checked between events (an
+From start-up on, SIGINT/SIGTERM set a flag checked between events (an
 exception raised inside an ``EventsExecutor`` callback would leave it
-mid-event).  A node that declared ``realtime_priority`` gets its process's
+mid-event); one that comes while the node is built stops it once built.  A node that declared ``realtime_priority`` gets its process's
 threads on SCHED_FIFO once built (:mod:`carry_follower.ros.realtime`).
 """
 
@@ -57,17 +57,20 @@ def make_executor(context, default: str = "events"):
                          f"or 'single'")
 
 
-def stop_on_signals() -> tuple[list[int], dict]:
+def stop_on_signals(escalate=lambda: False) -> tuple[list[int], dict]:
     """SIGINT and SIGTERM from now on append their number to the returned
     list instead of raising where they land (raised inside an executor's
     callback, a ``KeyboardInterrupt`` leaves an ``EventsExecutor``
     mid-event or is lost); the spinning loop checks the list between
-    spins.  Also returns the handlers replaced, by signal, for a caller
-    that puts them back."""
+    spins.  A second signal raises ``KeyboardInterrupt`` where it lands
+    while ``escalate()`` is true.  Also returns the handlers replaced, by
+    signal, for a caller that puts them back."""
     got: list[int] = []
 
     def on_signal(signum, _frame):
         got.append(signum)
+        if len(got) > 1 and escalate():
+            raise KeyboardInterrupt
     old = {sig: signal.signal(sig, on_signal)
            for sig in (signal.SIGINT, signal.SIGTERM)}
     return got, old
@@ -90,9 +93,10 @@ def spin_until_quiet(spin_once, counts, quiet_s: float, timeout_s: float,
     return False
 
 
-def _spin(node, default: str) -> None:
+def _spin(node, default: str, stop: list[int] | None = None) -> None:
     ex = make_executor(node.context, default)
-    stop, _ = stop_on_signals()
+    if stop is None:
+        stop, _ = stop_on_signals()
     ex.add_node(node)
     try:
         while not stop and rclpy.ok(context=node.context):
@@ -120,16 +124,24 @@ def _warm_logging() -> None:
 def run_node(factory, name: str, args=None,
              startup_errors=(ParameterError,), executor: str = "single") -> int:
     """Build the node with ``factory`` and spin it; ``startup_errors``
-    raised while building it exit with code 2 and their message."""
+    raised while building it exit with code 2 and their message.
+
+    A signal that comes while the node is being built stops it once it is
+    built, as one that comes while it spins (its drain, then
+    ``destroy_node``): raised inside the constructor, it had left the node
+    unbuilt and never destroyed (the recorder's bag closed at exit without
+    the messages its readers had acknowledged).  A second signal during
+    the build interrupts it."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    building = [True]
+    stop, _ = stop_on_signals(escalate=lambda: building[0])
     node = None
     try:
         node = factory()
+        building[0] = False
         apply_realtime_priority(node)
         _warm_logging()
-        _spin(node, executor)
+        _spin(node, executor, stop)
     except startup_errors as exc:
         what = "bad parameter: " if isinstance(exc, ParameterError) else ""
         print(f"{name}: {what}{exc}", file=sys.stderr)
