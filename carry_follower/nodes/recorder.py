@@ -325,7 +325,7 @@ class Recorder(Node):
 
     def _subscribe(self, rec: _Recording, msg_class: type, offers: list[QoSProfile]) -> None:
         rec.qos = request_qos(rec.topic, offers, self.settings.queue_depth)
-        callback = (functools.partial(self._on_message, rec.topic)
+        callback = (functools.partial(self._record, rec.topic)
                     if self._message_info
                     else functools.partial(self._on_message_only, rec.topic))
         extra: dict[str, Any] = {}
@@ -406,9 +406,6 @@ class Recorder(Node):
             self._start(topic, normalize_type_name(types[0]))
 
     # -- messages ----------------------------------------------------------------
-
-    def _on_message(self, topic: str, data: bytes, info: dict) -> None:
-        self._record(topic, data, info)
 
     def _on_message_only(self, topic: str, data: bytes) -> None:
         self._record(topic, data, None)

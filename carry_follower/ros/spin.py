@@ -19,8 +19,9 @@ fail in the ``EventsExecutor`` of this rclpy).
 every node (:func:`make_executor`).
 From start-up on, SIGINT/SIGTERM set a flag checked between events (an
 exception raised inside an ``EventsExecutor`` callback would leave it
-mid-event); one that comes while the node is built stops it once built.  A node that declared ``realtime_priority`` gets its process's
-threads on SCHED_FIFO once built (:mod:`carry_follower.ros.realtime`).
+mid-event); one that comes while the node is built stops it once built.
+A node that declared ``realtime_priority`` gets its process's threads on
+SCHED_FIFO once built (:mod:`carry_follower.ros.realtime`).
 """
 
 from __future__ import annotations
