@@ -246,6 +246,7 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
     # Generous timeouts: the outcome must not depend on the machine's load.
     rig = Rig(ros_context, stamped, **{"guard.status_timeout": 1.0,
                                        "guard.state_timeout": 3.0,
+                                       "input_timeout": 5.0,
                                        "guard.release_time": 0.0,
                                        "rate": 20.0})
     try:
@@ -282,14 +283,17 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
 
 
 def test_node_rejects_and_counts_bad_inputs(ros_context):
+    # A generous input_timeout: a loaded machine may hand the NaN command
+    # over late, and it must still be judged on its value, not its age.
     rig = Rig(ros_context, stamped=True, **{"guard.status_timeout": 2.0,
                                             "guard.state_timeout": 2.0,
+                                            "input_timeout": 5.0,
                                             "diagnostics_period": 0.05})
     try:
         rig.healthy_inputs()
         assert rig.spin(lambda: rig.guard.status_stamp_ns is not None)
         rig.send(math.nan, 0.0)
-        rig.send(0.2, 0.0, stamp_ns=rig.now() - 2 * 10**9)   # stale stamp
+        rig.send(0.2, 0.0, stamp_ns=rig.now() - 20 * 10**9)  # stale stamp
         rig.status.publish(_status(0, label="distance,level",
                                    data=[0.5, 0.0]))
         rig.status.publish(_status(0, data=[math.nan] * len(
