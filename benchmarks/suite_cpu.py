@@ -46,6 +46,9 @@ def main(argv=None) -> int:
           f"({sum(r['self_s'] for r in rows):.1f} s in pytest, "
           f"{sum(r['children_s'] for r in rows):.1f} s in child processes), "
           f"{sum(r['wall_s'] for r in rows):.1f} s of test wall time")
+    if any("gc_s" in r for r in rows):
+        print(f"the garbage collector in pytest: "
+              f"{sum(r.get('gc_s', 0.0) for r in rows):.1f} s of it")
     by_module = collections.Counter()
     by_test = collections.Counter()
     for r in rows:

@@ -4,6 +4,7 @@ discovery, set in the environment so that child processes inherit them."""
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 
@@ -19,6 +20,21 @@ from domains import next_domain_id  # noqa: E402,F401
 # A test that starts ROS without asking for a domain still gets one of its
 # worker's own, never the default 0 every run would share.
 os.environ["ROS_DOMAIN_ID"] = str(next_domain_id())
+
+# The cyclic garbage collector of the pytest processes: a young generation
+# of 10000 container allocations instead of 700, and what the collection
+# imported frozen out of every later full collection.  A worker holds the
+# bags, traces and messages of its module-scoped fixtures, and with the
+# defaults each full collection traversed them all: 11.4 s of the parallel
+# pass's CPU went to the collector, 5.1 s with these settings
+# (docs/testing.md).  Only when cyclic garbage is reclaimed changes, not
+# what the tests run; node processes and command lines keep the defaults.
+gc.set_threshold(10_000, 10, 10)
+
+
+def pytest_collection_finish(session):
+    gc.collect()
+    gc.freeze()
 
 
 @pytest.fixture
@@ -206,12 +222,23 @@ def pytest_runtest_protocol(item, nextitem):
         c = resource.getrusage(resource.RUSAGE_CHILDREN)
         return (s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime)
 
+    gc_s = [0.0, 0.0]   # this test's collector time, the start of a pass
+
+    def collector(phase, info):
+        if phase == "start":
+            gc_s[1] = time.process_time()
+        else:
+            gc_s[0] += time.process_time() - gc_s[1]
+    gc.callbacks.append(collector)
     (s0, c0), t0 = cpu(), time.monotonic()
-    yield
+    try:
+        yield
+    finally:
+        gc.callbacks.remove(collector)
     (s1, c1), t1 = cpu(), time.monotonic()
     os.makedirs(os.path.dirname(os.path.abspath(prefix)), exist_ok=True)
     with open(f"{prefix}.{os.getpid()}.jsonl", "a") as fh:
         fh.write(json.dumps({"test": item.nodeid, "self_s": s1 - s0,
                              "children_s": c1 - c0, "wall_s": t1 - t0,
-                             "end_unix_s": time.time()})
+                             "gc_s": gc_s[0], "end_unix_s": time.time()})
                  + "\n")
