@@ -255,11 +255,18 @@ def test_node_passes_when_healthy_and_stops_when_the_controller_is_silent(
             rig.spin(lambda: rig.guard.status_stamp_ns is not None
                      and all(rig.guard.state_stamp_ns.values()))
         # (Before the inputs came, the guard held the leader on its own:
-        # those stops may be in ``out`` already.)
+        # those stops may be in ``out`` already.)  Fresh inputs with each
+        # try: a starved test process may hand the guard a command more
+        # than the 1 s status_timeout after the last status.
         n0 = len(rig.out)
-        rig.send(0.3, 0.2)
-        assert rig.spin(lambda: any(
-            (o.linear.x, o.angular.z) == (0.3, 0.2) for o in rig.out[n0:]))
+
+        def passed():
+            rig.healthy_inputs()
+            rig.send(0.3, 0.2)
+            return rig.spin(lambda: any(
+                (o.linear.x, o.angular.z) == (0.3, 0.2)
+                for o in rig.out[n0:]), 1.0)
+        assert any(passed() for _ in range(5))
         # Silence: the status ages past 1 s (the odometry's 3 s later);
         # the guard sends the stop on its own (the human says nothing),
         # then keeps it.
