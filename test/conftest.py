@@ -12,6 +12,11 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
+# Figures at 40 dpi instead of 120, in the test processes and every command
+# line they start: the same figures, drawn on a third of the pixels (the
+# suite's plotting took a fifth of the parallel pass's CPU).
+# test_plotting checks the default DPI and the variable itself.
+os.environ.setdefault("CARRY_FOLLOWER_PLOT_DPI", "40")
 
 # One allocator for every test: unique per test, never shared between the
 # xdist workers of a run, spread by run (see domains.py).

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from carry_follower.params import load_config, paper_faithful_overrides
+from carry_follower.analysis import plotting
 from carry_follower.analysis.plotting import FIGURES, plot_comparison, plot_trace
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
@@ -16,12 +17,17 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SUB_KEYS = ("t_sub", "leader_xy_sub", "follower_xy_sub", "d_sub")
 
 
-def assert_png(path, min_w=400, min_h=300):
+def assert_png(path, min_w_in=10 / 3, min_h_in=2.5):
+    """A PNG of at least ``min_w_in`` x ``min_h_in`` inches at the figures'
+    DPI (400 x 300 px at the default 120; the suite draws at 40, conftest)
+    that is not blank."""
     data = path.read_bytes()
     assert data[:8] == PNG_SIGNATURE, f"{path} is not a PNG"
     img = mpimg.imread(path)
     h, w = img.shape[:2]
-    assert w >= min_w and h >= min_h, f"{path}: only {w}x{h} px"
+    dpi = plotting.DPI
+    assert w >= min_w_in * dpi and h >= min_h_in * dpi, (
+        f"{path}: only {w}x{h} px at {dpi} dpi")
     assert np.ptp(img[..., :3]) > 0.1, f"{path} is blank"
 
 
@@ -163,6 +169,45 @@ def test_import_pulls_in_neither_ros_nor_pyplot():
             "import matplotlib; assert matplotlib.get_backend().lower() == "
             "'agg', matplotlib.get_backend()")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_dpi_comes_from_the_environment():
+    env = {"CARRY_FOLLOWER_PLOT_DPI": " 75 "}
+    assert plotting.dpi_from_env({}) == plotting.DEFAULT_DPI == 120
+    assert plotting.dpi_from_env({"CARRY_FOLLOWER_PLOT_DPI": ""}) == 120
+    assert plotting.dpi_from_env(env) == 75
+    for bad in ("abc", "1.5", "19", "601", "-40"):
+        with pytest.raises(ValueError, match="CARRY_FOLLOWER_PLOT_DPI"):
+            plotting.dpi_from_env({"CARRY_FOLLOWER_PLOT_DPI": bad})
+    # This suite's figures are drawn at its DPI (conftest), here 40.
+    import os
+    assert plotting.DPI == int(os.environ["CARRY_FOLLOWER_PLOT_DPI"])
+    # In a command line: the variable is read at import, a bad one named.
+    code = "import carry_follower.analysis.plotting as p; print(p.DPI)"
+    run = lambda v: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", code], capture_output=True, text=True,
+        env={**os.environ, "CARRY_FOLLOWER_PLOT_DPI": v})
+    assert run("200").stdout.strip() == "200"
+    bad = run("many")
+    assert bad.returncode != 0 and "CARRY_FOLLOWER_PLOT_DPI='many'" \
+        in bad.stderr
+
+
+def test_figures_have_their_size_at_the_default_dpi(tmp_path, baseline_run,
+                                                    monkeypatch):
+    """At the default 120 dpi, the distance figure (9 x 4.8 in) is 1080 x
+    576 px; at this suite's DPI, its size in inches is the same."""
+    arrays, summary = baseline_run
+    keep = {k: arrays[k] for k in ("t", "distance")}
+    sizes = {}
+    for dpi in (plotting.DPI, plotting.DEFAULT_DPI):
+        monkeypatch.setattr(plotting, "DPI", dpi)
+        (p,) = plot_trace(keep, summary, tmp_path / str(dpi))
+        assert p.stem == "distance"
+        assert_png(p)
+        sizes[dpi] = mpimg.imread(p).shape[:2]
+    assert sizes[120] == (576, 1080)
+    assert all(s == (round(4.8 * d), round(9.0 * d)) for d, s in sizes.items())
 
 
 def test_one_sample_and_nan_values(tmp_path, baseline_run):

@@ -26,6 +26,7 @@ pyplot, so they keep no global state and always render with Agg.
 from __future__ import annotations
 
 import math
+import os
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -46,7 +47,32 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Annulus, Circle, Patch  # noqa: E402
 
-DPI = 120
+#: Resolution of the figures [dots per inch]: 120, or the environment's
+#: ``CARRY_FOLLOWER_PLOT_DPI`` (a whole number from 20 to 600; lower for
+#: quick looks and cheap test runs, higher for print).
+DEFAULT_DPI = 120
+DPI_RANGE = (20, 600)
+
+
+def dpi_from_env(environ=os.environ) -> int:
+    """The figures' DPI: ``CARRY_FOLLOWER_PLOT_DPI`` when set, else
+    :data:`DEFAULT_DPI`; a value that is not a whole number in
+    :data:`DPI_RANGE` is refused with the variable's name."""
+    text = environ.get("CARRY_FOLLOWER_PLOT_DPI", "").strip()
+    if not text:
+        return DEFAULT_DPI
+    try:
+        dpi = int(text)
+    except ValueError:
+        dpi = None
+    if dpi is None or not DPI_RANGE[0] <= dpi <= DPI_RANGE[1]:
+        raise ValueError(
+            f"CARRY_FOLLOWER_PLOT_DPI={text!r}: a whole number from "
+            f"{DPI_RANGE[0]} to {DPI_RANGE[1]} expected")
+    return dpi
+
+
+DPI = dpi_from_env()
 #: Interval at which the allowed band is drawn around the leader [s].
 BAND_EVERY_S = 2.0
 
