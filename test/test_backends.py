@@ -86,7 +86,10 @@ def _grid(tmp_path):
 
 
 def test_evaluate_on_dask_equals_local(scheduler):
-    jobs = [("paper", "u_turn", (0.45, 0.55))]
+    # The spin: the shortest drive of the hard set on which paper mode
+    # leaves the tight band (9.4 s; its clairvoyant bound costs 2.4 s of
+    # CPU against the u-turn's 4.4 s, and it runs twice).
+    jobs = [("paper", "spin", (0.45, 0.55))]
     drop = {"wall_s", "step_p99_us", *TIMING_KEYS}
 
     def strip(rows):
@@ -99,12 +102,12 @@ def test_evaluate_on_dask_equals_local(scheduler):
         evaluate.add_clairvoyant(local, lb)
     assert strip(remote) == strip(local)
     bad = [r for r in local if r["violations"]]
-    assert bad, "paper mode leaves the tight band on the u-turn"
+    assert bad, "paper mode leaves the tight band on the spin"
     for r in bad:
         own = falsify.band_margin(r["d_min"], r["d_max"], *r["band"])
         assert r["clairvoyant_margin_m"] >= own
     table = evaluate.violation_table(local)
-    assert "u_turn" in table
+    assert "spin" in table
     assert f"{bad[0]['clairvoyant_margin_m'] * 1e3:+.2f}" in table
 
 
