@@ -182,15 +182,55 @@ def test_the_dpi_comes_from_the_environment():
     # This suite's figures are drawn at its DPI (conftest), here 40.
     import os
     assert plotting.DPI == int(os.environ["CARRY_FOLLOWER_PLOT_DPI"])
-    # In a command line: the variable is read at import, a bad one named.
-    code = "import carry_follower.analysis.plotting as p; print(p.DPI)"
+    # In another process: the variable is read at import; a bad one is
+    # named by check_dpi_env and by the plotting functions, not at import.
+    code = ("import carry_follower.analysis.plotting as p; print(p.DPI); "
+            "p.check_dpi_env()")
     run = lambda v: subprocess.run(  # noqa: E731
         [sys.executable, "-c", code], capture_output=True, text=True,
         env={**os.environ, "CARRY_FOLLOWER_PLOT_DPI": v})
-    assert run("200").stdout.strip() == "200"
+    good = run("200")
+    assert good.returncode == 0 and good.stdout.strip() == "200"
     bad = run("many")
-    assert bad.returncode != 0 and "CARRY_FOLLOWER_PLOT_DPI='many'" \
-        in bad.stderr
+    assert bad.returncode != 0 and bad.stdout.strip() == "120"
+    assert "CARRY_FOLLOWER_PLOT_DPI='many'" in bad.stderr
+
+
+def test_a_bad_dpi_stops_the_tools_before_they_run(tmp_path, baseline_run,
+                                                   monkeypatch, capsys):
+    """Every command line that plots refuses a bad CARRY_FOLLOWER_PLOT_DPI
+    with its other arguments (exit 2), before a drive or a bag is read;
+    the plotting functions refuse it too."""
+    from carry_follower.analysis import reproduce
+    from carry_follower.simulation import sim
+    from carry_follower.tools import analyze_bag, run_scenario
+    try:
+        plotting.dpi_from_env({"CARRY_FOLLOWER_PLOT_DPI": "many"})
+    except ValueError as exc:
+        monkeypatch.setattr(plotting, "_DPI_ERROR", exc)
+    out = tmp_path / "plots"
+    calls = {
+        "sim": lambda: sim.main(["--scenario", "straight", "--plots",
+                                 str(out)]),
+        "run_scenario": lambda: run_scenario.main([
+            "--mode", "lockstep", "--scenario", "straight", "--plots",
+            str(out)]),
+        "analyze_bag": lambda: analyze_bag.main([
+            str(tmp_path / "no.mcap"), "--plots", str(out)]),
+        "reproduce": lambda: reproduce.main(["--out", str(tmp_path / "r"),
+                                             "--quiet"]),
+    }
+    for name, call in calls.items():
+        assert call() == 2, name
+        err = capsys.readouterr().err
+        assert "error: CARRY_FOLLOWER_PLOT_DPI='many'" in err, (name, err)
+    assert not out.exists() and not (tmp_path / "r").exists()
+    arrays, summary = baseline_run
+    with pytest.raises(ValueError, match="CARRY_FOLLOWER_PLOT_DPI"):
+        plot_trace(arrays, summary, out)
+    with pytest.raises(ValueError, match="CARRY_FOLLOWER_PLOT_DPI"):
+        plot_comparison([("a", arrays, summary)], out, "c")
+    assert not out.exists()
 
 
 def test_figures_have_their_size_at_the_default_dpi(tmp_path, baseline_run,

@@ -72,7 +72,20 @@ def dpi_from_env(environ=os.environ) -> int:
     return dpi
 
 
-DPI = dpi_from_env()
+try:
+    DPI = dpi_from_env()
+    _DPI_ERROR: ValueError | None = None
+except ValueError as _exc:
+    DPI, _DPI_ERROR = DEFAULT_DPI, _exc
+
+
+def check_dpi_env() -> None:
+    """Raise the ``ValueError`` of a bad ``CARRY_FOLLOWER_PLOT_DPI`` (read
+    at import).  The tools call it with their other arguments, so that a
+    run that would plot stops before it starts; :func:`plot_trace` and
+    :func:`plot_comparison` call it too."""
+    if _DPI_ERROR is not None:
+        raise ValueError(str(_DPI_ERROR))
 #: Interval at which the allowed band is drawn around the leader [s].
 BAND_EVERY_S = 2.0
 
@@ -552,6 +565,7 @@ def plot_trace(arrays: Mapping[str, Any], summary: Mapping[str, Any],
     ``constraint_mode`` for limits and titles, and optionally
     ``torque_limits`` ``[u_min, u_max]``.
     """
+    check_dpi_env()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -578,6 +592,7 @@ def plot_comparison(runs: Sequence[Run], outdir, name: str,
     Runs without a distance series are left out; with none, nothing is
     written and ``None`` returned.
     """
+    check_dpi_env()
     usable = [(lab, _distance_series(a), s) for lab, a, s in runs]
     usable = [(lab, ser, s) for lab, ser, s in usable if ser is not None]
     if not usable:

@@ -252,6 +252,9 @@ def main(argv=None) -> int:
         (lambda *a: print(*a, file=sys.stderr))
     try:
         base = load_config(args.params_file)
+        if not args.no_plots:
+            from .plotting import check_dpi_env
+            check_dpi_env()
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

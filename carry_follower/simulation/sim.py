@@ -542,6 +542,9 @@ def main(argv=None) -> int:
         scenario = scenario_from_args(args)
         plant = plant_from_args(args, cfg)
         faults = faults_from_args(args)
+        if args.plots:
+            from ..analysis.plotting import check_dpi_env
+            check_dpi_env()
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

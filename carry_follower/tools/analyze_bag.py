@@ -104,6 +104,13 @@ def main(argv=None) -> int:
                     help="write the summary (a list for several bags)")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
     args = ap.parse_args(argv)
+    if args.plots:
+        from ..analysis.plotting import check_dpi_env
+        try:
+            check_dpi_env()
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     runs = []
     for b in args.bags:
         try:

@@ -729,6 +729,9 @@ def main(argv=None) -> int:
                              "states of every sub-step (not "
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
+        if args.plots:
+            from ..analysis.plotting import check_dpi_env
+            check_dpi_env()
         _check_pause(args)
         from ..ros.realtime import PRIORITY_MAX
         if not 0 <= args.realtime_priority <= PRIORITY_MAX:
