@@ -203,7 +203,7 @@ def test_a_bad_dpi_stops_the_tools_before_they_run(tmp_path, baseline_run,
     the plotting functions refuse it too."""
     from carry_follower.analysis import reproduce
     from carry_follower.simulation import sim
-    from carry_follower.tools import analyze_bag, run_scenario
+    from carry_follower.tools import analyze_bag, doc_figures, run_scenario
     try:
         plotting.dpi_from_env({"CARRY_FOLLOWER_PLOT_DPI": "many"})
     except ValueError as exc:
@@ -224,6 +224,10 @@ def test_a_bad_dpi_stops_the_tools_before_they_run(tmp_path, baseline_run,
         assert call() == 2, name
         err = capsys.readouterr().err
         assert "error: CARRY_FOLLOWER_PLOT_DPI='many'" in err, (name, err)
+    with pytest.raises(SystemExit) as exc:   # argparse's usage error
+        doc_figures.main(["--drives", "spin", "--out", str(out)])
+    assert exc.value.code == 2
+    assert "CARRY_FOLLOWER_PLOT_DPI='many'" in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "r").exists()
     arrays, summary = baseline_run
     with pytest.raises(ValueError, match="CARRY_FOLLOWER_PLOT_DPI"):

@@ -47,8 +47,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Annulus, Circle, Patch  # noqa: E402
 
-#: Resolution of the figures [dots per inch]: 120, or the environment's
-#: ``CARRY_FOLLOWER_PLOT_DPI`` (a whole number from 20 to 600; lower for
+#: The figures' resolution [dots per inch] unless the environment's
+#: ``CARRY_FOLLOWER_PLOT_DPI`` sets one in :data:`DPI_RANGE` (lower for
 #: quick looks and cheap test runs, higher for print).
 DEFAULT_DPI = 120
 DPI_RANGE = (20, 600)
@@ -72,6 +72,8 @@ def dpi_from_env(environ=os.environ) -> int:
     return dpi
 
 
+#: The figures' resolution, read from the environment at import (a bad
+#: value leaves the default here and is raised by :func:`check_dpi_env`).
 try:
     DPI = dpi_from_env()
     _DPI_ERROR: ValueError | None = None
@@ -86,6 +88,8 @@ def check_dpi_env() -> None:
     :func:`plot_comparison` call it too."""
     if _DPI_ERROR is not None:
         raise ValueError(str(_DPI_ERROR))
+
+
 #: Interval at which the allowed band is drawn around the leader [s].
 BAND_EVERY_S = 2.0
 

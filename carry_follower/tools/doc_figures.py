@@ -55,6 +55,11 @@ def main(argv=None) -> int:
             load_scenario(drive)
     except (KeyError, ValueError) as exc:
         ap.error(f"unknown drive: {exc}")
+    from ..analysis.plotting import check_dpi_env
+    try:
+        check_dpi_env()
+    except ValueError as exc:
+        ap.error(str(exc))
     for drive in args.drives:
         print(f"wrote {draw(drive, args.dmin, args.dmax, args.out)}",
               flush=True)
