@@ -115,6 +115,9 @@ BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
 #: without new states the deadline timer steps every DEADLINE_PERIODS T_s.
 PHASE_TOLERANCE = 0.2
 DEADLINE_PERIODS = 1.5
+#: How long the stopping node waits for every reliable reader (the plant,
+#: a recorder) to acknowledge its last zero torque [s].
+ZERO_ACK_TIMEOUT_S = 2.0
 
 #: lifecycle_msgs/State primary states (status field ``lifecycle_state``).
 UNCONFIGURED = State.PRIMARY_STATE_UNCONFIGURED
@@ -849,8 +852,15 @@ class FollowerControllerNode(LifecycleNode):
                 self.publish_zero()
                 # the last word must arrive: wait until every reliable
                 # subscriber holds it before the node goes (at most 2 s, for
-                # a subscriber starved of CPU on a loaded machine)
-                self.torque_pub.wait_for_all_acked(Duration(seconds=2.0))
+                # a subscriber starved of CPU on a loaded machine; with the
+                # package's DDS profile an acknowledgement takes at most a
+                # heartbeat period, 0.1 s)
+                if not self.torque_pub.wait_for_all_acked(
+                        Duration(seconds=ZERO_ACK_TIMEOUT_S)):
+                    self.get_logger().warning(
+                        f"the last zero torque was not acknowledged by "
+                        f"every reader within {ZERO_ACK_TIMEOUT_S:g} s "
+                        f"(a reader gone, or starved)")
         finally:
             return super().destroy_node()
 
