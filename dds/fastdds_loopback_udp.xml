@@ -24,6 +24,10 @@
     The first announcement leaves before the participant's receivers are
     registered, so replies to it can be lost; the next announcement (3 s
     later by default) is then what makes processes find each other.
+  * Writers send a heartbeat every 0.1 s, not 3 s: readers acknowledge
+    (and ask for what they lost) only in answer to one, so a node that
+    waits for its last message to be acknowledged (the controller's zero
+    torque at shutdown) waited up to 3 s.
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -86,5 +90,15 @@
         </builtin>
       </rtps>
     </participant>
+
+    <data_writer profile_name="carry_follower_writer"
+                 is_default_profile="true">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>

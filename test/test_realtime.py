@@ -164,6 +164,13 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
     assert "controller engaged" in res.stderr
     assert ("Fast DDS profile" in res.stderr) == profile
     engaged_at = engaged_log_time(logs / "follower_controller.log")
+    if profile:
+        # The controller had its last zero torque acknowledged by the
+        # plant and the recorder before they stopped with it: the
+        # profile's 0.1 s heartbeat, against Fast DDS's 3 s, with which it
+        # waited its whole 2 s at every stop.
+        ctrl_log = (logs / "follower_controller.log").read_text()
+        assert "not acknowledged" not in ctrl_log, ctrl_log[-2000:]
     drive = [t_ns * 1e-9 for _, type_name, t_ns, cdr in
              BagReader(bag).messages(["/leader/cmd_vel"])
              if deserialize(type_name, cdr).linear.x != 0.0]
@@ -221,6 +228,12 @@ def test_profile_is_installed_and_names_what_it_sets(workspace):
     assert [p.text for p in peers] == ["127.0.0.1"]
     # No port is fixed: ROS_DOMAIN_ID keeps separating domains.
     assert root.find(".//f:port", ns) is None
+    # Writers' heartbeat every 0.1 s (acknowledgements, repairs), not 3 s.
+    writer = root.find(".//f:data_writer", ns)
+    assert writer.get("is_default_profile") == "true"
+    hb = writer.find("f:times/f:heartbeatPeriod", ns)
+    assert (hb.findtext("f:sec", namespaces=ns),
+            hb.findtext("f:nanosec", namespaces=ns)) == ("0", "100000000")
 
 
 def test_with_dds_profile_sets_what_rmw_needs(tmp_path):
