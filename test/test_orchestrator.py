@@ -391,8 +391,13 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
             # (all its torques were zero once); so after the drive began,
             # three progress lines (0.5 s apart) more.
             read_until(proc, "driving the leader")
+            t_drive = time.monotonic()
             for _ in range(3):
                 read_until(proc, "  t=")
+            # and 1.5 s of wall time into the drive: a starved run_scenario
+            # can print those lines at once from statuses it took late
+            # (once, the bag then held only 9 statuses)
+            time.sleep(max(0.0, t_drive + 1.5 - time.monotonic()))
         else:
             read_until(proc, "t=   2.")  # mid-drive
         proc.send_signal(signal.SIGINT)
