@@ -204,10 +204,9 @@ def test_a_bad_dpi_stops_the_tools_before_they_run(tmp_path, baseline_run,
     from carry_follower.analysis import reproduce
     from carry_follower.simulation import sim
     from carry_follower.tools import analyze_bag, doc_figures, run_scenario
-    try:
+    with pytest.raises(ValueError) as refused:
         plotting.dpi_from_env({"CARRY_FOLLOWER_PLOT_DPI": "many"})
-    except ValueError as exc:
-        monkeypatch.setattr(plotting, "_DPI_ERROR", exc)
+    monkeypatch.setattr(plotting, "_DPI_ERROR", refused.value)
     out = tmp_path / "plots"
     calls = {
         "sim": lambda: sim.main(["--scenario", "straight", "--plots",
