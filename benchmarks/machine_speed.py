@@ -1,0 +1,116 @@
+#!/usr/bin/env python3
+"""How fast this machine is right now: the CPU time of one fixed piece of
+the suite's own work, the core simulator's default-mode run of the first
+2 s of the straight path (40 controller steps).
+
+On this shared host the same work costs one CPU time for a few seconds,
+then about 1.8 times as much for a few seconds, and so on, with the share
+of slow seconds changing from hour to hour (docs/testing.md).  A test
+suite's time means little without that share beside it, so ``make test``
+runs this beside its passes (``--every``) and prints the summary at the
+end (``--summary``).
+
+Prints figures, asserts nothing::
+
+    python benchmarks/machine_speed.py [--runs 5]          # now
+    python benchmarks/machine_speed.py --every 10 --log F  # until stopped
+    python benchmarks/machine_speed.py --summary F         # F's samples
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import statistics
+import sys
+import time
+
+#: The reference work: the first 2 s of the straight path.
+DURATION_S = 2.0
+
+
+def _reference():
+    """A function that runs the reference work once and returns its CPU
+    time in seconds (after one untimed run: imports, caches)."""
+    from carry_follower.params import load_config
+    from carry_follower.simulation.scenarios import load_scenario
+    from carry_follower.simulation.sim import simulate
+    cfg, sc = load_config(), load_scenario("straight")
+    simulate(cfg, sc, duration=DURATION_S)
+
+    def once() -> float:
+        t0 = time.process_time()
+        simulate(cfg, sc, duration=DURATION_S)
+        return time.process_time() - t0
+    return once
+
+
+def summarize(samples: list[float]) -> str:
+    """One line on ``samples`` (CPU seconds of the reference work): the
+    fastest, the median, and the machine's mean speed as a fraction of the
+    fastest sample's."""
+    if not samples:
+        return "machine speed: no sample"
+    fast = min(samples)
+    speed = statistics.fmean(fast / s for s in samples)
+    return (f"machine speed: {100 * speed:.0f} % of the fastest sample on "
+            f"average ({len(samples)} samples of the reference work: "
+            f"fastest {1e3 * fast:.1f} ms, median "
+            f"{1e3 * statistics.median(samples):.1f} ms of CPU)")
+
+
+def read_log(path: str) -> list[float]:
+    with open(path) as fh:
+        return [float(line) for line in fh if line.strip()]
+
+
+def watch(every_s: float, log: str) -> int:
+    """Append one sample to ``log`` every ``every_s`` seconds, until
+    SIGTERM or SIGINT."""
+    once = _reference()
+    stop = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.append(True))
+    with open(log, "a") as fh:
+        while not stop:
+            fh.write(f"{once():.6f}\n")
+            fh.flush()
+            deadline = time.monotonic() + every_s
+            while not stop and time.monotonic() < deadline:
+                time.sleep(min(0.2, every_s))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5,
+                    help="samples taken now, one after the other (default 5)")
+    ap.add_argument("--every", type=float, metavar="S",
+                    help="take a sample every S seconds until stopped "
+                         "(SIGTERM, Ctrl-C), appending to --log")
+    ap.add_argument("--log", metavar="FILE",
+                    help="the samples' file, one CPU time [s] per line")
+    ap.add_argument("--summary", metavar="FILE",
+                    help="print the summary of FILE's samples and exit")
+    args = ap.parse_args(argv)
+    if args.summary:
+        try:
+            print(summarize(read_log(args.summary)))
+        except (OSError, ValueError) as exc:
+            print(f"machine speed: cannot read {args.summary}: {exc}",
+                  file=sys.stderr)
+            return 1
+        return 0
+    if args.every is not None:
+        if not args.every > 0 or not args.log:
+            ap.error("--every needs a positive period and --log")
+        return watch(args.every, args.log)
+    if args.runs < 1:
+        ap.error("--runs must be at least 1")
+    once = _reference()
+    print(summarize([once() for _ in range(args.runs)]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
