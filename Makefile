@@ -58,13 +58,20 @@ TEST_WORKERS ?= auto
 TEST_SIDE_BY_SIDE ?= auto
 # Both passes share one colcon-built test workspace (the first to need it
 # builds it, under a lock), in a directory removed at the end.
-# The wall time printed at the end is the two passes' (set-up excluded).
+# The wall time printed at the end is the two passes' (set-up excluded),
+# with the CPU time they used (every process they started and reaped) and
+# how fast the machine was meanwhile: benchmarks/machine_speed.py times a
+# fixed piece of the suite's work every 5 s beside them (on this shared
+# host the same work costs up to 1.8 times more CPU in some seconds than
+# in others; docs/testing.md).
 # numpy's OpenBLAS on one thread, as in the node processes
 # (carry_follower/nodes/__init__.py): the workers already fill the cores.
 test: export OPENBLAS_NUM_THREADS ?= 1
 test: $(STAMP)
 	@t0=$$(date +%s.%N); mkdir -p $(OUT); \
 	export CARRY_FOLLOWER_TEST_WS_ROOT=$$(mktemp -d); \
+	rm -f $(OUT)/machine_speed.txt; \
+	$(PY) benchmarks/machine_speed.py --every 5 --log $(OUT)/machine_speed.txt & spid=$$!; \
 	if [ "$(TEST_SIDE_BY_SIDE)" != 0 ] && chrt -r 10 true 2>/dev/null; then \
 	  echo "make test: the wall-clock tests on SCHED_RR beside the parallel pass"; \
 	  CARRY_FOLLOWER_TEST_DOMAINS=81-100 chrt -r 10 \
@@ -79,8 +86,11 @@ test: $(STAMP)
 	  $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not wallclock" && \
 	  $(PY) -m pytest -n 0 -m wallclock; rc=$$?; \
 	fi; \
-	t1=$$(date +%s.%N); rm -rf "$$CARRY_FOLLOWER_TEST_WS_ROOT"; \
-	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \
+	t1=$$(date +%s.%N); times > $(OUT)/test_times.txt; \
+	kill $$spid 2>/dev/null; wait $$spid; rm -rf "$$CARRY_FOLLOWER_TEST_WS_ROOT"; \
+	cpu=$$(awk 'NR == 2 { split($$0, f, /[ms ]+/); printf "%.0f", 60 * f[1] + f[2] + 60 * f[3] + f[4] }' $(OUT)/test_times.txt); \
+	echo "make test: $$(awk "BEGIN { printf \"%.1f\", $$t1 - $$t0 }") s wall, $$cpu s of CPU, load average $$(cut -d' ' -f1-3 /proc/loadavg) at the end"; \
+	$(PY) benchmarks/machine_speed.py --summary $(OUT)/machine_speed.txt | sed 's/^/make test: /'; \
 	exit $$rc
 
 demo: $(STAMP)
