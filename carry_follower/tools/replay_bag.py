@@ -7,7 +7,11 @@ The recorded CDR bytes are published as they are (no re-serialization).
 asked for with ``--topics``.  ``--wait-for-subscribers S`` holds the first
 message until every replayed topic has a subscriber (at most S seconds):
 discovery can take seconds on a loaded machine, and what is published
-before it is lost to a volatile subscriber.
+before it is lost to a volatile subscriber.  ``--depth N`` is each
+publisher's history: a reliable subscriber may fall up to N messages
+behind without losing any (default :data:`PUBLISH_DEPTH`); a depth of at
+least a topic's message count makes the whole of it arrive, however slow
+the subscriber.
 """
 
 from __future__ import annotations
@@ -22,14 +26,17 @@ from ..ros.processes import wait_until
 
 #: Publisher history depth: how far (messages per topic) a subscriber may
 #: fall behind before a KEEP_LAST publisher overwrites samples it has not
-#: yet delivered.
+#: yet delivered.  (A starved listener of a replay at 8x, 1600 messages/s,
+#: lost 550 of 3201 odometry messages at depth 100, and 1 at depth 1000.)
 PUBLISH_DEPTH = 1000
 
 
 def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
            loop: bool = False, spin=None, should_stop=lambda: False,
-           wait_for_subscribers: float = 0.0) -> int:
-    """Publish the bag's messages on ``node``; returns how many.  With
+           wait_for_subscribers: float = 0.0,
+           depth: int = PUBLISH_DEPTH) -> int:
+    """Publish the bag's messages on ``node``, each topic's publisher with
+    a KEEP_LAST history of ``depth``; returns how many.  With
     ``wait_for_subscribers`` > 0, first wait (at most that long [s]) until
     every topic's publisher has a subscriber."""
     available = reader.topics()
@@ -40,7 +47,7 @@ def replay(node, reader: BagReader, topics=None, rate: float = 1.0,
         raise BagError(f"topics not in the bag: {unknown}; it has "
                        f"{sorted(available)}")
     pubs = {t: node.create_publisher(get_message_class(available[t]), t,
-                                     PUBLISH_DEPTH)
+                                     depth)
             for t in chosen}
     if wait_for_subscribers > 0:
         matched = wait_until(
@@ -112,6 +119,10 @@ def main(argv=None) -> int:
                     help="hold the first message until every replayed "
                          "topic has a subscriber, at most S seconds "
                          "(default 0: play at once)")
+    ap.add_argument("--depth", type=int, default=PUBLISH_DEPTH, metavar="N",
+                    help="each publisher's history: a subscriber may fall "
+                         "up to N messages behind without losing any "
+                         f"(default {PUBLISH_DEPTH})")
     args, ros_args = ap.parse_known_args(argv)
     if not args.rate > 0:
         print(f"error: --rate {args.rate}: must be > 0", file=sys.stderr)
@@ -119,6 +130,9 @@ def main(argv=None) -> int:
     if not args.wait_for_subscribers >= 0:
         print(f"error: --wait-for-subscribers {args.wait_for_subscribers}: "
               f"must be >= 0", file=sys.stderr)
+        return 2
+    if not args.depth >= 1:
+        print(f"error: --depth {args.depth}: must be >= 1", file=sys.stderr)
         return 2
     try:
         reader = BagReader(args.bag)
@@ -133,7 +147,8 @@ def main(argv=None) -> int:
     try:
         spin = lambda t: rclpy.spin_once(node, timeout_sec=t)  # noqa: E731
         n = replay(node, reader, args.topics, args.rate, args.loop,
-                   spin=spin, wait_for_subscribers=args.wait_for_subscribers)
+                   spin=spin, wait_for_subscribers=args.wait_for_subscribers,
+                   depth=args.depth)
         print(f"replayed {n} messages from {args.bag}")
     except BagError as exc:
         print(f"error: {exc}", file=sys.stderr)
