@@ -262,9 +262,13 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     node.create_subscription(Odometry, "leader/odom", got.append, 5000)
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
+    # --depth: a history that holds the whole topic (3201 messages), so
+    # that a starved listener cannot lose any (at the default 1000 one run
+    # of the suite lost 1 at this rate, 1600 messages/s).
     proc = start_tool("replay_bag", [lockstep_bag / "bag", "--topics",
                                      "/leader/odom", "--rate", 8.0,
-                                     "--wait-for-subscribers", 30],
+                                     "--wait-for-subscribers", 30,
+                                     "--depth", 4000],
                       os.environ.copy())
     try:
         t0 = time.monotonic()
@@ -273,13 +277,14 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
         wall = time.monotonic() - t0
         # What arrived before the player exited may still wait in the
         # reader's queue (one callback per spin_once, the worker maybe
-        # starved): take it until nothing comes for 0.5 s.
-        quiet_since, seen = time.monotonic(), len(got)
-        while time.monotonic() - quiet_since < 0.5 \
-                and time.monotonic() - t0 < 90:
-            ex.spin_once(timeout_sec=0.02)
-            if len(got) != seen:
-                quiet_since, seen = time.monotonic(), len(got)
+        # starved): take it until a spin finds nothing, 0.5 s after the
+        # last message.  (This loop used to test the 0.5 s before it spun:
+        # a worker starved that long right after a message left the rest
+        # in the queue.)
+        from carry_follower.ros.spin import spin_until_quiet
+        spin_until_quiet(lambda: ex.spin_once(timeout_sec=0.02),
+                         lambda: len(got), 0.5,
+                         max(0.0, 90 - (time.monotonic() - t0)))
     finally:
         reap(proc)
         node.destroy_node()
@@ -293,6 +298,18 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
               for m in got]
     assert stamps == sorted(stamps) and stamps[-1] == 16 * 10**9
+
+
+@pytest.mark.parametrize("option, value, err", [
+    ("--rate", "0", "--rate 0.0: must be > 0"),
+    ("--wait-for-subscribers", "-1", "--wait-for-subscribers -1.0: must be >= 0"),
+    ("--depth", "0", "--depth 0: must be >= 1"),
+])
+def test_replay_bag_refuses_bad_options(lockstep_bag, option, value, err,
+                                        capsys):
+    from carry_follower.tools import replay_bag
+    assert replay_bag.main([str(lockstep_bag / "bag"), option, value]) == 2
+    assert err in capsys.readouterr().err
 
 
 # -- teleop, crash and Ctrl-C ---------------------------------------------------
