@@ -369,7 +369,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
 
     from ..control.status import ENGAGED, READINESS
     from ..ros.lifecycle import LifecycleClient, LifecycleError
-    from ..ros.spin import make_executor, stop_on_signals
+    from ..ros.spin import make_executor, spin_until_quiet, stop_on_signals
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
                                  set_parameters_of, stop_all, wait_until,
@@ -606,9 +606,11 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         rec = [p for p in procs if p.name == "recorder"]
         others = [p for p in procs if p.name != "recorder"]
         stop_all(others)
-        t_stop = time.monotonic() + 0.5
-        while time.monotonic() < t_stop:
-            spin()
+        # What they sent before they exited is in this process already:
+        # take it until a spin finds nothing 0.1 s after the last message
+        # (at most 0.5 s, what this wait always took before).
+        spin_until_quiet(spin, lambda: tuple(collector.counts.values()),
+                         0.1, 0.5)
         stop_all(rec)
         for p in procs:
             if p.returncode not in (0, None) and code == 0 \
