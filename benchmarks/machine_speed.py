@@ -5,7 +5,8 @@ the suite's own work, the core simulator's default-mode run of the first
 
 On this shared host the same work costs one CPU time for a few seconds,
 then about 1.8 times as much for a few seconds, and so on, with the share
-of slow seconds changing from hour to hour (docs/testing.md).  A test
+of slow seconds changing from hour to hour (docs/testing.md: about 22 ms
+of CPU at the fast speed, 40 ms and more at the slow one).  A test
 suite's time means little without that share beside it, so ``make test``
 runs this beside its passes (``--every``) and prints the summary at the
 end (``--summary``).
@@ -46,17 +47,15 @@ def _reference():
 
 
 def summarize(samples: list[float]) -> str:
-    """One line on ``samples`` (CPU seconds of the reference work): the
-    fastest, the median, and the machine's mean speed as a fraction of the
-    fastest sample's."""
+    """One line on ``samples`` (CPU seconds of the reference work): their
+    median, fastest and slowest.  (No share of a run's own fastest sample:
+    a run the host kept slow throughout has no fast sample to compare to.)"""
     if not samples:
         return "machine speed: no sample"
-    fast = min(samples)
-    speed = statistics.fmean(fast / s for s in samples)
-    return (f"machine speed: {100 * speed:.0f} % of the fastest sample on "
-            f"average ({len(samples)} samples of the reference work: "
-            f"fastest {1e3 * fast:.1f} ms, median "
-            f"{1e3 * statistics.median(samples):.1f} ms of CPU)")
+    return (f"machine speed: the reference work took a median of "
+            f"{1e3 * statistics.median(samples):.1f} ms of CPU (fastest "
+            f"{1e3 * min(samples):.1f} ms, slowest {1e3 * max(samples):.1f} "
+            f"ms; {len(samples)} samples)")
 
 
 def read_log(path: str) -> list[float]:

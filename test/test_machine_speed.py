@@ -19,11 +19,10 @@ import machine_speed  # noqa: E402
 
 
 def test_summary_of_known_samples():
-    # fastest 20 ms; speeds 1, 0.5, 0.8: mean 76.7 %; median 25 ms
     line = machine_speed.summarize([0.020, 0.040, 0.025])
-    assert line == ("machine speed: 77 % of the fastest sample on average "
-                    "(3 samples of the reference work: fastest 20.0 ms, "
-                    "median 25.0 ms of CPU)")
+    assert line == ("machine speed: the reference work took a median of "
+                    "25.0 ms of CPU (fastest 20.0 ms, slowest 40.0 ms; "
+                    "3 samples)")
     assert machine_speed.summarize([]) == "machine speed: no sample"
 
 
@@ -46,13 +45,14 @@ def test_watch_logs_samples_until_terminated_and_the_summary_reads_them(
     res = subprocess.run([sys.executable, str(SCRIPT), "--summary",
                           str(log)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
-    m = re.fullmatch(r"machine speed: (\d+) % of the fastest sample on "
-                     r"average \((\d+) samples of the reference work: "
-                     r"fastest ([\d.]+) ms, median ([\d.]+) ms of CPU\)\n",
-                     res.stdout)
+    m = re.fullmatch(r"machine speed: the reference work took a median of "
+                     r"([\d.]+) ms of CPU \(fastest ([\d.]+) ms, slowest "
+                     r"([\d.]+) ms; (\d+) samples\)\n", res.stdout)
     assert m, res.stdout
-    assert 0 < int(m[1]) <= 100 and int(m[2]) == len(samples)
-    assert float(m[3]) == pytest.approx(1e3 * min(samples), abs=0.06)
+    assert float(m[2]) <= float(m[1]) <= float(m[3])
+    assert int(m[4]) == len(samples)
+    assert float(m[2]) == pytest.approx(1e3 * min(samples), abs=0.06)
+    assert float(m[3]) == pytest.approx(1e3 * max(samples), abs=0.06)
 
 
 @pytest.mark.parametrize("argv, err", [
