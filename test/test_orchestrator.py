@@ -305,10 +305,11 @@ def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
     ("--wait-for-subscribers", "-1", "--wait-for-subscribers -1.0: must be >= 0"),
     ("--depth", "0", "--depth 0: must be >= 1"),
 ])
-def test_replay_bag_refuses_bad_options(lockstep_bag, option, value, err,
+def test_replay_bag_refuses_bad_options(tmp_path, option, value, err,
                                         capsys):
+    # refused before the bag is opened: no bag needed
     from carry_follower.tools import replay_bag
-    assert replay_bag.main([str(lockstep_bag / "bag"), option, value]) == 2
+    assert replay_bag.main([str(tmp_path / "no_bag"), option, value]) == 2
     assert err in capsys.readouterr().err
 
 
