@@ -40,6 +40,8 @@ EVERYTHING = {
                       "pose_noise": 0.005, "v_noise": 0.01,
                       "duplicate": 0.05, "pose_bias": [0.002, 0.0, 0.0]},
     "wheel_torques": {"drop": 0.1, "delay": 0.05},
+    "leader_cmd": {"drop": 0.1, "delay": 0.05, "delay_jitter": 0.01,
+                   "v_noise": 0.01},
 }
 
 
@@ -79,7 +81,7 @@ def test_lockstep_nodes_equal_core_simulator_under_faults(ros_context):
     n, col, u_ros, counts, discarded = _lockstep(ros_context, cfg, scenario,
                                                  4.0, spec)
     trace = simulate(cfg, scenario, 4.0, faults=spec)
-    assert n == len(trace.t) == 80
+    assert n == len(trace.t) == round(4.0 / cfg.controller.ts)
     # The same torques to the last bit (message order [left, right]), so
     # the same trajectories.
     assert np.array_equal(u_ros[:, ::-1], np.array(trace.torque))
@@ -90,8 +92,15 @@ def test_lockstep_nodes_equal_core_simulator_under_faults(ros_context):
     assert np.array_equal(col["distance"][qp], np.array(trace.distance)[qp])
     for stream in ("leader_odom", "follower_odom"):
         assert counts[stream] == trace.fault_counts[stream]
-    # The lockstep run also steps at the final instant: one torque more.
+    # The lockstep run also steps at the final instant: one torque more,
+    # and one command more.
     assert counts["wheel_torques"]["sent"] == n + 1
+    assert counts["leader_cmd"]["sent"] == \
+        trace.fault_counts["leader_cmd"]["sent"] + 1 == n + 1
+    assert counts["leader_cmd"]["dropped"] > 0
+    # a command 50-60 ms late, one in ten lost, is never older than the
+    # intent timeout (0.5 s): no step fell back to the seen motion
+    assert trace.intent_fallbacks == 0
     # The faults were there: thinned, dropped, duplicated, reordered.
     assert counts["leader_odom"]["thinned"] > 600
     assert counts["wheel_torques"]["dropped"] > 0

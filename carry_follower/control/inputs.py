@@ -15,14 +15,25 @@ For each robot the :class:`InputConditioner`
    follower under its torques, the leader on a constant-twist arc), so the
    filter lags only what the model does not know (leader accelerations);
 3. predicts the newest estimate forward to the control instant: leader on a
-   constant-twist arc (:func:`carry_follower.control.leader.arc_step`), follower
-   with the torque model (:mod:`carry_follower.control.model`) under the torques
-   the controller applied since;
+   constant-twist arc (:func:`carry_follower.control.leader.arc_step`), or,
+   where the leader's commands are known (:meth:`InputConditioner.command`),
+   executing each from the time it was sent, as the leader model does
+   (:class:`carry_follower.control.leader.LeaderModel`); follower with the
+   torque model (:mod:`carry_follower.control.model`) under the torques the
+   controller applied since;
 4. computes a band margin: ``margin_sigmas`` standard deviations of the
    filtered position error of both robots (tracked from the declared noise
-   and the filter gains), plus ``0.5 leader_accel age^2`` for the age of the
-   newest leader state (what a constant-twist prediction over that age may
-   miss), capped at ``max_margin_fraction`` of the band width.
+   and the filter gains), plus ``0.5 leader_accel age^2`` for what the
+   leader may have done unseen (what a constant-twist prediction over that
+   age may miss): the age of the newest leader state, or of the newest
+   command heard where that is younger (the command says what the leader
+   did since its state), capped at ``max_margin_fraction`` of the band
+   width.
+
+A command is used for what it is at its age: the leader has executed it
+since it was sent, and a state stamped after that already shows part of
+it, so a command as late as the odometry changes the prediction only by
+what it adds, and never makes the margin larger than without it.
 
 A state aged 0 with no declared noise passes through untouched (the same
 arrays), so without faults the controller sees exactly what it saw before.
@@ -36,12 +47,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import wrap_angle
-from .leader import arc_step
+from .leader import arc_step, toward
 from .model import DiffDriveModel, integrate_plant
-from ..params import Config, InputParams, RobotParams
+from ..params import Config, InputParams, LeaderParams, RobotParams
 
 #: The controller node's default ``stale_timeout`` [s]: older states brake.
 STALE_TIMEOUT_S = 0.5
+#: The controller node's default ``intent_timeout`` [s]: an older command
+#: is not used (the prediction falls back to the leader's seen motion).
+INTENT_TIMEOUT_S = 0.5
 
 ROBOTS = ("leader", "follower")
 
@@ -72,8 +86,13 @@ class InputConditioner:
     the follower prediction (the simulator's sub-step by default)."""
 
     def __init__(self, robot: RobotParams, inputs: InputParams,
-                 substep_s: float):
+                 substep_s: float, leader: LeaderParams | None = None,
+                 intent: bool = True):
         self.inputs = inputs
+        #: the leader's commands are used (``controller.leader_intent``);
+        #: without, :meth:`command` ignores them and nothing depends on them
+        self.intent = intent
+        self.leader = leader if leader is not None else LeaderParams()
         self.model = DiffDriveModel.from_params(robot)
         self.substep_ns = max(1, int(round(substep_s * 1e9)))
         self.est: dict[str, Estimate | None] = {r: None for r in ROBOTS}
@@ -81,6 +100,10 @@ class InputConditioner:
         self.accepted = {r: 0 for r in ROBOTS}
         #: (t_ns, [u_r, u_l]): torques applied from t_ns on
         self.torques: list[tuple[int, np.ndarray]] = []
+        #: (sent_ns, [v, omega]): the leader's commands heard, by send time
+        self.commands: list[tuple[int, np.ndarray]] = []
+        #: control instants with intent on and no fresh command
+        self.intent_fallbacks = 0
         p = inputs
         self._noisy = bool(p.pose_noise or p.yaw_noise or p.v_noise
                            or p.omega_noise)
@@ -88,7 +111,8 @@ class InputConditioner:
     @classmethod
     def from_config(cls, cfg: Config) -> "InputConditioner":
         return cls(cfg.robot, cfg.inputs,
-                   cfg.controller.ts / cfg.sim.substeps)
+                   cfg.controller.ts / cfg.sim.substeps, cfg.leader,
+                   cfg.controller.leader_intent)
 
     # -- ingest ---------------------------------------------------------------
     @property
@@ -112,7 +136,11 @@ class InputConditioner:
             self.est[which] = Estimate(stamp_ns, pose, twist,
                                        p.pose_noise ** 2)
             return True
-        pred_pose, pred_twist = self._predict(which, old, stamp_ns)
+        # (the leader on its twist held, whatever commands were heard: the
+        # filter then does not depend on whether a command came before or
+        # after this state, which a relay may deliver either way)
+        pred_pose, pred_twist = self._predict(which, old, stamp_ns,
+                                              commands=False)
         dt = (stamp_ns - old.stamp_ns) * 1e-9
         k = (1.0 - math.exp(-dt / p.filter_time) if p.filter_time > 0.0
              else 1.0)
@@ -149,6 +177,47 @@ class InputConditioner:
             if i:
                 del self.torques[:i]
 
+    def command(self, sent_ns: int, cmd) -> bool:
+        """The leader's command ``[v, omega]``, sent (and executed by the
+        leader from) ``sent_ns``.  One not newer than the newest heard is
+        discarded and counted (a duplicate or out of order).  Without
+        intent it is ignored: False, not counted."""
+        if not self.intent:
+            return False
+        if self.commands and sent_ns <= self.commands[-1][0]:
+            return self._discard("command", "duplicate" if sent_ns ==
+                                 self.commands[-1][0] else "out_of_order")
+        self.commands.append((int(sent_ns),
+                              np.asarray(cmd, dtype=float).copy()))
+        lead = self.est["leader"]
+        # Keep the command in force at the leader's newest stamp and later.
+        if lead is not None and len(self.commands) > 2:
+            i = 0
+            while i + 1 < len(self.commands) \
+                    and self.commands[i + 1][0] <= lead.stamp_ns:
+                i += 1
+            if i:
+                del self.commands[:i]
+        return True
+
+    def command_at(self, t_ns: int):
+        """``(sent_ns, cmd)`` of the command in force at ``t_ns``, or None."""
+        out = None
+        for c in self.commands:
+            if c[0] <= t_ns:
+                out = c
+            else:
+                break
+        return out
+
+    def fresh_command(self, t_ns: int, timeout_s: float = INTENT_TIMEOUT_S):
+        """The command to predict the leader with at ``t_ns``: the newest
+        heard, if sent at most ``timeout_s`` before; else None."""
+        c = self.command_at(t_ns)
+        if c is None or t_ns - c[0] > timeout_s * 1e9:
+            return None
+        return c
+
     # -- prediction -----------------------------------------------------------
     def newest_stamp(self, which: str) -> int | None:
         e = self.est[which]
@@ -163,13 +232,16 @@ class InputConditioner:
                 break
         return u
 
-    def _predict(self, which: str, e: Estimate, t_ns: int):
+    def _predict(self, which: str, e: Estimate, t_ns: int,
+                 commands: bool = True):
         dt_ns = t_ns - e.stamp_ns
         if dt_ns <= 0:
             return e.pose, e.twist
         if which == "leader":
-            return (arc_step(e.pose, e.twist[0], e.twist[1], dt_ns * 1e-9),
-                    e.twist)
+            if not commands or self.command_at(t_ns) is None:
+                return (arc_step(e.pose, e.twist[0], e.twist[1],
+                                 dt_ns * 1e-9), e.twist)
+            return self._predict_leader(e, t_ns)
         state = np.array([*e.pose, *e.twist], dtype=float)
         cuts = [t for t, _ in self.torques if e.stamp_ns < t < t_ns]
         edges = [e.stamp_ns, *cuts, t_ns]
@@ -178,6 +250,32 @@ class InputConditioner:
             state = integrate_plant(self.model, state, self._torque_at(a),
                                     (b - a) * 1e-9, n)
         return state[:3], state[3:]
+
+    def _predict_leader(self, e: Estimate, t_ns: int):
+        """The leader from its estimate to ``t_ns`` executing the commands
+        in force (from each one's send time), at its speed and acceleration
+        limits, in sub-steps; its twist held where no command is known."""
+        lp = self.leader
+        pose = np.asarray(e.pose, float)
+        v, w = float(e.twist[0]), float(e.twist[1])
+        cuts = [t for t, _ in self.commands if e.stamp_ns < t < t_ns]
+        edges = [e.stamp_ns, *cuts, t_ns]
+        for a, b in zip(edges[:-1], edges[1:]):
+            c = self.command_at(a)
+            if c is None:
+                pose = arc_step(pose, v, w, (b - a) * 1e-9)
+                continue
+            vt = min(max(float(c[1][0]), -lp.v_max), lp.v_max)
+            wt = min(max(float(c[1][1]), -lp.omega_max), lp.omega_max)
+            n = max(1, -(-(b - a) // self.substep_ns))
+            h = (b - a) * 1e-9 / n
+            for _ in range(n):
+                # the sub-step on its mean twist: exact along a ramp
+                v1 = toward(v, vt, lp.accel_max * h)
+                w1 = toward(w, wt, lp.alpha_max * h)
+                pose = arc_step(pose, 0.5 * (v + v1), 0.5 * (w + w1), h)
+                v, w = v1, w1
+        return pose, np.array([v, w])
 
     def state_at(self, which: str, t_ns: int):
         """``(pose, twist)`` of ``which`` at ``t_ns`` (predicted forward when
@@ -200,7 +298,11 @@ class InputConditioner:
         m = p.margin_sigmas * math.sqrt(var) if var > 0.0 else 0.0
         lead = self.est["leader"]
         if lead is not None and t_ns > lead.stamp_ns:
-            age = (t_ns - lead.stamp_ns) * 1e-9
+            seen_ns = lead.stamp_ns
+            c = self.command_at(t_ns)
+            if c is not None and c[0] > seen_ns:
+                seen_ns = c[0]
+            age = (t_ns - seen_ns) * 1e-9
             m += 0.5 * p.leader_accel * age * age
         return min(m, p.max_margin_fraction * (d_max - d_min))
 
@@ -208,7 +310,8 @@ class InputConditioner:
     def decide(self, ctrl, t_ns: int,
                stale_timeout_s: float = STALE_TIMEOUT_S,
                fresh: tuple[bool, bool] | None = None,
-               leader_command=None) -> Decision:
+               leader_command=None,
+               intent_timeout_s: float = INTENT_TIMEOUT_S) -> Decision:
         """The control step at ``t_ns``: the conditioned states through
         ``ctrl`` (a :class:`~carry_follower.control.controller.FollowerController`),
         or the defined brake when a state is stale or missing (stale
@@ -216,7 +319,10 @@ class InputConditioner:
         follower's measured twist).  Records the torque as applied.
         ``fresh`` = ``(leader, follower)`` overrides the staleness test
         (the node adds its own rules to it).  ``leader_command``: the
-        leader's commanded twist, fresh (intent), or None."""
+        leader's commanded twist, fresh (intent), or None; without it, with
+        ``controller.leader_intent`` on, the newest command heard
+        (:meth:`command`) if fresh, else none (counted in
+        ``intent_fallbacks``)."""
         limit_ns = stale_timeout_s * 1e9
         ages = (self.age_s("leader", t_ns), self.age_s("follower", t_ns))
         if fresh is None:
@@ -242,6 +348,12 @@ class InputConditioner:
             margin = self.band_margin(t_ns, c.d_min, c.d_max)
             if margin != ctrl.band_margin:
                 ctrl.set_band_margin(margin)
+            if leader_command is None and c.leader_intent:
+                fc = self.fresh_command(t_ns, intent_timeout_s)
+                if fc is None:
+                    self.intent_fallbacks += 1
+                else:
+                    leader_command = fc[1]
             res = ctrl.step(lead[0], lead[1], foll[0], foll[1],
                             leader_command)
             dec = Decision(res.torque, res.source, res, lead, foll, margin,

@@ -7,7 +7,12 @@ file of the ``faults_file`` parameter):
 * ``leader/odom`` -> ``faults/leader/odom`` and ``follower/odom`` ->
   ``faults/follower/odom`` (remap the controller's inputs there);
 * ``follower/wheel_torques`` -> ``faults/follower/wheel_torques`` (remap
-  the plant's input there).
+  the plant's input there);
+* ``leader/cmd_vel`` -> ``faults/leader/cmd_vel`` (the leader's command as
+  the controller hears it: remap its ``intent_topic`` there).  It leaves as
+  ``TwistStamped`` stamped with the time it was sent (its own stamp when it
+  came stamped, ``stamped: true``, else the time the relay took it), so the
+  controller (``intent_stamped: true``) knows its age however late it is.
 
 Messages are taken and passed on as CDR bytes (``raw=True``): one that is
 not perturbed leaves as it came; a perturbed one is re-encoded with the
@@ -29,15 +34,20 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
+
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from ..simulation.faults import (TORQUE_STREAM, DeliveryQueue, FaultChannels, FaultSpec,
-                      FaultSpecError, State, load_faults)
+from ..simulation.faults import (CMD_STREAM, TORQUE_STREAM, Command,
+                                 DeliveryQueue, FaultChannels, FaultSpec,
+                                 FaultSpecError, State, load_faults)
 from ..params import ParameterError
 from ..ros.cdr import OdometryEncoder, odometry_view
-from ..ros.convert import Rejected, odometry_to_state
+from ..ros.convert import (Rejected, ns_to_stamp, odometry_to_state,
+                           stamp_to_ns)
 from ..ros.params import declare_plain
 from ..ros.realtime import declare_realtime_priority
 from ..ros.spin import run_node
@@ -48,11 +58,15 @@ TOPICS = {
     "follower_odom": ("follower/odom", "faults/follower/odom", Odometry),
     TORQUE_STREAM: ("follower/wheel_torques",
                     "faults/follower/wheel_torques", Float64MultiArray),
+    CMD_STREAM: ("leader/cmd_vel", "faults/leader/cmd_vel", TwistStamped),
 }
 
 #: Remaps that put the relay between the nodes: controller, plant.
 CONTROLLER_REMAPS = ("leader/odom:=faults/leader/odom",
                      "follower/odom:=faults/follower/odom")
+#: The controller's parameters that take the command from the relay.
+CONTROLLER_INTENT = {"intent_topic": "faults/leader/cmd_vel",
+                     "intent_stamped": True}
 PLANT_REMAPS = ("follower/wheel_torques:=faults/follower/wheel_torques",)
 
 
@@ -65,6 +79,9 @@ class FaultRelayNode(Node):
         self.lockstep = declare_plain(
             self, "lockstep", False,
             "send times from stamps and ticks, release() per tick")
+        self.stamped = declare_plain(
+            self, "stamped", False,
+            "leader/cmd_vel carries geometry_msgs/TwistStamped, not Twist")
         declare_realtime_priority(self)
         if spec is None:
             try:
@@ -83,9 +100,19 @@ class FaultRelayNode(Node):
         self._encoders: dict[tuple[str, str], OdometryEncoder] = {}
         for stream, (src, dst, typ) in TOPICS.items():
             self.pubs[stream] = self.create_publisher(typ, dst, 100)
+            if stream == CMD_STREAM:
+                continue
             self.create_subscription(
                 typ, src, lambda m, s=stream: self._on_msg(s, m), 100,
                 raw=True)
+        src = TOPICS[CMD_STREAM][0]
+        if self.stamped:
+            self.create_subscription(
+                TwistStamped, src,
+                lambda m: self._on_cmd(m.twist, stamp_to_ns(m.header.stamp)),
+                100)
+        else:
+            self.create_subscription(Twist, src, self._on_cmd, 100)
         period = declare_plain(
             self, "release_period", 0.005,
             "(not lockstep) longest wait for a due message [s]", lo=0.0005)
@@ -119,8 +146,25 @@ class FaultRelayNode(Node):
         if not self.lockstep:
             self.release(self._now_ns())
 
+    def _on_cmd(self, twist: Twist, stamp_ns: int = 0) -> None:
+        """The leader's command: sent at its stamp, or now (lockstep: the
+        tick); passed on whatever it holds (the controller judges it)."""
+        self.received[CMD_STREAM] += 1
+        t = self.tick_ns if self.lockstep else self._now_ns()
+        sent = stamp_ns if stamp_ns > 0 else t
+        cmd = Command(sent, np.array([twist.linear.x, twist.angular.z]))
+        out = self.channels[CMD_STREAM].send(t, cmd)
+        self.queue.push([(d, (CMD_STREAM, m)) for d, m in out])
+        if not self.lockstep:
+            self.release(self._now_ns())
+
     def _publish(self, stream: str, m) -> None:
-        if stream == TORQUE_STREAM:
+        if stream == CMD_STREAM:
+            out = TwistStamped()
+            out.header.stamp = ns_to_stamp(m.stamp_ns)
+            out.twist.linear.x = float(m.cmd[0])
+            out.twist.angular.z = float(m.cmd[1])
+        elif stream == TORQUE_STREAM:
             out = m
         elif not m.perturbed:
             out = m.raw[0]

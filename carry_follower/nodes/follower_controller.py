@@ -186,15 +186,22 @@ class FollowerControllerNode(LifecycleNode):
         self.intent_topic = declare_plain(
             self, "intent_topic", "leader/cmd_vel",
             "the leader's commanded twist, heard when "
-            "controller.leader_intent is true (the human's command, at the "
-            "time the leader gets it)")
+            "controller.leader_intent is true (the command the leader "
+            "executes, from the time it was sent)")
         self.intent_stamped = declare_plain(
             self, "intent_stamped", False,
-            "intent_topic carries geometry_msgs/TwistStamped, not Twist")
+            "intent_topic carries geometry_msgs/TwistStamped, not Twist "
+            "(its header stamp says when the leader began executing it)")
         self.intent_timeout = declare_plain(
             self, "intent_timeout", 0.5,
-            "a command older than this is not used (the leader's own "
-            "command timeout) [s]", lo=0.0)
+            "a command sent longer ago than this is not used (the leader's "
+            "own command timeout): the leader is predicted from its "
+            "odometry, counted in intent_stale [s]", lo=0.0)
+        self.intent_latency = declare_plain(
+            self, "intent_latency", 0.0,
+            "a plain Twist carries no stamp: taken as sent this long "
+            "before it arrived (the command link's latency) [s]", lo=0.0,
+            hi=1.0)
         self.autostart = declare_plain(
             self, "autostart", True,
             "configure and activate at start-up (false: wait for the "
@@ -222,8 +229,9 @@ class FollowerControllerNode(LifecycleNode):
                                  lambda m: self._on_odom("follower", m), 100,
                                  raw=True)
         if self.intent_stamped:
-            self.create_subscription(TwistStamped, self.intent_topic,
-                                     lambda m: self._on_intent(m.twist), 100)
+            self.create_subscription(
+                TwistStamped, self.intent_topic,
+                lambda m: self._on_intent(m.twist, m.header.stamp), 100)
         else:
             self.create_subscription(Twist, self.intent_topic,
                                      self._on_intent, 100)
@@ -266,10 +274,12 @@ class FollowerControllerNode(LifecycleNode):
         self._braking_since_ns: int | None = None
         self._due_ns: int | None = None  # instant the running cycle was due
         self._next_due_ns: int | None = None
-        #: the leader's newest command (arrival ns, [v, omega]) and counts
+        #: the leader's newest command (sent ns, [v, omega]) and counts
         self.intent: tuple | None = None
         self.intent_received = 0
+        self.intent_heard = 0       # received, rejected ones included
         self.intent_stale = 0
+        self._intent_fallback_logged = False
 
     # -- lifecycle ------------------------------------------------------------
     def _on_change_state(self, req, resp):
@@ -313,7 +323,9 @@ class FollowerControllerNode(LifecycleNode):
         self.marker_conv = MarkerConverter(frame)
         self.core = FollowerController(robot, ctrl,
                                        read_group(self, LeaderParams))
-        self.inputs = InputConditioner(robot, inputs, ctrl.ts / sim.substeps)
+        self.inputs = InputConditioner(robot, inputs, ctrl.ts / sim.substeps,
+                                       read_group(self, LeaderParams),
+                                       ctrl.leader_intent)
         self.ts_ns = int(round(ctrl.ts * 1e9))
         self.watchdog = CycleWatchdog(self.ts_ns)
         self.realtime_trigger = self.get_parameter("realtime_trigger").value
@@ -509,29 +521,44 @@ class FollowerControllerNode(LifecycleNode):
         elif not self.lockstep and self.realtime_trigger == "states":
             self._maybe_phase_locked_step(now)
 
-    def _on_intent(self, msg: Twist) -> None:
-        """The leader's command: held with its arrival time (a command
-        carries no stamp of its own); non-finite ones are rejected."""
+    def _on_intent(self, msg: Twist, stamp=None) -> None:
+        """The leader's command, with the time it was sent: a
+        TwistStamped's stamp (not later than now), else its arrival less
+        ``intent_latency``.  Non-finite ones are rejected; the conditioner
+        predicts the leader executing it from that time on."""
+        self.intent_heard += 1
         try:
             v, w = twist_to_cmd(msg)
         except Rejected as exc:
             self._reject("intent", exc)
             return
+        now = self.get_clock().now().nanoseconds
+        sent = stamp_to_ns(stamp) if stamp is not None else -1
+        # A zero stamp is time 0 of a simulation, or a publisher that did
+        # not set it (then it is older than any timeout): taken as unset.
+        if sent < 0 or sent == 0 and now > self.intent_timeout * 1e9:
+            sent = now - int(round(self.intent_latency * 1e9))
+        sent = min(sent, now)
         self.intent_received += 1
-        self.intent = (self.get_clock().now().nanoseconds,
-                       np.array([v, w]))
+        self.intent = (sent, np.array([v, w]))
+        if self.inputs is not None:
+            self.inputs.command(sent, self.intent[1])
 
-    def _intent_at(self, now_ns: int):
-        """The command to predict the leader with at ``now_ns``, or None
-        (intent off, none yet, or older than intent_timeout: counted)."""
-        if self.core is None or not self.core.ctrl.leader_intent \
-                or self.intent is None:
-            return None
-        t, cmd = self.intent
-        if now_ns - t > self.intent_timeout * 1e9:
-            self.intent_stale += 1
-            return None
-        return cmd
+    def _note_intent(self, now_ns: int) -> None:
+        """Count the steps that found no fresh command (intent on), and
+        say so once in the log."""
+        if self.core is None or not self.core.ctrl.leader_intent:
+            return
+        n = self.inputs.intent_fallbacks
+        if n > self.intent_stale:
+            self.intent_stale = n
+            if not self._intent_fallback_logged:
+                self._intent_fallback_logged = True
+                self.get_logger().info(
+                    f"no command on {self.intent_topic} sent within "
+                    f"intent_timeout ({self.intent_timeout:g} s): the leader "
+                    f"is predicted from its odometry (counted in the "
+                    f"status's intent_stale; said once)")
 
     def _maybe_phase_locked_step(self, now_ns: int) -> None:
         """Step as soon as both robots' new states are in and a period has
@@ -635,7 +662,8 @@ class FollowerControllerNode(LifecycleNode):
             # (the same code as the core simulator's).
             dec = self.inputs.decide(self.core, now_ns, self.stale_timeout,
                                      fresh=(lead_ok, foll_ok),
-                                     leader_command=self._intent_at(now_ns))
+                                     intent_timeout_s=self.intent_timeout)
+            self._note_intent(now_ns)
         except ValueError as exc:
             # Inputs passed the checks yet the core refused them (e.g.
             # QP data it cannot represent): brake, count, carry on.

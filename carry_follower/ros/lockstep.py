@@ -16,6 +16,15 @@ and sequences each control period over the real topics:
 4. the coordinator waits until the plant holds the torques and the leader
    holds the command, then moves to ``t_{k+1}``.
 
+With ``controller.leader_intent`` and no guard, the command of ``t_k``
+comes before the step it belongs to: once the controller holds both states
+of ``t_k``, the Twist source publishes it, the leader and the controller
+take it, and ``lockstep/tick`` then triggers the step (the controller runs
+on ``lockstep_trigger: tick``).  With the guard, the leader's command of
+``t_k`` waits for the controller's status of ``t_k``, so the controller
+hears it after its step, and uses it at ``t_{k+1}`` for what it is then: a
+command one period old.  The core simulator does the same in both cases.
+
 Each wait is on the message having been *handled* by its node, so no
 message is lost, reordered or applied a step late, and the same scenario run
 twice gives identical results.  This mirrors the core simulator step for
@@ -131,6 +140,12 @@ class LockstepRunner:
         kw = {"context": context, "cli_args": cli_args}
         ctrl_kw, plant_kw = dict(kw), dict(kw)
         self.faults = faults
+        #: the command of t_k reaches the controller before its step
+        #: (a recorded leader's commands come where the recorded run had
+        #: them: after the step where a carry guard sent them)
+        self.intent_first = (cfg.controller.leader_intent and not guard
+                             and not getattr(leader_records, "guarded",
+                                             False))
         if faults is not None:
             from ..nodes.fault_relay import CONTROLLER_REMAPS, PLANT_REMAPS
             if leader_records is not None:
@@ -146,8 +161,14 @@ class LockstepRunner:
                 for r in remaps:
                     out += ["-r", r]
                 return out
+            from ..nodes.fault_relay import CONTROLLER_INTENT
             ctrl_kw["cli_args"] = remapped(CONTROLLER_REMAPS)
             plant_kw["cli_args"] = remapped(PLANT_REMAPS)
+            node_params = dict(node_params)
+            node_params["follower_controller"] = {
+                **node_params.get("follower_controller", {}),
+                **CONTROLLER_INTENT, "lockstep_trigger": "tick"}
+        elif self.intent_first:
             node_params = dict(node_params)
             node_params["follower_controller"] = {
                 **node_params.get("follower_controller", {}),
@@ -301,6 +322,8 @@ class LockstepRunner:
         """One control period: tick ``k`` at ``t_k = k T_s``."""
         if self.relay is not None:
             return self._step_with_faults()
+        if self.intent_first:
+            return self._step_intent_first()
         n = self.nodes
         t_ns = self.tick * self.ts_ns
         steps = n.controller.steps
@@ -331,11 +354,58 @@ class LockstepRunner:
         self._leader_command(t_ns)
         self.tick += 1
 
+    def _step_intent_first(self) -> None:
+        """:meth:`step` with the command of ``t_k`` before the step: the
+        states of ``t_k``, then the command (leader and controller), then
+        the tick that triggers the step, then the torque."""
+        n = self.nodes
+        t_ns = self.tick * self.ts_ns
+        leader, follower, controller = n.leader, n.follower, n.controller
+        steps = controller.steps
+        torques = follower.torque_count
+        self.publish_clock(t_ns)
+        if self.controller_dead:
+            # a killed controller: the states, and the leader's command
+            self._wait(lambda: (leader.last_ns == t_ns
+                                and follower.last_ns == t_ns),
+                       "leader_sim and follower_sim states")
+            if n.twist is not None:
+                cmds = leader.cmd_count
+                n.twist.publish_at(t_ns * 1e-9)
+                self._wait(lambda: leader.cmd_count > cmds,
+                           "leader_sim command")
+            self.tick += 1
+            return
+
+        def states_in():
+            got = controller.states
+            return (leader.last_ns == t_ns and follower.last_ns == t_ns
+                    and got["leader"] is not None
+                    and got["leader"][0] == t_ns
+                    and got["follower"] is not None
+                    and got["follower"][0] == t_ns)
+        self._wait(states_in, "follower_controller states")
+        if n.twist is not None:
+            cmds, heard = leader.cmd_count, controller.intent_heard
+            n.twist.publish_at(t_ns * 1e-9)
+            self._wait(lambda: leader.cmd_count > cmds
+                       and controller.intent_heard > heard,
+                       "leader_sim and follower_controller command")
+        else:
+            self._replay_commands(t_ns)
+        self._tick_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+        self._wait(lambda: controller.steps > steps
+                   and controller.last_step_ns == t_ns
+                   and follower.torque_count > torques,
+                   "follower_controller step and follower_sim torque")
+        self.tick += 1
+
     def _leader_command(self, t_ns: int) -> None:
         """The Twist source's command for ``t_k``, held by the leader
         (through the guard, once it holds what it judges ``t_k`` by)."""
         n = self.nodes
         if n.twist is None:
+            self._replay_commands(t_ns)
             return
         g = n.guard
         if g is not None:
@@ -345,9 +415,26 @@ class LockstepRunner:
             if not self.controller_dead:
                 self._wait(lambda: g.status_stamp_ns == t_ns,
                            "carry_guard status")
-        cmds = n.leader.cmd_count
+        cmds, heard = n.leader.cmd_count, n.controller.intent_heard
         n.twist.publish_at(t_ns * 1e-9)
         self._wait(lambda: n.leader.cmd_count > cmds, "leader_sim command")
+        if g is not None and not self.controller_dead and self.relay is None:
+            # heard by the controller too, before the next step (with the
+            # relay, it is released at the next tick instead)
+            self._wait(lambda: n.controller.intent_heard > heard,
+                       "follower_controller command")
+
+    def _replay_commands(self, t_ns: int) -> None:
+        """A recorded leader's commands logged up to ``t_k``, heard by the
+        controller before it goes on."""
+        publish = getattr(self.nodes.leader, "publish_commands", None)
+        if publish is None:
+            return
+        heard = self.nodes.controller.intent_heard
+        sent = publish(t_ns)
+        if sent and not self.controller_dead:
+            self._wait(lambda: self.nodes.controller.intent_heard
+                       >= heard + sent, "follower_controller command")
 
     def _step_with_faults(self) -> None:
         """:meth:`step` with the relay between the nodes: the simulators'
@@ -371,6 +458,18 @@ class LockstepRunner:
             return (got["leader"] == relay.published["leader_odom"]
                     and got["follower"] == relay.published["follower_odom"])
         self._wait(states_in, "follower_controller states")
+        if self.intent_first and n.twist is not None:
+            # the command of t_k through the relay before the step
+            from ..simulation.faults import CMD_STREAM
+            cmds, sent = n.leader.cmd_count, relay.received[CMD_STREAM]
+            n.twist.publish_at(t_ns * 1e-9)
+            self._wait(lambda: n.leader.cmd_count > cmds
+                       and relay.received[CMD_STREAM] > sent,
+                       "leader_sim and fault_relay command")
+            relay.release(t_ns)
+            self._wait(lambda: n.controller.intent_heard
+                       == relay.published[CMD_STREAM],
+                       "follower_controller command")
         self._tick_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
         self._wait(lambda: n.controller.steps > steps
                    and n.controller.last_step_ns == t_ns,
@@ -381,7 +480,8 @@ class LockstepRunner:
         self._wait(lambda: n.follower.torque_count
                    + sum(n.follower.rejected.values())
                    == relay.published[TORQUE_STREAM], "follower_sim torque")
-        self._leader_command(t_ns)
+        if not self.intent_first:
+            self._leader_command(t_ns)
         self.tick += 1
 
     def run(self, duration: float | None = None, progress=None) -> int:

@@ -5,7 +5,10 @@ A :class:`FaultSpec` says what happens to each stream:
 * ``leader_odom`` and ``follower_odom`` (states into the controller):
   publishing-rate reduction, drop, fixed and random delay, reorder,
   duplicate, Gaussian pose and twist noise, a constant bias;
-* ``wheel_torques`` (commands into the plant): drop and delay.
+* ``wheel_torques`` (commands into the plant): drop and delay;
+* ``leader_cmd`` (the leader's command, heard by the controller as its
+  intent): publishing-rate reduction, drop, fixed and random delay,
+  reorder, duplicate, Gaussian noise and a constant bias on [v, omega].
 
 A :class:`Channel` applies one stream's faults: it takes ``(send time,
 message)`` and yields ``(delivery time, message)`` pairs.  It is seeded and
@@ -35,6 +38,11 @@ Spec file (YAML; every key optional, unknown keys are an error)::
     wheel_torques:
       drop: 0.0
       delay: 0.0            # s (the plant applies it from the next tick)
+    leader_cmd:
+      drop: 0.1
+      delay: 0.05           # s: the command as late as the odometry
+      v_noise: 0.0          # m/s
+      omega_noise: 0.0      # rad/s
 """
 
 from __future__ import annotations
@@ -52,7 +60,10 @@ from ..params import safe_load
 #: Stream names, in the order their random generators are derived.
 STATE_STREAMS = ("leader_odom", "follower_odom")
 TORQUE_STREAM = "wheel_torques"
-STREAMS = STATE_STREAMS + (TORQUE_STREAM,)
+#: The leader's command on its way to the controller (intent).  Last, so
+#: that adding it left the other streams' random generators unchanged.
+CMD_STREAM = "leader_cmd"
+STREAMS = STATE_STREAMS + (TORQUE_STREAM, CMD_STREAM)
 
 
 class FaultSpecError(ValueError):
@@ -116,6 +127,9 @@ class StreamFaults:
 
 #: The keys a torque stream takes.
 TORQUE_KEYS = ("drop", "delay")
+#: The keys the command stream takes (a command has no pose).
+CMD_KEYS = ("rate", "rate_offset", "drop", "delay", "delay_jitter",
+            "reorder", "duplicate", "v_noise", "omega_noise", "twist_bias")
 
 
 @dataclass(frozen=True)
@@ -124,6 +138,7 @@ class FaultSpec:
     leader_odom: StreamFaults = StreamFaults()
     follower_odom: StreamFaults = StreamFaults()
     wheel_torques: StreamFaults = StreamFaults()
+    leader_cmd: StreamFaults = StreamFaults()
 
     @property
     def active(self) -> bool:
@@ -164,7 +179,8 @@ def _stream_from_mapping(stream: str, body: Any) -> StreamFaults:
         raise FaultSpecError(f"{stream} = {body!r}: must be a mapping of "
                              f"fault names to values")
     known = {f.name: f for f in fields(StreamFaults)}
-    allowed = TORQUE_KEYS if stream == TORQUE_STREAM else tuple(known)
+    allowed = {TORQUE_STREAM: TORQUE_KEYS, CMD_STREAM: CMD_KEYS}.get(
+        stream, tuple(known))
     kwargs = {}
     for k, v in body.items():
         key = f"{stream}.{k}"
@@ -243,6 +259,17 @@ class State:
     raw: object = None        # the message it came from (relay)
 
 
+@dataclass
+class Command:
+    """The leader's command as the controller hears it: ``[v, omega]``
+    and the time it was sent (when the leader began executing it)."""
+
+    stamp_ns: int
+    cmd: np.ndarray           # [v, omega]
+    perturbed: bool = False
+    raw: object = None        # the message it came from (relay)
+
+
 class Channel:
     """One stream's faults: ``send(t_ns, msg)`` returns the deliveries
     ``[(deliver_ns, msg), ...]`` it causes (possibly none, possibly a
@@ -314,6 +341,12 @@ class Channel:
 
     def perturb(self, msg, noise: np.ndarray):
         f = self.faults
+        if isinstance(msg, Command):
+            if not (f.v_noise or f.omega_noise or any(f.twist_bias)):
+                return msg
+            cmd = msg.cmd + np.array(f.twist_bias) + noise[3:] * np.array(
+                [f.v_noise, f.omega_noise])
+            return Command(msg.stamp_ns, cmd, True, msg.raw)
         if not isinstance(msg, State) or not f.perturbs or msg.pose is None:
             return msg
         pose = msg.pose + np.array(f.pose_bias) + noise[:3] * np.array(
@@ -324,7 +357,7 @@ class Channel:
 
 
 class FaultChannels:
-    """The three channels of a spec."""
+    """The channels of a spec, one per stream."""
 
     def __init__(self, spec: FaultSpec):
         self.spec = spec

@@ -14,6 +14,7 @@ Run headless::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -23,8 +24,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .faults import (STREAMS, TORQUE_STREAM, DeliveryQueue, FaultChannels,
-                     FaultSpec, State, input_overrides, load_faults)
+from .faults import (CMD_STREAM, STREAMS, TORQUE_STREAM, Command,
+                     DeliveryQueue, FaultChannels, FaultSpec, State,
+                     StreamFaults, input_overrides, load_faults)
 from ..control.geometry import odometry_roundtrip
 from ..control.guard import CarryGuard, guard_from_config, parse_status
 from ..control.inputs import ROBOTS, InputConditioner
@@ -92,6 +94,9 @@ class Trace:
     cmd_sent: list = field(default_factory=list)
     guard_mode: list = field(default_factory=list)
     guard_summary: dict = field(default_factory=dict)
+    # the leader's command as intent: control instants it was on and no
+    # fresh command was there (the prediction fell back to the seen motion)
+    intent_fallbacks: int = -1
 
     def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
         b = res.bounds
@@ -160,6 +165,8 @@ class Trace:
             fallbacks=int(sum(src != "qp" for src in self.source)))
         s["scenario"] = self.scenario
         s["constraint_mode"] = self.constraint_mode
+        if self.intent_fallbacks >= 0:
+            s["intent_fallbacks"] = int(self.intent_fallbacks)
         if self.band_margin:
             s["band_margin_max"] = float(max(self.band_margin))
             s["discarded_states"] = int(self.discarded_states[-1])
@@ -255,15 +262,26 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     ``controller_dies_at`` [s]: from this control instant on the controller
     is dead (no step, no torque, no status), as after a SIGKILL; the plant
     holds its last torque for ``TORQUE_TIMEOUT_S``, then applies zero.
-    With ``controller.leader_intent`` the controller hears the leader's
-    command ``intent_delay_s`` after the leader does.
+    With ``controller.leader_intent`` the controller hears the command the
+    leader executes (after the guard, with one) as the ``follower_controller``
+    node hears ``leader/cmd_vel``: without the guard, the command of each
+    control instant before the step of that instant (as the Twist source
+    publishes it); with the guard, after the step (the guard's command for
+    an instant waits for the controller's status of that instant), so the
+    step uses the command of the instant before.  ``intent_delay_s`` delays
+    it (shorthand for a ``leader_cmd`` delay in ``faults``): the controller
+    then uses it for what it is at its age (:mod:`..control.inputs`).
     """
+    if intent_delay_s > 0.0:
+        faults = faults or FaultSpec()
+        faults = faults.replace(leader_cmd=dataclasses.replace(
+            faults.leader_cmd, delay=faults.leader_cmd.delay
+            + float(intent_delay_s)))
     if controller_dies_at is not None and faults is None:
         faults = FaultSpec()
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults, guard, controller_dies_at,
-                                intent_delay_s)
+                                faults, guard, controller_dies_at)
     # (the controller, and the QP solvers under it, only when a run needs
     # them: the command lines that share this module's options and
     # summaries, run_scenario and analyze_bag, start without them)
@@ -274,19 +292,26 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     c = cfg.controller
     plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
         cfg, scenario, duration, plant)
+    heard = None        # the command the controller holds (intent)
+    if intent:
+        trace.intent_fallbacks = 0
     for k in range(n_steps):
         t = k * c.ts
         cmd = scenario.profile.at(t)
+        if gd is None:
+            heard = np.array(cmd, dtype=float)
         lp = odometry_roundtrip(leader.pose)
         fp = odometry_roundtrip(follower[:3])
         lt, ft = leader.twist.copy(), follower[3:].copy()
-        res = ctrl.step(lp, lt, fp, ft, leader_command_at(
-            scenario, t, intent_delay_s) if intent else None)
+        if intent and heard is None:
+            trace.intent_fallbacks += 1
+        res = ctrl.step(lp, lt, fp, ft, heard if intent else None)
         trace.record_step(t, lp, lt, fp, ft, res)
         start = k * ts_ns
         if gd is not None:
             cmd = _guarded(gd, trace, start, cmd, lp, lt[0], fp, ft[0],
                            guard_status(start, res.source, res, cfg))
+            heard = np.array(cmd, dtype=float)
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
             t1 = start + ((i + 1) * ts_ns) // n_sub
@@ -302,11 +327,12 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                      progress, faults: FaultSpec, guard: bool = False,
-                     controller_dies_at: float | None = None,
-                     intent_delay_s: float = 0.0) -> Trace:
+                     controller_dies_at: float | None = None) -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
-    each sub-step goes through the channels; the controller steps at every
-    control instant on what was delivered by then."""
+    each sub-step goes through the channels, and the leader's command
+    through its own (``leader_cmd``, stamped with the instant the leader
+    began executing it); the controller steps at every control instant on
+    what was delivered by then."""
     from ..control.controller import FollowerController
     ctrl = FollowerController.from_config(cfg)
     cond = InputConditioner.from_config(cfg)
@@ -322,6 +348,12 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     gd = guard_from_config(cfg) if guard else None
     dead_ns = None if controller_dies_at is None else \
         int(round(controller_dies_at * 1e9))
+    intent = cfg.controller.leader_intent
+
+    def send_command(t_ns: int, cmd) -> None:
+        if intent:
+            queues[CMD_STREAM].push(chans[CMD_STREAM].send(
+                t_ns, Command(t_ns, np.array(cmd, dtype=float))))
 
     def publish_states(t_ns: int) -> None:
         for which, pose, twist in (("leader", leader.pose, leader.twist),
@@ -337,9 +369,13 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
         t = k * c.ts
         t_ns = k * ts_ns
         cmd = scenario.profile.at(t)
+        if gd is None:
+            send_command(t_ns, cmd)
         for which in ROBOTS:
             for _, m in queues[f"{which}_odom"].pop_due(t_ns):
                 deliver_state(cond, which, m)
+        for _, m in queues[CMD_STREAM].pop_due(t_ns):
+            cond.command(m.stamp_ns, m.cmd)
         dead = dead_ns is not None and t_ns >= dead_ns
         if dead:
             # The controller is gone: no step, no torque, no status.
@@ -348,9 +384,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                                "controller_dead", trace.d_sub[-1])
             trace.band_margin.append(0.0)
         else:
-            dec = cond.decide(ctrl, t_ns, leader_command=leader_command_at(
-                scenario, t, intent_delay_s)
-                if cfg.controller.leader_intent else None)
+            dec = cond.decide(ctrl, t_ns)
             if dec.result is not None:
                 trace.record_step(t, dec.leader[0], dec.leader[1],
                                   dec.follower[0], dec.follower[1],
@@ -373,6 +407,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                            odometry_roundtrip(follower[:3]), follower[3],
                            None if dead else
                            guard_status(t_ns, dec.source, dec.result, cfg))
+            send_command(t_ns, cmd)
         start = k * ts_ns
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
@@ -391,6 +426,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                 and dec.result is not None:
             progress(k, n_steps, t, dec.result)
     trace.fault_counts = chans.counts()
+    if intent:
+        trace.intent_fallbacks = cond.intent_fallbacks
     return trace
 
 

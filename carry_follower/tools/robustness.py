@@ -4,8 +4,10 @@ together, for both bands, on the core simulator (in parallel).
 
 Cases:
 
-* ``drop``: 10 % of the leader and follower odometry and of the torques lost;
-* ``delay``: leader and follower odometry 50 ms late;
+* ``drop``: 10 % of the leader and follower odometry, of the torques and
+  of the leader's commands lost;
+* ``delay``: leader and follower odometry 50 ms late (the command on time);
+* ``delay_cmd``: the odometry and the leader's command 50 ms late;
 * ``noise``: 5 mm / 0.01 rad Gaussian noise on both odometries (declared
   to the controller: ``inputs.pose_noise``, ``inputs.yaw_noise``);
 * ``rate``: leader odometry at 20 Hz instead of 200 Hz, not synchronized
@@ -37,9 +39,12 @@ BANDS = ((0.40, 0.60), (0.45, 0.55))
 NOISE = {"pose_noise": 0.005, "yaw_noise": 0.01}
 STATE_FAULTS = {
     "drop": {"leader_odom": {"drop": 0.1}, "follower_odom": {"drop": 0.1},
-             "wheel_torques": {"drop": 0.1}},
+             "wheel_torques": {"drop": 0.1}, "leader_cmd": {"drop": 0.1}},
     "delay": {"leader_odom": {"delay": 0.05},
               "follower_odom": {"delay": 0.05}},
+    "delay_cmd": {"leader_odom": {"delay": 0.05},
+                  "follower_odom": {"delay": 0.05},
+                  "leader_cmd": {"delay": 0.05}},
     "noise": {"leader_odom": dict(NOISE), "follower_odom": dict(NOISE)},
     "rate": {"leader_odom": {"rate": 20.0, "rate_offset": 0.025}},
 }
@@ -78,12 +83,14 @@ def run_case(job: tuple) -> dict:
     """One run (in a worker process)."""
     from ..simulation.sim import simulate
     scenario, band, case, seed, params_file = job[:5]
-    intent = job[5] if len(job) > 5 else None    # None: off; else delay
+    # the intent: None (the parameters'), True or False; its extra delay
+    intent = job[5] if len(job) > 5 else None
+    intent_delay = job[6] if len(job) > 6 else 0.0
     fault_map, plant_factors = cases()[case]
     spec = None
     over = {"controller.d_min": band[0], "controller.d_max": band[1]}
     if intent is not None:
-        over["controller.leader_intent"] = True
+        over["controller.leader_intent"] = bool(intent)
     if fault_map is not None:
         spec = spec_from_mapping({"seed": seed, **fault_map})
         over.update({k: v for k, v in input_overrides(spec).items() if v})
@@ -95,7 +102,7 @@ def run_case(job: tuple) -> dict:
                              for f, k in plant_factors.items()})
     t0 = time.perf_counter()
     trace = simulate(cfg, sc.load_scenario(scenario), plant=plant,
-                     faults=spec, intent_delay_s=intent or 0.0)
+                     faults=spec, intent_delay_s=intent_delay)
     s = trace.summary()
     return {"scenario": scenario, "band": list(band), "case": case,
             "seed": seed, "violations": s["violations"],
@@ -165,12 +172,17 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write every run here")
     ap.add_argument("--quiet", action="store_true",
                     help="the summary only, not every run")
-    ap.add_argument("--intent", action="store_true",
+    it = ap.add_mutually_exclusive_group()
+    it.add_argument("--intent", action="store_true",
                     help="the controller hears the leader's command "
-                         "(controller.leader_intent)")
+                         "(controller.leader_intent true; the default's)")
+    it.add_argument("--no-intent", action="store_true",
+                    help="the controller does not hear the leader's command "
+                         "(controller.leader_intent false)")
     ap.add_argument("--intent-delay", type=float, default=0.0, metavar="S",
-                    help="with --intent: the command reaches the follower "
-                         "S seconds after the leader (default: 0)")
+                    help="the command reaches the follower S seconds after "
+                         "the leader, on top of a case's own delay "
+                         "(default: 0)")
     args = ap.parse_args(argv)
     if not (args.intent_delay >= 0.0 and args.intent_delay < 10.0):
         ap.error(f"--intent-delay {args.intent_delay}: must be in [0, 10) s")
@@ -188,14 +200,16 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     bands = [tuple(b) for b in args.band] if args.band else list(BANDS)
-    intent = args.intent_delay if args.intent else None
-    jobs = [(n, b, c, args.seed, args.params_file, intent)
+    intent = True if args.intent else (False if args.no_intent else None)
+    heard = cfg.controller.leader_intent if intent is None else intent
+    jobs = [(n, b, c, args.seed, args.params_file, intent,
+             args.intent_delay)
             for n in names for b in bands for c in chosen]
     print(f"robustness: {len(jobs)} runs ({len(names)} scenarios x "
           f"{len(bands)} bands x {len(chosen)} cases), constraint_mode "
           f"{cfg.controller.constraint_mode}, reference_mode "
           f"{cfg.controller.reference_mode}, T_s {cfg.controller.ts} s, "
-          + (f"intent (delay {args.intent_delay:g} s)" if args.intent
+          + (f"intent (extra delay {args.intent_delay:g} s)" if heard
              else "no intent") + f", {args.jobs} processes",
           file=sys.stderr)
     t0 = time.monotonic()

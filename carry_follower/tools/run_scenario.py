@@ -474,12 +474,20 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         if faults is not None:
             # The relay sits between the simulators and the controller and
             # between the controller and the plant (faults/... topics).
-            from ..nodes.fault_relay import CONTROLLER_REMAPS, PLANT_REMAPS
+            from ..nodes.fault_relay import (CONTROLLER_INTENT,
+                                             CONTROLLER_REMAPS, PLANT_REMAPS)
             spec_file = work / "faults.yaml"
             spec_file.write_text(yaml.safe_dump(faults.to_mapping()))
             procs.append(NodeProcess("fault_relay", "fault_relay", [
-                "-p", f"faults_file:={spec_file}", *rt_args], env, log_dir))
+                "-p", f"faults_file:={spec_file}",
+                "-p", f"stamped:={'true' if args.stamped else 'false'}",
+                *rt_args], env, log_dir))
             ctrl_remaps = [a for r in CONTROLLER_REMAPS for a in ("-r", r)]
+            # the leader's command through the relay too, stamped there
+            ctrl_remaps += [a for k, v in CONTROLLER_INTENT.items()
+                            for a in ("-p", f"{k}:={str(v).lower()}")]
+        elif args.stamped:
+            ctrl_remaps = ["-p", "intent_stamped:=true"]
             plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         procs.append(NodeProcess("follower_sim", "follower_sim",
                                  ros_args + plant_args + plant_remaps + [
