@@ -191,10 +191,10 @@ class ControllerParams(_Group):
 
     GROUP = "controller"
 
-    ts: float = field(default=0.05, metadata=_p(
+    ts: float = field(default=0.01, metadata=_p(
         "sample time T_s (not given in the paper; see docs/paper.md)", "s", 0.0,
         lo_open=True))
-    horizon: int = field(default=10, metadata=_p(
+    horizon: int = field(default=50, metadata=_p(
         "prediction horizon H_p (not given in the paper)", "steps", 1, 200))
     d_des: float = field(default=0.5, metadata=_p(
         "desired leader-follower distance D^d", "m", 0.0, lo_open=True,
@@ -213,7 +213,7 @@ class ControllerParams(_Group):
         "heading gain K_phi of eq. 13", "1/s"))
     q_v: float = field(default=100.0, metadata=_p(
         "weight of the v tracking error, Q[0,0]", "", 0.0))
-    q_omega: float = field(default=10.0, metadata=_p(
+    q_omega: float = field(default=2.0, metadata=_p(
         "weight of the omega tracking error, Q[1,1]", "", 0.0))
     r_right: float = field(default=0.1, metadata=_p(
         "weight of the right wheel torque, R[0,0]", "", 0.0, lo_open=True))
@@ -249,14 +249,14 @@ class ControllerParams(_Group):
         "only) or 'auto' (condensed for daqp; for osqp, sparse from "
         "H_p >= 20)", choices=QP_FORMS))
     # -- the predictive band (constraint_mode 'predictive') ------------------
-    band_points: int = field(default=2, metadata=_p(
+    band_points: int = field(default=1, metadata=_p(
         "instants per T_s at which the predicted D is constrained (the last "
         "at the end of each step)", "", 1, 20))
     band_decay: float = field(default=0.4, metadata=_p(
         "decay rate gamma of the barrier condition h(t+T) >= (1-gamma) "
         "h(t) on h = D - D_min and h = D_max - D, per T = gain_period "
         "(1: the band alone)", "", 0.0, 1.0, lo_open=True))
-    band_spacing: float = field(default=0.0, metadata=_p(
+    band_spacing: float = field(default=0.02, metadata=_p(
         "time between the instants at which the predicted D is constrained, "
         "chosen among the band_points-per-T_s prediction instants (the "
         "nearest one at or after each multiple); 0: every prediction "
@@ -276,10 +276,12 @@ class ControllerParams(_Group):
         "predict the leader's twist changing at the rate seen between the "
         "last two samples for this long, then held (0: twist held)", "s",
         0.0, 1.0))
-    leader_intent: bool = field(default=False, metadata=_p(
-        "predict the leader toward its commanded twist (the human's command, "
-        "when the caller has it fresh) at the leader's limits, instead of "
-        "its measured twist held or ramped (predictive mode)"))
+    leader_intent: bool = field(default=True, metadata=_p(
+        "predict the leader executing its command (the one it is given on "
+        "leader/cmd_vel, from the time it was sent, at the leader's limits) "
+        "instead of its measured twist held or ramped; with no command "
+        "heard within the node's intent_timeout, the prediction falls back "
+        "to the measured twist (counted)"))
     hedge_speed: float = field(default=0.0, metadata=_p(
         "hedge against the leader's next command: move the distance target "
         "D^d, as little as it takes and within the band, to where a step of "
@@ -366,7 +368,7 @@ class SimParams(_Group):
 
     GROUP = "sim"
 
-    substeps: int = field(default=10, metadata=_p(
+    substeps: int = field(default=2, metadata=_p(
         "integration sub-steps per control period (D is measured at each)",
         "", 1, 10000))
 
@@ -568,6 +570,14 @@ def load_config(path: str | Path | None = None,
     return cfg
 
 
+def overlay(name: str) -> dict[str, Any]:
+    """The core parameters of ``config/<name>.yaml`` as overrides, e.g.
+    ``load_config(overrides=overlay("20hz"))``: the 20 Hz follower."""
+    flat = read_params_file(config_dir() / f"{name}.yaml")
+    return {k: v for k, v in flat.items()
+            if k.partition(".")[0] in Config.GROUPS}
+
+
 def paper_faithful_overrides() -> dict[str, Any]:
     """The settings that make the controller the paper's method exactly.
 
@@ -581,7 +591,16 @@ def paper_faithful_overrides() -> dict[str, Any]:
             "controller.solver": "osqp",
             "controller.qp_form": "condensed",
             "controller.move_blocks": 0,
-            "controller.hedge_speed": 0.0}
+            "controller.hedge_speed": 0.0,
+            # the paper's rate and horizon (the values this package chose
+            # for them, docs/paper.md), not the 100 Hz default's
+            "controller.ts": 0.05,
+            "controller.horizon": 10,
+            "controller.q_omega": 10.0,
+            "controller.leader_intent": False,
+            "controller.band_points": 2,
+            "controller.band_spacing": 0.0,
+            "sim.substeps": 10}
 
 
 def config_dir() -> Path:

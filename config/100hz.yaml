@@ -1,13 +1,14 @@
-# 100 Hz torque control with a 0.5 s look-ahead, on top of
-# config/carry_follower.yaml:
+# 100 Hz torque control with a 0.5 s look-ahead: the default
+# (config/carry_follower.yaml) since it replaced the 20 Hz follower; this
+# overlay restates its rate settings, so that scripts that name it keep
+# working and a 20 Hz base file (config/20hz.yaml) can be brought back up:
 #   --params-file config/carry_follower.yaml --params-file config/100hz.yaml
-# (the core tools take the overlay alone: python -m carry_follower.sim
-# --params-file config/100hz.yaml).  The QP's size stays that of the 20 Hz
-# problem: the first sample's torques free, the rest of the horizon in 9
-# held blocks (move_blocks), and the band's rows 20 ms apart on a 10 ms
-# prediction grid (band_points 1, band_spacing).  Every time constant is in
-# seconds (leader_ramp_s, gain_period for band_decay and observer_gain), so
-# the same values mean the same thing at 20 Hz and at 100 Hz (docs/rate.md).
+# The QP's size stays that of a 20 Hz problem: the first sample's torques
+# free, the rest of the horizon in 9 held blocks (move_blocks), and the
+# band's rows 20 ms apart on a 10 ms prediction grid (band_points 1,
+# band_spacing).  Every time constant is in seconds (leader_ramp_s,
+# gain_period for band_decay and observer_gain), so the same values mean the
+# same thing at 20 Hz and at 100 Hz (docs/rate.md).
 /**:
   ros__parameters:
     controller:

@@ -4,8 +4,10 @@
 # values as the parameter classes' defaults.  The paper's values where it
 # gives them; values it leaves out are marked (*) and explained in the
 # README.  The controller ships the improved modes (predictive band,
-# feed-forward reference, disturbance observer, DAQP); config/paper_mode.yaml
-# on top of this file gives the paper's method exactly.
+# feed-forward reference, disturbance observer, DAQP) at 100 Hz with the
+# leader's command as intent; config/paper_mode.yaml on top of this file
+# gives the paper's method exactly, config/20hz.yaml the earlier 20 Hz
+# follower without intent (docs/rate.md).
 /**:
   ros__parameters:
     robot:
@@ -20,8 +22,8 @@
       v_max: 1.0              # (*) m/s
       omega_max: 3.0          # (*) rad/s
     controller:
-      ts: 0.05                # (*) s
-      horizon: 10             # (*) steps
+      ts: 0.01                # (*) s: 100 Hz (docs/rate.md; the paper's method: 0.05)
+      horizon: 50             # (*) steps: a 0.5 s look-ahead
       d_des: 0.5              # D^d [m]
       d_min: 0.4              # D_min [m]
       d_max: 0.6              # D_max [m]
@@ -29,7 +31,8 @@
       k_alpha: 1.5
       k_phi: -0.3
       q_v: 100.0
-      q_omega: 10.0
+      q_omega: 2.0            # 10 x T_s / 50 ms: at 10 the omega loop
+                              # chatters at 100 Hz (docs/rate.md)
       r_right: 0.1
       r_left: 0.1
       constraint_mode: predictive   # paper | none | predictive
@@ -42,14 +45,14 @@
       polish: true
       solver: daqp            # osqp | daqp (same problem; see README)
       qp_form: auto           # auto | condensed | sparse (osqp only)
-      band_points: 2          # prediction instants per T_s
-      band_spacing: 0.0       # s between constrained instants (0: every one)
+      band_points: 1          # prediction instants per T_s
+      band_spacing: 0.02      # s between constrained instants (0: every one)
       band_decay: 0.4         # barrier decay gamma per gain_period
       band_geometric_margin: 0.002   # m
       band_iterations: 3      # linearizations per sample at most
       band_relinearize_tol: 0.001    # m
       leader_ramp_s: 0.05     # s: the leader's seen acceleration carried on this long
-      leader_intent: false    # predict toward the leader's command when given
+      leader_intent: true     # predict the leader executing its command (leader/cmd_vel)
       hedge_speed: 0.0        # m/s: target room for a leader step to +-this (0: off; docs/adversary.md)
       hedge_margin: 0.005     # m, beyond the least change of D such a step forces
       hedge_target: true      # move D^d into the hedged band
@@ -59,14 +62,15 @@
       disturbance_observer: true
       observer_gain: 0.5      # per gain_period
       gain_period: 0.05       # s: band_decay and observer_gain are per this period
-      move_blocks: 10         # torque blocks over the horizon, at H_p > 10 (0: one per sample)
+      move_blocks: 10         # torque blocks over the horizon, at H_p > 10 (0: one per sample):
+                              # 1 sample, then 9 of 5-6
     leader:
       v_max: 1.0
       omega_max: 2.0
       accel_max: 10.0
       alpha_max: 20.0
     sim:
-      substeps: 10
+      substeps: 2             # 5 ms sub-steps: D sampled, states published at 200 Hz
     inputs:                   # odometry conditioning (README "Faults")
       predict: true           # predict states forward to the control instant
       pose_noise: 0.0         # m, expected x/y noise (0: no filter/margin)

@@ -19,6 +19,8 @@ from hypothesis import strategies as st
 
 from ros_helpers import ros, ros_domain  # noqa: F401  (fixtures)
 
+from carry_follower.params import paper_faithful_overrides
+
 from bad_input_cases import (CASES, MS, T0, ControllerProbe,  # noqa: E402
                              PlantProbe, render_table)
 
@@ -193,9 +195,9 @@ def operations(draw):
 
 MODES = {
     "default": {},  # predictive band, feed-forward reference, DAQP
-    "paper_osqp": {"controller.constraint_mode": "paper",
-                   "controller.reference_mode": "paper",
-                   "controller.solver": "osqp"},
+    # the paper's method (its rate and horizon too), OSQP
+    "paper_osqp": {k: v for k, v in paper_faithful_overrides().items()
+                   if k.startswith("controller.")},
 }
 
 

@@ -13,7 +13,7 @@ from carry_follower.control.controller import FollowerController
 from carry_follower.analysis.feasibility import radial_step_excursion
 from carry_follower.control.model import DiffDriveModel
 from carry_follower.params import (Config, LeaderParams, ParameterError,
-                                   RobotParams, load_config)
+                                   RobotParams, load_config, overlay)
 from carry_follower.control.qp import RhcQp
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
@@ -22,6 +22,9 @@ HZ100 = {"controller.ts": 0.01, "controller.horizon": 50,
          "controller.move_blocks": 10, "controller.band_points": 1,
          "controller.band_spacing": 0.02, "controller.q_omega": 2.0,
          "sim.substeps": 2}
+# the 20 Hz follower (config/20hz.yaml), without the leader's command: the
+# rate comparisons below compare the rate alone
+C20 = Config().with_overrides(overlay("20hz"))
 
 
 def test_block_lengths_first_sample_free_and_cover_the_horizon():
@@ -133,7 +136,7 @@ def test_blocking_needs_daqp():
 
 
 def test_band_spacing_is_refused_with_the_sparse_form():
-    cfg = Config().with_overrides({"controller.band_spacing": 0.05,
+    cfg = C20.with_overrides({"controller.band_spacing": 0.05,
                                    "controller.solver": "osqp",
                                    "controller.qp_form": "sparse"})
     with pytest.raises(ParameterError, match="band_spacing"):
@@ -180,8 +183,8 @@ def test_rate_independent_constants():
     """band_decay and observer_gain are per gain_period: the barrier's
     envelope at the same instant and the observer's time constant are the
     same at 20 and 100 Hz."""
-    c20 = FollowerController.from_config(Config())
-    c100 = FollowerController.from_config(Config().with_overrides(HZ100))
+    c20 = FollowerController.from_config(C20)
+    c100 = FollowerController.from_config(C20.with_overrides(HZ100))
     t20, r20 = c20.predictor.times, c20.mode._rho
     t100 = c100.predictor.times[c100.mode.row_index]
     r100 = c100.mode._rho
@@ -200,8 +203,8 @@ def test_the_same_drive_at_20_and_100_hz_behaves_alike():
     instants (the faster loop only reacts sooner), and 100 Hz tracks D^d
     at least as closely."""
     base = {"controller.d_min": 0.40, "controller.d_max": 0.60}
-    a = _short(Config().with_overrides(base), "s_curve", 6.0)
-    b = _short(Config().with_overrides({**base, **HZ100}), "s_curve", 6.0)
+    a = _short(C20.with_overrides(base), "s_curve", 6.0)
+    b = _short(C20.with_overrides({**base, **HZ100}), "s_curve", 6.0)
     sa, sb = a.summary(), b.summary()
     assert sa["violations"] == 0 and sb["violations"] == 0
     ta, da = np.asarray(a.t_sub), np.asarray(a.d_sub)

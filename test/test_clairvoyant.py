@@ -12,7 +12,7 @@ from carry_follower.analysis import clairvoyant as cv
 from carry_follower.analysis.feasibility import (forced_excursions, forced_out_of_band,
                                        radial_step_excursion)
 from carry_follower.control.model import DiffDriveModel
-from carry_follower.params import load_config
+from carry_follower.params import load_config, overlay
 from carry_follower.simulation.scenarios import csv_scenario
 from carry_follower.simulation.sim import simulate
 
@@ -24,8 +24,8 @@ def _drive(tmp_path, rows, name="drive"):
     return csv_scenario(p)
 
 
-def _band(lo, hi):
-    return load_config(overrides={"controller.d_min": lo,
+def _band(lo, hi, base=None):
+    return load_config(overrides={**(base or {}), "controller.d_min": lo,
                                   "controller.d_max": hi})
 
 
@@ -125,7 +125,9 @@ def test_beside_the_one_step_bound(tmp_path):
     assert res.margin_m < 0.0
     # knowing the start, it still loses less than the causal bound says
     assert res.margin_m > 0.005 - e
-    tight = _band(0.45, 0.55)
+    # (at 20 Hz: at the default 100 Hz the one-step bound allows this
+    # reversal, docs/adversary.md)
+    tight = _band(0.45, 0.55, overlay("20hz"))
     rev = _drive(tmp_path, [(0, 0.5, 0), (2.0, -0.5, 0), (3.0, 0, 0)],
                  "reverse")
     tr = simulate(tight, rev)

@@ -13,7 +13,7 @@ from carry_follower.control.guard import (LIFECYCLE_ACTIVE, PASS, REASONS, SLOW,
                                   STOP, CarryGuard, GuardInputError,
                                   parse_status, removed_fraction)
 from carry_follower.params import (Config, GuardParams, LeaderParams,
-                                   ParameterError, load_config)
+                                   ParameterError, load_config, overlay)
 
 MS = 1_000_000
 
@@ -57,7 +57,10 @@ def feed(g, t_ns, d=0.5, status=True, leader=True, follower=True,
 def test_defaults_are_the_config_file_and_in_seconds():
     cfg = load_config()
     assert cfg.guard == GuardParams() == Config().guard
-    assert cfg.guard.status_timeout == pytest.approx(3 * cfg.controller.ts)
+    # in seconds: 3 periods of the 20 Hz follower, 15 of the default
+    assert cfg.guard.status_timeout == pytest.approx(
+        3 * cfg.with_overrides(overlay("20hz")).controller.ts)
+    assert cfg.guard.status_timeout == pytest.approx(15 * cfg.controller.ts)
 
 
 @pytest.mark.parametrize("name, value", [

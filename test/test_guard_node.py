@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 from carry_follower.control import status as st  # noqa: E402
 from carry_follower.simulation.faults import spec_from_mapping  # noqa: E402
 from carry_follower.nodes.carry_guard import CarryGuardNode  # noqa: E402
-from carry_follower.params import ParameterError, load_config  # noqa: E402
+from carry_follower.params import ParameterError, load_config, overlay  # noqa: E402
 from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
@@ -64,6 +64,9 @@ def _lockstep(ctx, cfg, scenario, duration, faults=None, guard=True,
         runner.spin_until(lambda: len(follower_xy) >= len(leader_xy), 2.0)
         g = runner.nodes.guard
         summary = g.guard.summary() if g is not None else None
+        if summary is not None:
+            # the lockstep run judges the final instant's command too
+            summary["last_mode"] = g.mode
     finally:
         runner.executor.remove_node(probe)
         probe.destroy_node()
@@ -82,19 +85,28 @@ def test_lockstep_with_guard_equals_core_simulator(ros_context):
     assert np.array_equal(u[:n, ::-1], np.array(trace.torque))
     np.testing.assert_allclose(d[:len(trace.d_sub)], trace.d_sub, rtol=0,
                                atol=1e-12)
-    # Healthy all along: the guard passed every command, and a run
-    # without it is the same run.
+    # Healthy all along: the guard passed every command.  With it the
+    # controller hears each command one period later (after its step, as
+    # the guard waits for its status), so the first step has none; without
+    # the command as intent, a run without the guard is the same run.
     assert trace.guard_summary["trips"] == summary["trips"]
     assert sum(summary["trips"].values()) == 0
-    assert np.array_equal(np.array(trace.torque),
-                          np.array(simulate(cfg, scenario, 4.0).torque))
+    assert trace.intent_fallbacks == 1
+    deaf = cfg.with_overrides({"controller.leader_intent": False})
+    assert np.array_equal(
+        np.array(simulate(deaf, scenario, 1.0, guard=True).torque),
+        np.array(simulate(deaf, scenario, 1.0).torque))
 
 
 @pytest.mark.parametrize("slowdown", [False, True],
                          ids=["stop_only", "slowdown"])
 def test_lockstep_with_guard_equals_core_simulator_under_faults(ros_context,
                                                                 slowdown):
-    cfg = load_config(overrides={"controller.d_min": 0.45,
+    # The 20 Hz follower without the command as intent: a weaker follower
+    # than the default, so that the guard acts here (with the command, the
+    # slow-down alone no longer keeps D inside the margin on this drive).
+    cfg = load_config(overrides={**overlay("20hz"),
+                                 "controller.d_min": 0.45,
                                  "controller.d_max": 0.55,
                                  "inputs.pose_noise": 0.005,
                                  "inputs.v_noise": 0.01,
@@ -111,7 +123,11 @@ def test_lockstep_with_guard_equals_core_simulator_under_faults(ros_context,
     # more than the margin (stopped); with it, slowed instead.
     assert summary["trips"] == trace.guard_summary["trips"]
     assert summary["counts"] == trace.guard_summary["counts"]
-    assert summary["slowed"] == trace.guard_summary["slowed"]
+    # (the lockstep run's one more decision, the final instant's command,
+    # which the core simulator does not run to)
+    assert summary["decisions"] == trace.guard_summary["decisions"] + 1
+    assert summary["slowed"] == trace.guard_summary["slowed"] + (
+        summary["last_mode"] == "slow")
     assert summary["trips"]["controller_not_engaged"] == 1
     assert trace.summary()["guard_stopped_steps"] > 0
     if slowdown:

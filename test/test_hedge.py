@@ -16,7 +16,7 @@ from carry_follower.control.controller import FollowerController
 from carry_follower.control.hedge import HedgedTarget
 from carry_follower.control.model import DiffDriveModel
 from carry_follower.params import (LeaderParams, RobotParams, load_config,
-                                   read_params_file)
+                                   overlay, read_params_file)
 from carry_follower.simulation.scenarios import (Scenario, TwistProfile,
                                                  load_scenario)
 from carry_follower.simulation.sim import simulate
@@ -40,7 +40,11 @@ def hedge(speed=0.5, margin=0.005):
 
 
 def config(band, **ctrl):
+    # the hedge was built on the 20 Hz follower without the leader's
+    # command (config/20hz.yaml), whose reach it extends; the default
+    # holds these drives without it (docs/adversary.md)
     return load_config(overrides={
+        **overlay("20hz"),
         "controller.d_min": band[0], "controller.d_max": band[1],
         **{f"controller.{k}": v for k, v in ctrl.items()}})
 

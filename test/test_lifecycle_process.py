@@ -220,8 +220,9 @@ def test_run_scenario_pauses_and_resumes_the_follower(tmp_path, ws_env):
     gap_s = (rows[resumed][0] - rows[zero][0]) * 1e-9
     assert 1.5 < gap_s < 2.5, gap_s
     t_zero, t_resumed = rows[zero][0], rows[resumed][0]
-    # (each step's torque is logged just before its record)
-    margin = 25_000_000
+    # (each step's torque is logged just before its record: the window
+    # opens half-way from the record before the zero one)
+    margin = (t_zero - rows[zero - 1][0]) // 2
     paused = [u for t, u in torques
               if t_zero - margin <= t < t_resumed - margin]
     assert paused == [[0.0, 0.0]]  # the final zero, then nothing

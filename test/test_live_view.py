@@ -21,6 +21,7 @@ import pytest
 
 from carry_follower.io import foxglove_layout as fl
 from carry_follower.io import markers as mk
+from carry_follower.params import load_config
 from carry_follower.control import status as st
 from carry_follower.tools.run_scenario import TOPICS
 
@@ -115,8 +116,9 @@ def test_the_bag_holds_the_markers_for_an_independent_reader(live_run):
         by_topic.setdefault(topic, []).append((msgtype, msg))
     marks = by_topic["/follower_controller/markers"]
     status = by_topic["/follower_controller/status"]
-    # 10 Hz markers of the 20 Hz loop: every second step.
-    assert len(marks) == (len(status) + 1) // 2
+    # 10 Hz markers of the default 100 Hz loop: every tenth step.
+    every = round(0.1 / load_config().controller.ts)
+    assert len(marks) == (len(status) + every - 1) // every
     assert marks[0][0] == "visualization_msgs/msg/MarkerArray"
     for _, msg in marks:
         adds = [m for m in msg.markers if m.action == Marker.ADD]

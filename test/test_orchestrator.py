@@ -111,10 +111,11 @@ def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id, request,
     assert s["mode"] == "lockstep"
     assert s["violations"] == 0 and s["solver_failures"] == 0
     assert dmin <= s["d_min"] and s["d_max"] <= dmax
-    # Lockstep equals the core simulator on every metric.
+    # Lockstep equals the core simulator on every metric (both with the
+    # carry guard on the leader's command).
     cfg = load_config(overrides={"controller.d_min": dmin,
                                  "controller.d_max": dmax})
-    core = simulate(cfg, load_scenario(scenario)).summary()
+    core = simulate(cfg, load_scenario(scenario), guard=True).summary()
     for k in METRIC_KEYS:
         assert s[k] == pytest.approx(core[k], rel=1e-9, abs=1e-12), k
 
@@ -175,11 +176,14 @@ def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
     by_topic = {}
     for topic, msgtype, t, msg in msgs:
         by_topic.setdefault(topic, []).append((msgtype, t, msg))
-    ticks = 320 + 1  # 16 s at T_s = 0.05 s, plus the final instant
+    cfg = load_config()
+    steps = round(16.0 / cfg.controller.ts)   # 16 s: 1600 at the default
+    ticks = steps + 1  # plus the final instant
+    states = 1 + steps * cfg.sim.substeps
     expected = {
-        "/clock": ticks, "/leader/odom": 1 + 320 * 10,
-        "/follower/odom": 1 + 320 * 10, "/leader/twist": 1 + 320 * 10,
-        "/follower/joint_states": 1 + 320 * 10, "/leader/cmd_vel": ticks,
+        "/clock": ticks, "/leader/odom": states,
+        "/follower/odom": states, "/leader/twist": states,
+        "/follower/joint_states": states, "/leader/cmd_vel": ticks,
         "/follower_controller/status": ticks,
         "/follower/wheel_torques": ticks + 1,  # + the shutdown zero torque
     }
@@ -187,9 +191,9 @@ def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
         assert len(by_topic[topic]) == n, topic
     assert by_topic["/diagnostics"]
     assert by_topic["/leader/odom"][0][0] == "nav_msgs/msg/Odometry"
-    # Content: the recorded leader ends where the core simulator's does.
-    cfg = load_config()
-    trace = simulate(cfg, load_scenario("straight"))
+    # Content: the recorded leader ends where the core simulator's does
+    # (the run's, with the carry guard on the leader's command).
+    trace = simulate(cfg, load_scenario("straight"), guard=True)
     last = by_topic["/leader/odom"][-1][2]
     assert last.header.stamp.sec == 16 and last.header.stamp.nanosec == 0
     np.testing.assert_allclose(
@@ -248,7 +252,8 @@ def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     assert res.returncode == 0, res.stderr
     a = load_run(lockstep_bag / "bag").arrays()
     b = load_run(tmp_path / "replayed").arrays()
-    assert len(a["distance"]) == len(b["distance"]) == 320
+    steps = round(16.0 / load_config().controller.ts)
+    assert len(a["distance"]) == len(b["distance"]) == steps
     np.testing.assert_allclose(b["distance"], a["distance"], atol=1e-9)
     np.testing.assert_allclose(b["d_sub"], a["d_sub"], atol=1e-9)
 

@@ -15,6 +15,7 @@ from carry_follower.params import (
     RobotParams,
     default_config_path,
     load_config,
+    paper_faithful_overrides,
     read_params_file,
 )
 
@@ -42,8 +43,10 @@ def test_controller_defaults_are_the_papers_gains_and_the_improved_modes():
     assert c.k_rho == 1.5
     assert c.k_alpha == 1.5
     assert c.k_phi == -0.3
-    # Q = diag(100, 10), R = diag(0.1, 0.1).
-    assert (c.q_v, c.q_omega) == (100.0, 10.0)
+    # Q = diag(100, 10) in the paper's mode, R = diag(0.1, 0.1); the
+    # 100 Hz default weighs the omega error 10 x T_s / 50 ms
+    assert (c.q_v, c.q_omega) == (100.0, 10.0 * c.ts / 0.05)
+    assert paper_faithful_overrides()["controller.q_omega"] == 10.0
     assert (c.r_right, c.r_left) == (0.1, 0.1)
     # D^d = 0.5; first band of section V-A: [0.4, 0.6].
     assert c.d_des == 0.5

@@ -18,7 +18,8 @@ from carry_follower.control.controller import FollowerController
 from carry_follower.analysis.feasibility import radial_step_excursion
 from carry_follower.control.model import DiffDriveModel, integrate_plant
 from carry_follower.params import (Config, LeaderParams, RobotParams,
-                                   load_config, paper_faithful_overrides)
+                                   load_config, overlay,
+                                   paper_faithful_overrides)
 from carry_follower.control.prediction import HorizonPredictor, leader_arc
 from carry_follower.simulation.scenarios import (HARD_SET, PAPER_SCENARIOS,
                                       load_scenario, random_drive)
@@ -27,6 +28,11 @@ from carry_follower.simulation.sim import simulate
 ROBOT = RobotParams()
 MODEL = DiffDriveModel.from_params(ROBOT)
 WIDE, TIGHT = (0.4, 0.6), (0.45, 0.55)
+# The structural tests (rows, solvers, QP forms, re-linearization) run the
+# 20 Hz follower: the same code on a fifth of the steps, on the unblocked
+# H_p = 10 problem that OSQP and the sparse form take; the band's quality
+# tests run the shipped default.
+HZ20 = overlay("20hz")
 
 
 @functools.lru_cache(maxsize=None)
@@ -39,8 +45,9 @@ def _simulated(cfg: Config, name: str, plant=None):
     return simulate(cfg, sc, plant=plant)
 
 
-def run(name: str, band, plant_key=None, factor=1.0, **over):
-    cfg = load_config(overrides={"controller.d_min": band[0],
+def run(name: str, band, plant_key=None, factor=1.0, base=None, **over):
+    cfg = load_config(overrides={**(base or {}),
+                                 "controller.d_min": band[0],
                                  "controller.d_max": band[1],
                                  **{f"controller.{k}": v
                                     for k, v in over.items()}})
@@ -132,7 +139,7 @@ def test_leader_arc_is_the_leader_model():
 # -- the rows ---------------------------------------------------------------
 
 def _mode(points=2):
-    cfg = Config()
+    cfg = load_config(overrides=HZ20)
     pred = HorizonPredictor(MODEL, cfg.controller.ts, cfg.controller.horizon,
                             points)
     return make_mode("predictive", cfg.controller.replace(band_points=points),
@@ -244,10 +251,9 @@ def test_circle_converges_to_d_des(band):
     driving = (t >= 5.0) & (t < 4 * math.pi)   # until the final stop
     assert np.max(np.abs(d[driving] - 0.5)) <= 0.005
     # the paper's law does not (fig. 20): an offset of 3 cm and more
-    paper = run("circle", band, **{k.split(".")[1]: v for k, v in
-                                   paper_faithful_overrides().items()})
-    dp = np.asarray(paper.d_sub)
-    assert np.max(np.abs(dp[driving] - 0.5)) > 0.02
+    paper = run("circle", band, base=paper_faithful_overrides())
+    tp, dp = np.asarray(paper.t_sub), np.asarray(paper.d_sub)
+    assert np.max(np.abs(dp[(tp >= 5.0) & (tp < 4 * math.pi)] - 0.5)) > 0.02
 
 
 @pytest.mark.slow
@@ -288,7 +294,7 @@ def _drive_torques(cfg: Config, name: str) -> tuple[int, np.ndarray]:
 @pytest.mark.parametrize("mode", ["paper", "predictive"])
 @pytest.mark.parametrize("name", PAPER_SCENARIOS + HARD_SET)
 def test_daqp_and_osqp_give_the_same_torques(name, mode):
-    over = paper_faithful_overrides() if mode == "paper" else {}
+    over = paper_faithful_overrides() if mode == "paper" else HZ20
     torques = {}
     for solver in ("osqp", "daqp"):
         # (OSQP's form pinned to the one "auto" takes at this horizon,
@@ -309,7 +315,7 @@ def test_daqp_and_osqp_give_the_same_torques(name, mode):
 def _controllers(**over):
     out = {}
     for form in ("condensed", "sparse"):
-        cfg = load_config(overrides={"controller.solver": "osqp",
+        cfg = load_config(overrides={**HZ20, "controller.solver": "osqp",
                                      "controller.qp_form": form,
                                      **{f"controller.{k}": v
                                         for k, v in over.items()}})
@@ -333,8 +339,8 @@ def test_sparse_ltv_rows_equal_the_condensed_rows(seed):
     over = dict(horizon=h, band_points=int(rng.integers(1, 4)), d_min=0.45,
                 d_max=0.55, band_iterations=1, max_iter=4000, move_blocks=0)
     ctl = _controllers(**over)
-    cfg = load_config(overrides={f"controller.{k}": v
-                                 for k, v in over.items()})
+    cfg = load_config(overrides={**HZ20, **{f"controller.{k}": v
+                                            for k, v in over.items()}})
     tr = simulate(cfg, random_drive(seed), duration=3.0)
     states = list(zip(tr.leader_pose, tr.leader_twist, tr.follower_pose,
                       tr.follower_twist))
@@ -377,7 +383,7 @@ def test_sparse_and_condensed_give_the_same_torques(name, mode):
         band = WIDE
     else:
         band = TIGHT
-    over = paper_faithful_overrides() if mode == "paper" else {}
+    over = paper_faithful_overrides() if mode == "paper" else HZ20
     torques = {}
     for form in ("condensed", "sparse"):
         cfg = load_config(overrides={**over, "controller.solver": "osqp",
@@ -419,7 +425,7 @@ def test_relinearization_when_the_plan_changes_course():
     again about the new plan, until the linearized prediction of the
     applied plan is within tolerance.  On straight motion the positions are
     linear in the torques and one linearization is exact."""
-    cfg = load_config(overrides={"controller.d_min": 0.45,
+    cfg = load_config(overrides={**HZ20, "controller.d_min": 0.45,
                                  "controller.d_max": 0.55})
     c = cfg.controller
     seen = []

@@ -297,7 +297,8 @@ def test_the_default_controller_loads_neither_osqp_nor_scipy():
     import subprocess
     import sys
     code = ("import sys\n"
-            "from carry_follower.params import load_config\n"
+            "from carry_follower.params import load_config, "
+            "paper_faithful_overrides\n"
             "from carry_follower.control.controller import "
             "FollowerController\n"
             "import carry_follower.nodes.follower_controller\n"
@@ -306,6 +307,6 @@ def test_the_default_controller_loads_neither_osqp_nor_scipy():
             "assert not {'osqp', 'scipy'} & set(sys.modules), "
             "sorted({'osqp', 'scipy'} & set(sys.modules))\n"
             "FollowerController.from_config(load_config(overrides={"
-            "'controller.solver': 'osqp'}))\n"
+            "**paper_faithful_overrides(), 'controller.solver': 'osqp'}))\n"
             "assert {'osqp', 'scipy'} <= set(sys.modules)\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

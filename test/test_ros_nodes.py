@@ -25,7 +25,8 @@ from carry_follower.nodes.follower_controller import \
     FollowerControllerNode  # noqa: E402
 from carry_follower.nodes.follower_sim import FollowerSim  # noqa: E402
 from carry_follower.nodes.leader_sim import LeaderSim  # noqa: E402
-from carry_follower.params import ParameterError, load_config  # noqa: E402
+from carry_follower.params import (ParameterError, load_config,  # noqa: E402
+                                   overlay)
 from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
@@ -81,7 +82,10 @@ def test_lockstep_nodes_equal_core_simulator(ros_context, substeps):
         odom_stamps=stamps)
     trace = simulate(cfg, scenario)
     d_core = np.array(trace.distance)
-    assert n == len(d_core) == 320
+    # the default: 100 Hz with the leader's command heard before each step
+    assert cfg.controller.leader_intent
+    assert trace.intent_fallbacks == 0
+    assert n == len(d_core) == round(scenario.duration / cfg.controller.ts)
     # Both run the same arithmetic on the same inputs: the traces agree to
     # far better than 1e-9 m.
     np.testing.assert_allclose(d_ros, d_core, rtol=0, atol=1e-9)
@@ -187,9 +191,10 @@ def test_band_changes_at_run_time_are_validated_as_a_whole(ros_context):
         assert not res.successful and "d_des" in res.reason
         assert node.core.ctrl.d_max == 0.55
         # Read-only parameters cannot change.
+        horizon = node.core.ctrl.horizon
         res = node.set_parameters([Parameter("controller.horizon", value=5)])
         assert not res[0].successful
-        assert node.core.ctrl.horizon == 10
+        assert node.core.ctrl.horizon == horizon != 5
     finally:
         node.destroy_node()
 
@@ -202,6 +207,10 @@ class Harness:
     both odometries and records the outputs."""
 
     def __init__(self, ctx, **params):
+        # the node's plumbing at the 20 Hz follower (config/20hz.yaml): the
+        # timings below are in its 50 ms periods
+        params = {**{k: v for k, v in overlay("20hz").items()
+                     if k.startswith("controller.")}, **params}
         params.setdefault("realtime_trigger", "timer")
         overrides = [Parameter("use_sim_time", value=True)]
         overrides += [Parameter(k, value=v) for k, v in params.items()]

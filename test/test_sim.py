@@ -29,7 +29,8 @@ SUMMARY_KEYS = {"d_min", "d_max", "violations", "time_outside_band_s",
 
 
 @functools.lru_cache(maxsize=None)
-def run(scenario: str, band: tuple[float, float], mode: str = "paper"):
+def run(scenario: str, band: tuple[float, float], mode: str = "paper",
+        guard: bool = False):
     """The paper's method (``paper``, or its baseline ``none``) or another
     constraint mode with the shipped settings."""
     over = dict(paper_faithful_overrides()) if mode in ("paper", "none") \
@@ -37,7 +38,7 @@ def run(scenario: str, band: tuple[float, float], mode: str = "paper"):
     cfg = load_config(overrides={**over, "controller.d_min": band[0],
                                  "controller.d_max": band[1],
                                  "controller.constraint_mode": mode})
-    return simulate(cfg, load_scenario(scenario))
+    return simulate(cfg, load_scenario(scenario), guard=guard)
 
 
 def _outside(trace):
@@ -103,15 +104,17 @@ def test_summary_keys():
 
 def test_distance_measured_at_substeps():
     tr = run("circle", WIDE)
-    cfg = load_config()
+    cfg = load_config(overrides=paper_faithful_overrides())
     n_sub = cfg.sim.substeps
+    ts = cfg.controller.ts
     steps = len(tr.t)
     assert len(tr.d_sub) == steps * n_sub + 1
     assert len(tr.t_sub) == steps * n_sub + 1
     t = np.asarray(tr.t_sub)
     assert t[0] == 0.0
-    assert_allclose(np.diff(t), 0.05 / n_sub, rtol=1e-6)
-    assert_allclose(t[-1], steps * 0.05, rtol=1e-12)
+    assert tr.ts == ts
+    assert_allclose(np.diff(t), ts / n_sub, rtol=1e-6)
+    assert_allclose(t[-1], steps * ts, rtol=1e-12)
     # d_sub is |leader - follower| of the recorded sub-step positions ...
     lxy, fxy = np.asarray(tr.leader_xy_sub), np.asarray(tr.follower_xy_sub)
     assert_allclose(tr.d_sub, np.hypot(*(lxy - fxy).T), rtol=1e-12)
@@ -145,8 +148,8 @@ def test_cli_writes_summary_json(tmp_path):
     s = json.loads(out.read_text())
     assert SUMMARY_KEYS <= set(s)
     # The same numbers as the in-process run (timings aside), with the
-    # shipped (default) modes.
-    ref = run("straight", WIDE, "predictive").summary()
+    # shipped (default) modes and the carry guard, as the CLI runs it.
+    ref = run("straight", WIDE, "predictive", guard=True).summary()
     for k in SUMMARY_KEYS - set(TIMING_KEYS):
         assert s[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-15), k
     assert s["violations"] == 0
@@ -161,8 +164,8 @@ def test_cli_leader_twist_csv(tmp_path):
     assert p.returncode == 0, p.stderr
     s = json.loads(out.read_text())
     assert s["scenario"] == "drive"
-    # The CSV's last row holds for one more second: 2 s = 40 steps.
-    assert s["steps"] == 40
+    # The CSV's last row holds for one more second: 2 s = 200 steps.
+    assert s["steps"] == round(2.0 / load_config().controller.ts) == 200
     assert s["solver_failures"] == 0
     assert s["violations"] == 0
 

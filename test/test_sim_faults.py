@@ -65,9 +65,12 @@ def test_cli_faults_option(tmp_path, capsys):
                      "--faults", str(f), "--quiet",
                      "--summary-json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "faults leader_odom: sent 601" in text
+    # 3 s: 300 control steps, the leader's odometry at every sub-step
+    cfg = load_config()
+    steps = round(3.0 / cfg.controller.ts)
+    assert f"faults leader_odom: sent {steps * cfg.sim.substeps + 1}" in text
     s = json.loads(out.read_text())
-    assert s["band_margin_max"] > 0.0 and s["steps"] == 60
+    assert s["band_margin_max"] > 0.0 and s["steps"] == steps
 
 
 def test_cli_bad_fault_file_exit_2(tmp_path, capsys):
