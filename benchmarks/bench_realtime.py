@@ -41,18 +41,20 @@ CONFIGS = {
                {"CARRY_FOLLOWER_EXECUTOR": "single",
                 "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}),
     "after": ([], {}),
-    # the package's defaults at 20 Hz and at 100 Hz (config/100hz.yaml),
-    # both with the phase-locked trigger
-    "20hz": ([], {}),
-    "100hz": (["--params-file", "config/100hz.yaml"], {}),
+    # the package's default (100 Hz with the leader's command) and the
+    # 20 Hz follower (config/20hz.yaml), both with the phase-locked trigger
+    "100hz": ([], {}),
+    "20hz": (["--params-file", "config/20hz.yaml"], {}),
     # the same with the control loop on SCHED_FIFO
-    "20hz-fifo": (["--realtime-priority", "50"], {}),
-    "100hz-fifo": (["--params-file", "config/100hz.yaml",
-                    "--realtime-priority", "50"], {}),
+    "100hz-fifo": (["--realtime-priority", "50"], {}),
+    "20hz-fifo": (["--params-file", "config/20hz.yaml",
+                   "--realtime-priority", "50"], {}),
     # 100 Hz with the free-running timer instead of the phase lock
-    "100hz-timer": (["--params-file", "config/100hz.yaml",
-                     "--controller-param", "realtime_trigger:=timer"], {}),
+    "100hz-timer": (["--controller-param", "realtime_trigger:=timer"], {}),
 }
+#: the targets at the default (a 60 s drive, time-shared)
+TARGETS = {"late_cycles": 0, "step_time_p99_us": 2000.0,
+           "odom_to_torque_p99_ms": 3.0}
 KEYS = ("steps", "violations", "d_min", "d_max", "controller_cpu_percent", "step_time_median_us", "step_time_p99_us",
         "odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
         "state_age_leader_p99_ms", "state_age_follower_p99_ms",
@@ -131,6 +133,14 @@ def main(argv=None) -> int:
           + "  ".join(f"{r[3]:>12}" for r in rows))
     print(f"{'loadavg 1 min after':<{w}}  "
           + "  ".join(f"{r[4]:>12}" for r in rows))
+    # the default's targets, run by run (time-shared, 60 s)
+    print("targets: " + ", ".join(f"{k} <= {v:g}" for k, v in
+                                  TARGETS.items()))
+    for name, i, s, _, _ in rows:
+        missed = [f"{k} {s.get(k)}" for k, v in TARGETS.items()
+                  if not s.get(k, float("inf")) <= v]
+        print(f"  {name} run {i}: "
+              + ("met" if not missed else "missed: " + ", ".join(missed)))
     return 0
 
 

@@ -347,7 +347,9 @@ def _record_at(h, t_ns):
 def test_latency_counters_on_a_synthetic_clock(harness):
     """On simulated time nothing takes time, so every figure is exact: the
     state ages are the clock minus the stamps used, the cycle latency is
-    how late the timer fired, and the watchdog counts what was late."""
+    how late the timer fired, and a late cycle is a torque more than T_s
+    after the arrival of the newest state it used, or a period without
+    a torque."""
     h = harness
     ms = 1_000_000
     _advance(h, h.t_ns + 500 * ms, feed=True)
@@ -375,20 +377,20 @@ def test_latency_counters_on_a_synthetic_clock(harness):
     assert r["state_age_follower_s"][0] == pytest.approx(0.030, abs=1e-12)
     assert r["state_age_leader_s"][0] == pytest.approx(0.010, abs=1e-12)
     assert r["cycle_latency_s"][0] == 0.0
-    # Exactly 20 % late (10 ms) is on time; 20 ms late is a late cycle.
-    _advance(h, d + 40 * ms, feed=True)
-    h.clock(d + 60 * ms)
-    r = _record_at(h, d + 60 * ms)
-    assert r["cycle_latency_s"][0] == pytest.approx(0.010, abs=1e-12)
     assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (0, 0)
-    _advance(h, d + 90 * ms, feed=True)
-    h.clock(d + 120 * ms)
-    r = _record_at(h, d + 120 * ms)
+    # The timer 20 ms late, its newest state 30 ms old at the torque: the
+    # cycle latency says so, and the cycle is not late (within T_s).
+    _advance(h, d + 40 * ms, feed=True)
+    h.clock(d + 70 * ms)
+    r = _record_at(h, d + 70 * ms)
     assert r["cycle_latency_s"][0] == pytest.approx(0.020, abs=1e-12)
-    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (1, 0)
-    # Due at d + 150 ms, fired 60 ms late: the instant d + 200 ms passes
-    # without a firing.
-    _advance(h, d + 140 * ms, feed=True)
+    assert (r["late_cycles"][0], r["skipped_cycles"][0]) == (0, 0)
+    # States stop at d + 90 ms; the timer due at d + 150 ms fires at
+    # d + 210 ms: its torque leaves 120 ms after the newest state came
+    # (late), and the period of d + 200 ms had no torque (late, empty).
+    _advance(h, d + 90 * ms, feed=True)
+    h.clock(d + 100 * ms)
+    _record_at(h, d + 100 * ms)
     h.clock(d + 210 * ms)
     r = _record_at(h, d + 210 * ms)
     assert r["cycle_latency_s"][0] == pytest.approx(0.060, abs=1e-12)
@@ -402,6 +404,25 @@ def test_latency_counters_on_a_synthetic_clock(harness):
     assert wait_for(lambda: any(
         kv["late_cycles"] == "2" and kv["skipped_cycles"] == "1"
         for _, _, kv in _diag_messages(h)), h.ex)
+
+
+def test_reaction_watchdog():
+    from carry_follower.control.watchdog import ReactionWatchdog
+    ms = 1_000_000
+    w = ReactionWatchdog(10 * ms)
+    assert not w.torque(100 * ms, 95 * ms)        # 5 ms after its state
+    assert not w.torque(110 * ms, 100 * ms)       # exactly T_s: on time
+    assert w.torque(121 * ms, 110 * ms)           # 11 ms: late
+    assert (w.late_cycles, w.skipped_cycles) == (1, 0)
+    # 40 ms to the next torque: the three periods between had none
+    assert not w.torque(161 * ms, 158 * ms)
+    assert (w.late_cycles, w.skipped_cycles) == (4, 3)
+    # a break in engagement is not empty periods
+    w.pause()
+    assert not w.torque(900 * ms, 899 * ms)
+    assert (w.late_cycles, w.skipped_cycles) == (4, 3)
+    with pytest.raises(ValueError):
+        ReactionWatchdog(0)
 
 
 def test_latency_summary_from_status_records():

@@ -1,4 +1,9 @@
-"""The control loop's watchdog (ROS-free): late and skipped cycles.
+"""The control loop's watchdogs (ROS-free): late and skipped cycles.
+
+:class:`ReactionWatchdog` is what the controller node reports: a cycle is
+late when its torque leaves more than a period after the arrival of the
+newest state it used, or when a period passes with no torque at all.
+:class:`CycleWatchdog` judges a timer against its own due instants:
 
 A periodic timer is *due* at instants spaced by the period ``T_s``.  When
 it fires at ``now`` for the instant ``due``, the cycle is **late** if
@@ -50,6 +55,55 @@ class CycleWatchdog:
         elif late >= self.period_ns:
             self.skipped_cycles += late // self.period_ns
         return late
+
+
+@dataclass
+class ReactionWatchdog:
+    """Late and empty control periods, judged by what the loop is for: a
+    torque that answers the newest state it used.
+
+    A cycle is **late** when its torque leaves more than one period
+    ``T_s`` after the arrival of the newest state it used, and every
+    period in which no torque left at all, between two engaged torques,
+    counts as a late cycle too (``skipped_cycles`` counts those apart).
+    A grid of due instants does not enter: its phase is a choice, and a
+    grid anchored at an unlucky first instant once made 5997 of 6011
+    cycles "late" by their ordinary transport time.  Times are integers
+    in nanoseconds on one clock (wall time, or simulated time in tests)."""
+
+    period_ns: int
+    late_cycles: int = 0
+    skipped_cycles: int = 0
+    #: the last engaged torque [ns], None after a break in engagement
+    last_torque_ns: int | None = None
+    #: the last torque's reaction time [ns]
+    last_reaction_ns: int = 0
+
+    def __post_init__(self):
+        if self.period_ns <= 0:
+            raise ValueError(f"period_ns = {self.period_ns}: must be > 0")
+
+    def torque(self, sent_ns: int, newest_arrival_ns: int | None) -> bool:
+        """Account for an engaged torque sent at ``sent_ns`` from states
+        the newest of which arrived at ``newest_arrival_ns``; True when
+        the cycle was late."""
+        late = False
+        if newest_arrival_ns is not None:
+            self.last_reaction_ns = max(0, sent_ns - newest_arrival_ns)
+            late = self.last_reaction_ns > self.period_ns
+        last = self.last_torque_ns
+        if last is not None and sent_ns > last:
+            empty = max(0, round((sent_ns - last) / self.period_ns) - 1)
+            self.skipped_cycles += empty
+            self.late_cycles += empty
+        self.late_cycles += late
+        self.last_torque_ns = sent_ns
+        return late
+
+    def pause(self) -> None:
+        """Engagement broke (inputs stale, the controller inactive): the
+        time until the next engaged torque is not an empty period."""
+        self.last_torque_ns = None
 
 
 @dataclass

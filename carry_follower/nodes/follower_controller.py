@@ -28,9 +28,10 @@ Latency budget (status fields): ``state_age_leader_s`` and
 ``state_age_follower_s``, the age of the newest state of each robot the
 step used at the instant its torque was published; ``cycle_latency_s``,
 from the instant the timer was due to that publish; ``late_cycles`` and
-``skipped_cycles``, a watchdog's running counts of timer firings more than
-20 % of ``T_s`` late and of control instants passed without a firing
-(:mod:`carry_follower.control.watchdog`).
+``skipped_cycles``, running counts of late cycles (a torque leaving more
+than ``T_s`` after the arrival of the newest state it used, or a period
+with no torque at all while engaged) and of those empty periods
+(:class:`~carry_follower.control.watchdog.ReactionWatchdog`).
 
 Inputs go through the core's :class:`~carry_follower.control.inputs.InputConditioner`
 (``inputs.*`` parameters): noisy states are filtered where a noise is
@@ -106,7 +107,7 @@ from ..ros.spin import run_node
 from ..ros.throttle import LogThrottle
 from ..ros.params import declare_group_values, declare_plain, read_group
 from ..ros.realtime import declare_realtime_priority
-from ..control.watchdog import CycleWatchdog, PhaseLockedTrigger
+from ..control.watchdog import PhaseLockedTrigger, ReactionWatchdog
 from .follower_sim import DEFAULT_JOINTS
 
 BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
@@ -327,7 +328,10 @@ class FollowerControllerNode(LifecycleNode):
                                        read_group(self, LeaderParams),
                                        ctrl.leader_intent)
         self.ts_ns = int(round(ctrl.ts * 1e9))
-        self.watchdog = CycleWatchdog(self.ts_ns)
+        #: what the status's late_cycles and skipped_cycles count
+        self.reaction = ReactionWatchdog(self.ts_ns)
+        #: when the held state of each robot arrived (this node's clock)
+        self.arrived_ns = {"leader": None, "follower": None}
         self.realtime_trigger = self.get_parameter("realtime_trigger").value
         if self.realtime_trigger not in ("states", "timer"):
             raise ParameterError(
@@ -377,6 +381,7 @@ class FollowerControllerNode(LifecycleNode):
         # Brake over the next control instants (the step keeps firing
         # until the follower is at rest), then zero torque and quiet.
         self._braking_since_ns = self.get_clock().now().nanoseconds
+        self.reaction.pause()   # quiet while inactive: no empty periods
         self._set_lifecycle(INACTIVE, "inactive: braking to standstill")
         self.get_logger().info("deactivating: braking the follower to "
                                "standstill")
@@ -516,6 +521,7 @@ class FollowerControllerNode(LifecycleNode):
             self.inputs.reset(which)
         self.inputs.ingest(which, stamp, pose, twist)
         self.states[which] = (stamp, pose, twist)
+        self.arrived_ns[which] = now
         if self.lockstep and self.lockstep_trigger == "states":
             self._maybe_lockstep_step()
         elif not self.lockstep and self.realtime_trigger == "states":
@@ -569,8 +575,7 @@ class FollowerControllerNode(LifecycleNode):
         lock = self.phase_lock
         if not lock.ready(now_ns, lead and lead[0], foll and foll[0]):
             return
-        due = lock.stepped(now_ns, lead[0], foll[0])
-        self.watchdog.fire(now_ns, due, None)
+        lock.stepped(now_ns, lead[0], foll[0])
         self._due_ns = now_ns       # the cycle's latency runs from here
         self._step(now_ns)
         if self._timer is not None and not self._timer.is_canceled():
@@ -603,31 +608,34 @@ class FollowerControllerNode(LifecycleNode):
                 return      # a state-triggered step came since: not due
             # the step uses the held states: the next must be newer
             held = [self.states[w] for w in ("leader", "follower")]
-            due = self.phase_lock.stepped(
+            self.phase_lock.stepped(
                 now, *(h[0] if h is not None else None for h in held))
-            if self.engaged_once:
-                self.watchdog.fire(now, due, None)
             self._due_ns = now
             self._step(now)
             return
         until = self._timer.time_until_next_call()
         due, self._next_due_ns = self._next_due_ns, (
             None if until is None else now + until)
-        self.watchdog.fire(now, due, self._next_due_ns)
         self._due_ns = due if due is not None else now
         self._step(now)
 
-    def _cycle_timing(self, now_ns: int) -> dict:
+    def _cycle_timing(self, now_ns: int, engaged: bool) -> dict:
         """The latency budget of the step at ``now_ns`` whose torque was
         just published: the age of each state it used at that moment, the
-        time from the instant the timer was due to the publish, and the
-        watchdog's counters."""
+        time from the instant the step was due to the publish, and the
+        late and empty periods (:class:`ReactionWatchdog`; ``engaged``:
+        the step had fresh states of both robots)."""
         pub_ns = self.get_clock().now().nanoseconds
         due = self._due_ns if self._due_ns is not None else now_ns
         self._due_ns = None
+        if engaged:
+            arrived = [a for a in self.arrived_ns.values() if a is not None]
+            self.reaction.torque(pub_ns, max(arrived) if arrived else None)
+        else:
+            self.reaction.pause()
         out = {"cycle_latency_s": (pub_ns - due) * 1e-9,
-               "late_cycles": self.watchdog.late_cycles,
-               "skipped_cycles": self.watchdog.skipped_cycles}
+               "late_cycles": self.reaction.late_cycles,
+               "skipped_cycles": self.reaction.skipped_cycles}
         for which in ("leader", "follower"):
             s = self.states[which]
             out[f"state_age_{which}_s"] = (
@@ -723,7 +731,7 @@ class FollowerControllerNode(LifecycleNode):
                    readiness=readiness)
         self.level, self.level_msg = level, msg
         self.torque_pub.publish(torques_to_msg(torque, self.order))
-        rec.update(self._cycle_timing(now_ns))
+        rec.update(self._cycle_timing(now_ns, foll_ok and lead_ok))
         self.status_pub.publish(_status_msg(st.encode(rec)))
         self._maybe_markers(now_ns, dec, res)
         self._maybe_diagnostics(now_ns)
@@ -810,8 +818,8 @@ class FollowerControllerNode(LifecycleNode):
             return
         c = self.core.ctrl
         kv.update({"readiness": st.READINESS[self.readiness],
-              "late_cycles": str(self.watchdog.late_cycles),
-              "skipped_cycles": str(self.watchdog.skipped_cycles),
+              "late_cycles": str(self.reaction.late_cycles),
+              "skipped_cycles": str(self.reaction.skipped_cycles),
               "band": f"[{c.d_min}, {c.d_max}]", "d_des": str(c.d_des),
               "steps": str(self.steps),
               "constraint_mode": c.constraint_mode})
