@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
 """How fast this machine is right now: the CPU time of one fixed piece of
-the suite's own work, the core simulator's default-mode run of the first
-2 s of the straight path (40 controller steps).
+the suite's own work, the core simulator's run of the 20 Hz follower
+(config/20hz.yaml) on the first 2 s of the straight path (40 controller
+steps).
 
 On this shared host the same work costs one CPU time for a few seconds,
 then about 1.8 times as much for a few seconds, and so on, with the share
 of slow seconds changing from hour to hour (docs/testing.md: about 22 ms
-of CPU at the fast speed, 40 ms and more at the slow one).  A test
-suite's time means little without that share beside it, so ``make test``
-runs this beside its passes (``--every``) and prints the summary at the
-end (``--summary``).
+of CPU at the fast speed, 40 ms and more at the slow one).  A timing
+means little without that share beside it: run this beside the work to
+judge (``--every``) and print the summary at the end (``--summary``).
 
 Prints figures, asserts nothing::
 
@@ -33,10 +33,12 @@ DURATION_S = 2.0
 def _reference():
     """A function that runs the reference work once and returns its CPU
     time in seconds (after one untimed run: imports, caches)."""
-    from carry_follower.params import load_config
+    from carry_follower.params import load_config, overlay
     from carry_follower.simulation.scenarios import load_scenario
     from carry_follower.simulation.sim import simulate
-    cfg, sc = load_config(), load_scenario("straight")
+    # the 20 Hz follower, so the figure stays that of the same work
+    cfg = load_config(overrides=overlay("20hz"))
+    sc = load_scenario("straight")
     simulate(cfg, sc, duration=DURATION_S)
 
     def once() -> float:

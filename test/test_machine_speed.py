@@ -1,5 +1,5 @@
-"""benchmarks/machine_speed.py: the machine's speed that ``make test``
-prints beside its wall time (the figures themselves are no pass/fail)."""
+"""benchmarks/machine_speed.py: the machine's speed, sampled beside other
+work (the figures themselves are no pass/fail)."""
 
 from __future__ import annotations
 
