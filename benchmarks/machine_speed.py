@@ -6,7 +6,7 @@ steps).
 
 On this shared host the same work costs one CPU time for a few seconds,
 then about 1.8 times as much for a few seconds, and so on, with the share
-of slow seconds changing from hour to hour (docs/testing.md: about 22 ms
+of slow seconds changing from hour to hour (about 22 ms
 of CPU at the fast speed, 40 ms and more at the slow one).  A timing
 means little without that share beside it: run this beside the work to
 judge (``--every``) and print the summary at the end (``--summary``).
