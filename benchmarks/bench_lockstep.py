@@ -19,7 +19,7 @@ and the same with the processes' CPU time (user + system of the child,
 which the machine's other load does not inflate as much as wall time).
 
     .venv/bin/python benchmarks/bench_lockstep.py [--scenario straight]
-        [--repeat 3] [--params-file config/100hz.yaml] [--only-whole]
+        [--repeat 3] [--params-file config/20hz.yaml] [--only-whole]
 """
 
 from __future__ import annotations
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
                     help="duration of the start-up run subtracted in the "
                          "whole-run figure [s]")
     ap.add_argument("--params-file", help="an overlay for every run, e.g. "
-                    "config/100hz.yaml")
+                    "config/20hz.yaml")
     ap.add_argument("--only-whole", action="store_true",
                     help="only the headline whole-run figure")
     args = ap.parse_args(argv)

@@ -428,7 +428,7 @@ class GuardParams(_Group):
 
     status_timeout: float = field(default=0.15, metadata=_p(
         "stop the leader when the controller's newest status record is "
-        "older than this (its heartbeat; 3 periods at 20 Hz)", "s", 0.0,
+        "older than this (its heartbeat; 15 periods at 100 Hz, 3 at 20 Hz)", "s", 0.0,
         lo_open=True))
     state_timeout: float = field(default=0.1, metadata=_p(
         "stop the leader when the newest leader or follower odometry the "

@@ -271,7 +271,7 @@ def main(argv=None) -> int:
                     default=[],
                     help="ros__parameters overlay(s) on the shipped "
                          "config, applied before each variant's own "
-                         "settings (e.g. config/100hz.yaml: the whole "
+                         "settings (e.g. config/20hz.yaml: the whole "
                          "evaluation at that rate); repeatable")
     args = ap.parse_args(argv)
     base = {}
