@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
-"""The figure of docs/rate.md: D(t) on the tight band's `reverse` drive at
-20 Hz, at 100 Hz (config/100hz.yaml) and at 20 Hz with the leader's command
-as intent (controller.leader_intent), core simulator::
+"""The figure of docs/rate.md: D(t) on the tight band's `reverse` drive for
+the 20 Hz follower (config/20hz.yaml) with and without the leader's command
+as intent, at 100 Hz without it, and the default (100 Hz with it), core
+simulator::
 
     python benchmarks/rate_figure.py [--out docs/rate_reverse.png]
 """
@@ -17,8 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from carry_follower.params import (config_dir, load_config,  # noqa: E402
-                                   read_params_file)
+from carry_follower.params import load_config, overlay  # noqa: E402
 from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
 from carry_follower.simulation.sim import simulate  # noqa: E402
 
@@ -30,13 +30,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/rate_reverse.png")
     ap.add_argument("--scenario", default="reverse")
     args = ap.parse_args(argv)
-    hz100 = read_params_file(config_dir() / "100hz.yaml")
+    hz20 = overlay("20hz")
+    no_intent = {"controller.leader_intent": False}
     runs = {
-        "20 Hz (default)": load_config(overrides=TIGHT),
-        "100 Hz (config/100hz.yaml)": load_config(overrides={**hz100,
-                                                             **TIGHT}),
+        "20 Hz (config/20hz.yaml)": load_config(overrides={**hz20, **TIGHT}),
         "20 Hz + intent": load_config(overrides={
-            **TIGHT, "controller.leader_intent": True}),
+            **hz20, **TIGHT, "controller.leader_intent": True}),
+        "100 Hz, no intent": load_config(overrides={**TIGHT, **no_intent}),
+        "default: 100 Hz + intent": load_config(overrides=TIGHT),
     }
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for label, cfg in runs.items():
