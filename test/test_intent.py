@@ -12,7 +12,7 @@ from carry_follower.control.leader import LeaderModel
 from carry_follower.params import Config, LeaderParams, overlay
 from carry_follower.control.prediction import leader_arc, leader_command_arc
 from carry_follower.simulation.scenarios import load_scenario
-from carry_follower.simulation.sim import leader_command_at, simulate
+from carry_follower.simulation.sim import simulate
 
 LIMITS = (1.0, 2.0, 10.0, 20.0)
 TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
@@ -64,14 +64,6 @@ def test_absurd_commands_fall_back_and_are_counted():
     assert ctrl.intent_used == 1
     # the prediction follows the command: the leader predicted to reverse
     assert ok.leader_pred[-1, 0] < ref.leader_pred[-1, 0] - 0.05
-
-
-def test_leader_command_at_respects_the_delay():
-    sc = load_scenario("reverse")
-    assert leader_command_at(sc, 0.01, 0.05) is None
-    t = 3.0
-    np.testing.assert_array_equal(leader_command_at(sc, t, 0.05),
-                                  sc.profile.at(t - 0.05))
 
 
 def test_intent_holds_the_reversal_the_held_twist_cannot():

@@ -60,6 +60,28 @@ INTENT_TIMEOUT_S = 0.5
 ROBOTS = ("leader", "follower")
 
 
+def _in_force(history: list, t_ns: int):
+    """The entry of ``history`` (``(from_ns, value)`` in time order) in
+    force at ``t_ns``: the last from at or before it, or None."""
+    out = None
+    for entry in history:
+        if entry[0] > t_ns:
+            break
+        out = entry
+    return out
+
+
+def _keep_from(history: list, t_ns: int) -> None:
+    """Drop the entries of ``history`` superseded by ``t_ns``: keep the one
+    in force then and those after (the history of three or more only)."""
+    if len(history) > 2:
+        i = 0
+        while i + 1 < len(history) and history[i + 1][0] <= t_ns:
+            i += 1
+        if i:
+            del history[:i]
+
+
 @dataclass
 class Estimate:
     stamp_ns: int
@@ -169,13 +191,8 @@ class InputConditioner:
         self.torques.append((t_ns, np.asarray(torque, dtype=float).copy()))
         f = self.est["follower"]
         # Keep the torque in force at the follower's newest stamp and later.
-        if f is not None and len(self.torques) > 2:
-            i = 0
-            while i + 1 < len(self.torques) \
-                    and self.torques[i + 1][0] <= f.stamp_ns:
-                i += 1
-            if i:
-                del self.torques[:i]
+        if f is not None:
+            _keep_from(self.torques, f.stamp_ns)
 
     def command(self, sent_ns: int, cmd) -> bool:
         """The leader's command ``[v, omega]``, sent (and executed by the
@@ -191,24 +208,13 @@ class InputConditioner:
                               np.asarray(cmd, dtype=float).copy()))
         lead = self.est["leader"]
         # Keep the command in force at the leader's newest stamp and later.
-        if lead is not None and len(self.commands) > 2:
-            i = 0
-            while i + 1 < len(self.commands) \
-                    and self.commands[i + 1][0] <= lead.stamp_ns:
-                i += 1
-            if i:
-                del self.commands[:i]
+        if lead is not None:
+            _keep_from(self.commands, lead.stamp_ns)
         return True
 
     def command_at(self, t_ns: int):
         """``(sent_ns, cmd)`` of the command in force at ``t_ns``, or None."""
-        out = None
-        for c in self.commands:
-            if c[0] <= t_ns:
-                out = c
-            else:
-                break
-        return out
+        return _in_force(self.commands, t_ns)
 
     def fresh_command(self, t_ns: int, timeout_s: float = INTENT_TIMEOUT_S):
         """The command to predict the leader with at ``t_ns``: the newest
@@ -224,13 +230,8 @@ class InputConditioner:
         return None if e is None else e.stamp_ns
 
     def _torque_at(self, t_ns: int) -> np.ndarray:
-        u = np.zeros(2)
-        for t, v in self.torques:
-            if t <= t_ns:
-                u = v
-            else:
-                break
-        return u
+        c = _in_force(self.torques, t_ns)
+        return np.zeros(2) if c is None else c[1]
 
     def _predict(self, which: str, e: Estimate, t_ns: int,
                  commands: bool = True):

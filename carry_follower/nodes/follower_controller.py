@@ -275,8 +275,7 @@ class FollowerControllerNode(LifecycleNode):
         self._braking_since_ns: int | None = None
         self._due_ns: int | None = None  # instant the running cycle was due
         self._next_due_ns: int | None = None
-        #: the leader's newest command (sent ns, [v, omega]) and counts
-        self.intent: tuple | None = None
+        #: the leader's commands heard (the conditioner holds them)
         self.intent_received = 0
         self.intent_heard = 0       # received, rejected ones included
         self.intent_stale = 0
@@ -546,9 +545,8 @@ class FollowerControllerNode(LifecycleNode):
             sent = now - int(round(self.intent_latency * 1e9))
         sent = min(sent, now)
         self.intent_received += 1
-        self.intent = (sent, np.array([v, w]))
         if self.inputs is not None:
-            self.inputs.command(sent, self.intent[1])
+            self.inputs.command(sent, np.array([v, w]))
 
     def _note_intent(self, now_ns: int) -> None:
         """Count the steps that found no fresh command (intent on), and

@@ -322,7 +322,7 @@ class LockstepRunner:
         """One control period: tick ``k`` at ``t_k = k T_s``."""
         if self.relay is not None:
             return self._step_with_faults()
-        if self.intent_first:
+        if self.intent_first and not self.controller_dead:
             return self._step_intent_first()
         n = self.nodes
         t_ns = self.tick * self.ts_ns
@@ -364,18 +364,6 @@ class LockstepRunner:
         steps = controller.steps
         torques = follower.torque_count
         self.publish_clock(t_ns)
-        if self.controller_dead:
-            # a killed controller: the states, and the leader's command
-            self._wait(lambda: (leader.last_ns == t_ns
-                                and follower.last_ns == t_ns),
-                       "leader_sim and follower_sim states")
-            if n.twist is not None:
-                cmds = leader.cmd_count
-                n.twist.publish_at(t_ns * 1e-9)
-                self._wait(lambda: leader.cmd_count > cmds,
-                           "leader_sim command")
-            self.tick += 1
-            return
 
         def states_in():
             got = controller.states
@@ -386,11 +374,7 @@ class LockstepRunner:
                     and got["follower"][0] == t_ns)
         self._wait(states_in, "follower_controller states")
         if n.twist is not None:
-            cmds, heard = leader.cmd_count, controller.intent_heard
-            n.twist.publish_at(t_ns * 1e-9)
-            self._wait(lambda: leader.cmd_count > cmds
-                       and controller.intent_heard > heard,
-                       "leader_sim and follower_controller command")
+            self._publish_command(t_ns, heard_by_controller=True)
         else:
             self._replay_commands(t_ns)
         self._tick_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
@@ -415,14 +399,22 @@ class LockstepRunner:
             if not self.controller_dead:
                 self._wait(lambda: g.status_stamp_ns == t_ns,
                            "carry_guard status")
+        # (with the guard, heard by the controller too before the next
+        # step; with the relay, it is released at the next tick instead)
+        self._publish_command(t_ns, heard_by_controller=(
+            g is not None and not self.controller_dead
+            and self.relay is None))
+
+    def _publish_command(self, t_ns: int, heard_by_controller: bool) -> None:
+        """The Twist source's command for ``t_k``, held by the leader (and
+        heard by the controller, if asked)."""
+        n = self.nodes
         cmds, heard = n.leader.cmd_count, n.controller.intent_heard
         n.twist.publish_at(t_ns * 1e-9)
-        self._wait(lambda: n.leader.cmd_count > cmds, "leader_sim command")
-        if g is not None and not self.controller_dead and self.relay is None:
-            # heard by the controller too, before the next step (with the
-            # relay, it is released at the next tick instead)
-            self._wait(lambda: n.controller.intent_heard > heard,
-                       "follower_controller command")
+        self._wait(lambda: n.leader.cmd_count > cmds and (
+            not heard_by_controller or n.controller.intent_heard > heard),
+            "leader_sim command" + (" and follower_controller command"
+                                    if heard_by_controller else ""))
 
     def _replay_commands(self, t_ns: int) -> None:
         """A recorded leader's commands logged up to ``t_k``, heard by the

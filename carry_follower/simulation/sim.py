@@ -26,7 +26,7 @@ import numpy as np
 
 from .faults import (CMD_STREAM, STREAMS, TORQUE_STREAM, Command,
                      DeliveryQueue, FaultChannels, FaultSpec, State,
-                     StreamFaults, input_overrides, load_faults)
+                     input_overrides, load_faults)
 from ..control.geometry import odometry_roundtrip
 from ..control.guard import CarryGuard, guard_from_config, parse_status
 from ..control.inputs import ROBOTS, InputConditioner
@@ -198,15 +198,6 @@ def _start(cfg: Config, scenario: Scenario, duration, plant):
     trace.record_sub(0.0, leader.pose, follower)
     return (plant_model, leader, follower, int(round(duration / c.ts)),
             cfg.sim.substeps, trace, int(round(c.ts * 1e9)))
-
-
-def leader_command_at(scenario: Scenario, t: float, delay_s: float):
-    """The leader's command as the follower hears it at ``t`` with the
-    leader's intent delayed by ``delay_s`` (None before any arrived)."""
-    tc = t - delay_s
-    if tc < -1e-12:
-        return None
-    return scenario.profile.at(max(tc, 0.0))
 
 
 def guard_status(t_ns: int, source: str, res: StepResult | None, cfg: Config):
