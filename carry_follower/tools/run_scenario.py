@@ -486,9 +486,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             # the leader's command through the relay too, stamped there
             ctrl_remaps += [a for k, v in CONTROLLER_INTENT.items()
                             for a in ("-p", f"{k}:={str(v).lower()}")]
+            plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         elif args.stamped:
             ctrl_remaps = ["-p", "intent_stamped:=true"]
-            plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         procs.append(NodeProcess("follower_sim", "follower_sim",
                                  ros_args + plant_args + plant_remaps + [
             "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
