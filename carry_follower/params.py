@@ -477,6 +477,59 @@ class GuardParams(_Group):
 
 
 @dataclass(frozen=True)
+class WorldParams(_Group):
+    """The MuJoCo world (``carry_follower.simulation.world``, the
+    ``carry_world`` node): both robots on wheels and casters, and the
+    carried load between them.  The robots' own values come from
+    ``robot.*``; these are what a physics world adds."""
+
+    GROUP = "world"
+
+    timestep: float = field(default=0.001, metadata=_p(
+        "physics time step (an integration sub-step is split into steps "
+        "no longer than this)", "s", 0.0, 0.01, lo_open=True))
+    wheel_friction: float = field(default=1.0, metadata=_p(
+        "wheel-floor sliding friction coefficient (a full-torque start asks "
+        "about 0.8 of the floor: below it the wheels slip)", "", 0.0, 5.0,
+        lo_open=True))
+    load: bool = field(default=True, metadata=_p(
+        "the load between the robots (false: two free robots, as for the "
+        "open-loop comparison with eq. 5)"))
+    load_mass: float = field(default=1.0, metadata=_p(
+        "mass of the carried load (0 allowed: then a 1 g load)", "kg", 0.0,
+        100.0))
+    load_length: float = field(default=0.7, metadata=_p(
+        "length of the load's body, for its contact with the floor once "
+        "dropped and for the pictures", "m", 0.0, 5.0, lo_open=True))
+    carry_height: float = field(default=0.15, metadata=_p(
+        "height of the carry points (the ball joints) above the floor",
+        "m", 0.0, 1.0, lo_open=True))
+    breakaway_force: float = field(default=40.0, metadata=_p(
+        "the load is dropped when the force at the slide's end of travel "
+        "exceeds this", "N", 0.0, lo_open=True))
+    slide_damping: float = field(default=0.0, metadata=_p(
+        "viscous damping of the slide inside its travel", "N s/m", 0.0))
+    brakes: bool = field(default=True, metadata=_p(
+        "a robot whose wheels get no torque command holds them (motor "
+        "brakes); false: they roll free"))
+    brake_torque: float = field(default=3.0, metadata=_p(
+        "largest holding torque of a wheel brake", "N m", 0.0))
+    brake_gain: float = field(default=2.0, metadata=_p(
+        "wheel brake: torque per wheel rate, up to brake_torque",
+        "N m s/rad", 0.0, lo_open=True))
+    leader_torque_max: float = field(default=3.0, metadata=_p(
+        "the leader's wheel motors: largest |torque| its speed servo gives",
+        "N m", 0.0, lo_open=True))
+    leader_gain: float = field(default=1.0, metadata=_p(
+        "the leader's wheel speed servo: torque per wheel-rate error, on "
+        "top of the torque the leader's commanded acceleration needs",
+        "N m s/rad", 0.0))
+
+    def __post_init__(self):
+        self._validate_fields()
+
+
+@dataclass(frozen=True)
 class Config:
     """Every group together, as one file of ``config/`` holds them."""
 
@@ -486,10 +539,12 @@ class Config:
     sim: SimParams = SimParams()
     inputs: InputParams = InputParams()
     guard: GuardParams = GuardParams()
+    world: WorldParams = WorldParams()
 
     GROUPS = {"robot": RobotParams, "controller": ControllerParams,
               "leader": LeaderParams, "sim": SimParams,
-              "inputs": InputParams, "guard": GuardParams}
+              "inputs": InputParams, "guard": GuardParams,
+              "world": WorldParams}
 
     def flat(self) -> dict[str, Any]:
         """``{'robot.mass': 4.0, ...}``: the ROS parameter names and values."""

@@ -95,3 +95,17 @@
       slowdown_predicted: true  # act on the predicted D extremes too
       slowdown_zone: 0.015    # m
       slowdown_accel: 2.0     # m/s^2, in the zone
+    world:                    # the MuJoCo world (--world mujoco; docs/world.md)
+      timestep: 0.001         # s, physics step
+      wheel_friction: 1.0     # wheel-floor; a full-torque start slips below ~0.8
+      load: true              # the load between the robots
+      load_mass: 1.0          # (*) kg, half on each robot
+      load_length: 0.7        # m, the bar (its contact with the floor once dropped)
+      carry_height: 0.15      # m, ball joints above the floor
+      breakaway_force: 40.0   # (*) N at the slide's end: then the load drops
+      slide_damping: 0.0      # N s/m inside the travel
+      brakes: true            # wheels with no torque command are held
+      brake_torque: 3.0       # N m per wheel at most
+      brake_gain: 2.0         # N m s/rad
+      leader_torque_max: 3.0  # N m per wheel, the leader's speed servo
+      leader_gain: 1.0        # N m s/rad, on top of its acceleration feed-forward

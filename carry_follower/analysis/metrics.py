@@ -109,3 +109,34 @@ def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
         "late_cycles": grown(late_cycles),
         "skipped_cycles": grown(skipped_cycles),
     }
+
+
+#: The keys a run in the MuJoCo world adds to its summary.
+WORLD_KEYS = ("load_dropped", "load_force_max", "wheel_slip_max",
+              "leader_wheel_slip_max", "load_end_samples")
+
+
+def world_summary(stats: dict, t_sub, d_sub, load_force, d_min: float,
+                  d_max: float) -> dict:
+    """A MuJoCo world run's own figures: the load's drops, its largest force
+    at the slide's end, the largest wheel slip of the follower (and of the
+    leader); and the samples out of band
+    counted again with the load against its end of travel as out too (the
+    slide's travel is the band).  ``load_force`` is the end force at the
+    same samples as ``d_sub`` (empty for a world with no load)."""
+    out = {"load_dropped": int(stats.get("load_dropped", 0)),
+           "load_force_max": float(stats.get("load_force_max", 0.0)),
+           "wheel_slip_max": float(stats.get("wheel_slip_max", 0.0)),
+           "leader_wheel_slip_max": float(stats.get("leader_wheel_slip_max",
+                                                    0.0))}
+    f = np.asarray(load_force, float)
+    d = np.asarray(d_sub, float)
+    if f.size and f.size == d.size:
+        at_end = f > 0.0
+        mask = band_violations(d, d_min, d_max) | at_end
+        t = np.asarray(t_sub, float)
+        h = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+        out["load_end_samples"] = int(at_end.sum())
+        out["violations"] = int(mask.sum())
+        out["time_outside_band_s"] = float(mask.sum() * h)
+    return out

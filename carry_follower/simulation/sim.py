@@ -31,7 +31,7 @@ from ..control.geometry import odometry_roundtrip
 from ..control.guard import CarryGuard, guard_from_config, parse_status
 from ..control.inputs import ROBOTS, InputConditioner
 from ..control.leader import LeaderModel
-from ..analysis.metrics import summarize
+from ..analysis.metrics import summarize, world_summary
 from ..control.model import DiffDriveModel, integrate_plant
 from ..params import (CONSTRAINT_MODES, Config, ParameterError, RobotParams,
                       load_config, read_params_file)
@@ -97,6 +97,12 @@ class Trace:
     # the leader's command as intent: control instants it was on and no
     # fresh command was there (the prediction fell back to the seen motion)
     intent_fallbacks: int = -1
+    # the MuJoCo world (runs in it only), at sub-step rate: the load's
+    # slide travel and end force, held or dropped; and the world's totals
+    load_travel: list = field(default_factory=list)
+    load_force: list = field(default_factory=list)
+    load_attached: list = field(default_factory=list)
+    world_stats: dict = field(default_factory=dict)
 
     def record_step(self, t, lp, lt, fp, ft, res: StepResult) -> None:
         b = res.bounds
@@ -151,6 +157,23 @@ class Trace:
         self.follower_xy_sub.append((float(fxy[0]), float(fxy[1])))
         self.d_sub.append(math.hypot(lxy[0] - fxy[0], lxy[1] - fxy[1]))
 
+    def record_world(self, world) -> None:
+        """The load at this sub-step (worlds with a load only)."""
+        load = getattr(world, "load", None)
+        if load is None:
+            return
+        st_ = load()
+        if st_ is None:
+            return
+        self.load_travel.append(st_.travel)
+        self.load_force.append(st_.force)
+        self.load_attached.append(st_.attached)
+
+    def finish_world(self, world) -> None:
+        stats = getattr(world, "stats", None)
+        if stats is not None:
+            self.world_stats = stats()
+
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.__dict__.items()
                 if isinstance(v, list)}
@@ -165,6 +188,9 @@ class Trace:
             fallbacks=int(sum(src != "qp" for src in self.source)))
         s["scenario"] = self.scenario
         s["constraint_mode"] = self.constraint_mode
+        if self.world_stats:
+            s.update(world_summary(self.world_stats, self.t_sub, self.d_sub,
+                                   self.load_force, self.d_min, self.d_max))
         if self.intent_fallbacks >= 0:
             s["intent_fallbacks"] = int(self.intent_fallbacks)
         if self.band_margin:
@@ -183,21 +209,77 @@ class Trace:
         return s
 
 
-def _start(cfg: Config, scenario: Scenario, duration, plant):
-    """What every closed-loop run starts from: the plant model, the leader
-    and follower states, the step counts, the trace, and the control period
+#: The worlds a run can drive the robots in: the package's own plant (the
+#: leader model and eq. 5) and the MuJoCo world (:mod:`.world`).
+WORLDS = ("plant", "mujoco")
+
+
+class OwnPlant:
+    """The package's own plant: the leader model executes its command, the
+    follower integrates eq. 5-6 (the model the controller predicts with).
+
+    The interface every world has: :meth:`advance` for one sub-step, then
+    ``leader_pose``, ``leader_twist`` and ``follower`` (``[x, y, theta, v,
+    omega]``)."""
+
+    def __init__(self, cfg: Config, scenario: Scenario,
+                 plant: RobotParams | None = None):
+        self.model = DiffDriveModel.from_params(plant or cfg.robot)
+        self.leader = LeaderModel.at(cfg.leader, scenario.leader_start)
+        self.follower = np.array([*scenario.follower_start, 0.0, 0.0])
+
+    @property
+    def leader_pose(self) -> np.ndarray:
+        return self.leader.pose
+
+    @property
+    def leader_twist(self) -> np.ndarray:
+        return self.leader.twist
+
+    def advance(self, cmd, torque, h: float) -> None:
+        """``h`` seconds of the leader executing ``cmd`` and the follower
+        under ``torque`` (None: no torque command, zero torque)."""
+        self.leader.advance(cmd, h, 1)
+        self.follower = integrate_plant(
+            self.model, self.follower,
+            _ZERO_TORQUE if torque is None else torque, h, 1)
+
+
+_ZERO_TORQUE = np.zeros(2)
+
+
+def make_world(cfg: Config, scenario: Scenario, world="plant",
+               plant: RobotParams | None = None):
+    """The world a run drives the robots in (:data:`WORLDS`, or a world
+    object already made, e.g. a ``WorldPlant`` that keeps its states)."""
+    if not isinstance(world, str):
+        return world
+    if world == "plant":
+        return OwnPlant(cfg, scenario, plant)
+    if world == "mujoco":
+        if plant is not None:
+            raise ParameterError("--plant-params: the MuJoCo world builds "
+                                 "its robots from robot.* of the run's "
+                                 "parameters; set them there")
+        from .world import WorldPlant
+        return WorldPlant(cfg, scenario.leader_start, scenario.follower_start)
+    raise ParameterError(f"world = {world!r}: must be one of {list(WORLDS)}")
+
+
+def _start(cfg: Config, scenario: Scenario, duration, plant, world="plant"):
+    """What every closed-loop run starts from: the world (the leader and
+    follower states), the step counts, the trace, and the control period
     in integer nanoseconds (sub-steps run on that grid, exactly as the
     simulator nodes advance in lockstep, so both give the same numbers)."""
     c = cfg.controller
-    plant_model = DiffDriveModel.from_params(plant or cfg.robot)
-    leader = LeaderModel.at(cfg.leader, scenario.leader_start)
-    follower = np.array([*scenario.follower_start, 0.0, 0.0])
+    w = make_world(cfg, scenario, world, plant)
     duration = scenario.duration if duration is None else float(duration)
     trace = Trace(ts=c.ts, d_min=c.d_min, d_max=c.d_max, d_des=c.d_des,
                   scenario=scenario.name, constraint_mode=c.constraint_mode)
-    trace.record_sub(0.0, leader.pose, follower)
-    return (plant_model, leader, follower, int(round(duration / c.ts)),
-            cfg.sim.substeps, trace, int(round(c.ts * 1e9)))
+    trace.record_sub(0.0, w.leader_pose, w.follower)
+    trace.record_world(w)
+    return (w, int(round(duration / c.ts)), cfg.sim.substeps, trace,
+            int(round(c.ts * 1e9)))
 
 
 def guard_status(t_ns: int, source: str, res: StepResult | None, cfg: Config):
@@ -240,7 +322,7 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
              plant: RobotParams | None = None, progress=None,
              faults: FaultSpec | None = None, guard: bool = False,
              controller_dies_at: float | None = None,
-             intent_delay_s: float = 0.0) -> Trace:
+             intent_delay_s: float = 0.0, world: str = "plant") -> Trace:
     """Run ``scenario`` closed loop.
 
     ``plant`` lets the simulated robot differ from the controller's model
@@ -262,6 +344,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     step uses the command of the instant before.  ``intent_delay_s`` delays
     it (shorthand for a ``leader_cmd`` delay in ``faults``): the controller
     then uses it for what it is at its age (:mod:`..control.inputs`).
+    ``world``: ``plant`` (the package's own, eq. 5) or ``mujoco`` (both
+    robots and the load in MuJoCo, :mod:`.world`).
     """
     if intent_delay_s > 0.0:
         faults = faults or FaultSpec()
@@ -272,7 +356,7 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         faults = FaultSpec()
     if faults is not None:
         return _simulate_faults(cfg, scenario, duration, plant, progress,
-                                faults, guard, controller_dies_at)
+                                faults, guard, controller_dies_at, world)
     # (the controller, and the QP solvers under it, only when a run needs
     # them: the command lines that share this module's options and
     # summaries, run_scenario and analyze_bag, start without them)
@@ -281,8 +365,8 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
     gd = guard_from_config(cfg) if guard else None
     ctrl = FollowerController.from_config(cfg)
     c = cfg.controller
-    plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
-        cfg, scenario, duration, plant)
+    w, n_steps, n_sub, trace, ts_ns = _start(cfg, scenario, duration, plant,
+                                             world)
     heard = None        # the command the controller holds (intent)
     if intent:
         trace.intent_fallbacks = 0
@@ -291,9 +375,9 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         cmd = scenario.profile.at(t)
         if gd is None:
             heard = np.array(cmd, dtype=float)
-        lp = odometry_roundtrip(leader.pose)
-        fp = odometry_roundtrip(follower[:3])
-        lt, ft = leader.twist.copy(), follower[3:].copy()
+        lp = odometry_roundtrip(w.leader_pose)
+        fp = odometry_roundtrip(w.follower[:3])
+        lt, ft = w.leader_twist.copy(), w.follower[3:].copy()
         if intent and heard is None:
             trace.intent_fallbacks += 1
         res = ctrl.step(lp, lt, fp, ft, heard if intent else None)
@@ -306,19 +390,19 @@ def simulate(cfg: Config, scenario: Scenario, duration: float | None = None,
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
             t1 = start + ((i + 1) * ts_ns) // n_sub
-            h = (t1 - t0) * 1e-9
-            leader.advance(cmd, h, 1)
-            follower = integrate_plant(plant_model, follower, res.torque, h,
-                                       1)
-            trace.record_sub(t1 * 1e-9, leader.pose, follower)
+            w.advance(cmd, res.torque, (t1 - t0) * 1e-9)
+            trace.record_sub(t1 * 1e-9, w.leader_pose, w.follower)
+            trace.record_world(w)
         if progress is not None:
             progress(k, n_steps, t, res)
+    trace.finish_world(w)
     return trace
 
 
 def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                      progress, faults: FaultSpec, guard: bool = False,
-                     controller_dies_at: float | None = None) -> Trace:
+                     controller_dies_at: float | None = None,
+                     world: str = "plant") -> Trace:
     """:func:`simulate` with faults: what the simulator nodes publish at
     each sub-step goes through the channels, and the leader's command
     through its own (``leader_cmd``, stamped with the instant the leader
@@ -331,8 +415,8 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     queues = {s: DeliveryQueue() for s in STREAMS}
     c = cfg.controller
     plant_params = plant or cfg.robot
-    plant_model, leader, follower, n_steps, n_sub, trace, ts_ns = _start(
-        cfg, scenario, duration, plant)
+    w, n_steps, n_sub, trace, ts_ns = _start(cfg, scenario, duration, plant,
+                                             world)
     timeout_ns = int(round(TORQUE_TIMEOUT_S * 1e9))
     plant_u = np.zeros(2)
     plant_u_ns: int | None = None
@@ -347,9 +431,10 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
                 t_ns, Command(t_ns, np.array(cmd, dtype=float))))
 
     def publish_states(t_ns: int) -> None:
-        for which, pose, twist in (("leader", leader.pose, leader.twist),
-                                   ("follower", follower[:3],
-                                    follower[3:])):
+        for which, pose, twist in (("leader", w.leader_pose,
+                                    w.leader_twist),
+                                   ("follower", w.follower[:3],
+                                    w.follower[3:])):
             stream = f"{which}_odom"
             msg = State(t_ns, odometry_roundtrip(pose),
                         np.array(twist, dtype=float))
@@ -394,8 +479,9 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
             # The guard reads the simulators' own odometry, not the
             # controller's faulted copies.
             cmd = _guarded(gd, trace, t_ns, cmd,
-                           odometry_roundtrip(leader.pose), leader.twist[0],
-                           odometry_roundtrip(follower[:3]), follower[3],
+                           odometry_roundtrip(w.leader_pose),
+                           w.leader_twist[0],
+                           odometry_roundtrip(w.follower[:3]), w.follower[3],
                            None if dead else
                            guard_status(t_ns, dec.source, dec.result, cfg))
             send_command(t_ns, cmd)
@@ -403,15 +489,14 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
         for i in range(n_sub):
             t0 = start + (i * ts_ns) // n_sub
             t1 = start + ((i + 1) * ts_ns) // n_sub
-            h = (t1 - t0) * 1e-9
             if plant_u_ns is None or t0 - plant_u_ns > timeout_ns:
-                u = np.zeros(2)
+                u = None    # no torque command: zero (world: the brakes)
             else:
                 u = np.clip(plant_u, plant_params.torque_min,
                             plant_params.torque_max)
-            leader.advance(cmd, h, 1)
-            follower = integrate_plant(plant_model, follower, u, h, 1)
-            trace.record_sub(t1 * 1e-9, leader.pose, follower)
+            w.advance(cmd, u, (t1 - t0) * 1e-9)
+            trace.record_sub(t1 * 1e-9, w.leader_pose, w.follower)
+            trace.record_world(w)
             publish_states(t1)
         if progress is not None and dec is not None \
                 and dec.result is not None:
@@ -419,6 +504,7 @@ def _simulate_faults(cfg: Config, scenario: Scenario, duration, plant,
     trace.fault_counts = chans.counts()
     if intent:
         trace.intent_fallbacks = cond.intent_fallbacks
+    trace.finish_world(w)
     return trace
 
 
@@ -482,6 +568,11 @@ def build_arg_parser(prog=None, description=None) -> argparse.ArgumentParser:
     ap.add_argument("--slowdown", choices=["on", "off"],
                     help="the guard's slow-down near the band's edges "
                          "(default: guard.slowdown of the parameters)")
+    ap.add_argument("--world", choices=list(WORLDS), default="plant",
+                    help="where the robots move: 'plant', the package's "
+                         "own (eq. 5); 'mujoco', both robots and the load "
+                         "in MuJoCo (docs/world.md; needs the mujoco "
+                         "package, which make setup installs)")
     ap.add_argument("--summary-json", metavar="PATH",
                     help="write the run summary as JSON")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots here")
@@ -576,15 +667,21 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    trace = simulate(cfg, scenario, args.duration, plant=plant,
-                     progress=None if args.quiet else _progress_printer(),
-                     faults=faults, guard=not args.no_guard)
+    try:
+        trace = simulate(cfg, scenario, args.duration, plant=plant,
+                         progress=None if args.quiet else _progress_printer(),
+                         faults=faults, guard=not args.no_guard,
+                         world=args.world)
+    except (ParameterError, ImportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     summary = trace.summary()
     print(f"scenario {scenario.name}, band [{cfg.controller.d_min}, "
           f"{cfg.controller.d_max}], constraints "
           f"{cfg.controller.constraint_mode}"
           + (f", faults {args.faults}" if faults else "")
-          + (", no guard" if args.no_guard else "") + ":")
+          + (", no guard" if args.no_guard else "")
+          + (f", world {args.world}" if args.world != "plant" else "") + ":")
     print_summary(summary)
     if faults is not None:
         print_fault_counts(trace.fault_counts)

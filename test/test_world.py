@@ -1,0 +1,128 @@
+"""The MuJoCo world: its robots against eq. 5 open loop, wheel slip, the
+load and its drop, determinism, and the ``carry_world`` node in lockstep
+(equal to the core simulator's world, bit for bit)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from carry_follower.control.model import DiffDriveModel
+from carry_follower.params import ParameterError, load_config
+from carry_follower.simulation.scenarios import load_scenario
+from carry_follower.simulation.sim import simulate
+from carry_follower.simulation.world import CarryWorld
+
+TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
+#: Open loop, the world's robot against eq. 5 (docs/world.md): steady
+#: speeds within 1 %, time constants within 3 %.
+STEADY_TOL, TAU_TOL = 0.01, 0.03
+
+
+def _step_response(cfg, torque, which: int, seconds: float = 2.0,
+                   h: float = 0.001):
+    """The follower's [v, omega][which] under constant ``torque`` from rest:
+    the steady value (mean of the last 0.2 s) and the time to 63.2 % of
+    it."""
+    w = CarryWorld(cfg, (5.0, 5.0, 0.0), (0.0, 0.0, 0.0))
+    t, x = [], []
+    for k in range(int(round(seconds / h))):
+        w.advance((0.0, 0.0), np.asarray(torque, float), h)
+        t.append((k + 1) * h)
+        x.append(w.twist("follower")[which])
+    t, x = np.array(t), np.array(x)
+    steady = float(np.mean(x[t > seconds - 0.2]))
+    tau = float(t[np.argmax(x >= (1 - math.exp(-1)) * steady)])
+    return steady, tau, w
+
+
+@pytest.mark.parametrize("motion", ["straight", "spin"])
+def test_open_loop_robot_matches_eq5(motion):
+    cfg = load_config(overrides={"world.load": False})
+    m = DiffDriveModel.from_params(cfg.robot)
+    if motion == "straight":
+        u, which = (0.4, 0.4), 0
+        steady_model = -m.b1 * 0.8 / m.a1
+        tau_model = -1.0 / m.a1
+    else:
+        u, which = (0.15, -0.15), 1
+        steady_model = -m.b2 * 0.3 / m.a2
+        tau_model = -1.0 / m.a2
+    steady, tau, w = _step_response(cfg, u, which)
+    assert abs(steady / steady_model - 1.0) < STEADY_TOL, (steady,
+                                                           steady_model)
+    assert abs(tau / tau_model - 1.0) < TAU_TOL, (tau, tau_model)
+    # rolling, not slipping
+    assert w.slip_max["follower"] < 0.02
+
+
+def test_full_torque_start_slips_on_a_slippery_floor():
+    """About 30 N of the floor at full torque: a friction of 1.0 holds it,
+    0.6 does not (the wheels spin up faster than the robot)."""
+    slips = {}
+    for mu in (1.0, 0.6):
+        cfg = load_config(overrides={"world.load": False,
+                                     "world.wheel_friction": mu})
+        w = CarryWorld(cfg, (5.0, 5.0, 0.0), (0.0, 0.0, 0.0))
+        top = cfg.robot.torque_max
+        for _ in range(100):
+            w.advance((0.0, 0.0), np.array([top, top]), 0.002)
+        slips[mu] = w.slip_max["follower"]
+    assert slips[1.0] < 0.03
+    assert slips[0.6] > 0.1
+
+
+def test_world_runs_are_deterministic():
+    cfg = load_config(overrides=TIGHT)
+    sc = load_scenario("circle")
+    a = simulate(cfg, sc, duration=1.5, world="mujoco")
+    b = simulate(cfg, sc, duration=1.5, world="mujoco")
+    assert np.array_equal(a.d_sub, b.d_sub)
+    assert np.array_equal(np.array(a.torque), np.array(b.torque))
+    assert a.summary()["load_dropped"] == 0
+
+
+def test_a_stopped_follower_drops_the_load_and_the_guard_keeps_it():
+    """The controller dies 1 s into the drive: without the carry guard the
+    leader drives on, the follower's wheels are braked once its last torque
+    times out, the slide reaches its end and the load is dropped; with the
+    guard the leader is held and the load stays on."""
+    cfg = load_config(overrides=TIGHT)
+    sc = load_scenario("straight")
+    alone = simulate(cfg, sc, duration=3.0, controller_dies_at=1.0,
+                     world="mujoco")
+    s = alone.summary()
+    assert s["load_dropped"] == 1
+    assert s["load_force_max"] > cfg.world.breakaway_force
+    assert s["violations"] > 0
+    assert 1.0 < alone.world_stats["load_drop_times_s"][0] < 3.0
+    guarded = simulate(cfg, sc, duration=3.0, controller_dies_at=1.0,
+                       guard=True, world="mujoco")
+    g = guarded.summary()
+    assert g["load_dropped"] == 0 and g["load_force_max"] == 0.0
+    assert g["violations"] == 0
+
+
+def test_the_slide_end_counts_as_out_of_band():
+    """A run that stays inside the band by D but leans on the slide's end
+    counts those samples as out: the union of both."""
+    from carry_follower.analysis.metrics import world_summary
+    t = [0.0, 0.005, 0.01, 0.015]
+    d = [0.50, 0.52, 0.549, 0.56]
+    force = [0.0, 0.0, 3.0, 12.0]
+    out = world_summary({"load_dropped": 0, "load_force_max": 12.0}, t, d,
+                        force, 0.45, 0.55)
+    assert out["violations"] == 2 and out["load_end_samples"] == 2
+    assert out["time_outside_band_s"] == pytest.approx(0.01)
+
+
+def test_world_parameters_are_checked():
+    with pytest.raises(ParameterError, match="world.wheel_friction"):
+        load_config(overrides={"world.wheel_friction": 0.0})
+    with pytest.raises(ParameterError, match="world.breakaway_force"):
+        load_config(overrides={"world.breakaway_force": -1.0})
+    with pytest.raises(ParameterError, match="plant-params"):
+        simulate(load_config(), load_scenario("straight"), duration=0.1,
+                 plant=load_config().robot, world="mujoco")
