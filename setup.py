@@ -27,6 +27,7 @@ setup(
         "console_scripts": [
             "leader_sim = carry_follower.nodes.leader_sim:main",
             "follower_sim = carry_follower.nodes.follower_sim:main",
+            "carry_world = carry_follower.nodes.carry_world:main",
             "follower_controller = carry_follower.nodes.follower_controller:main",
             "fault_relay = carry_follower.nodes.fault_relay:main",
             "twist_player = carry_follower.nodes.twist_player:main",

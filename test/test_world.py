@@ -126,3 +126,92 @@ def test_world_parameters_are_checked():
     with pytest.raises(ParameterError, match="plant-params"):
         simulate(load_config(), load_scenario("straight"), duration=0.1,
                  plant=load_config().robot, world="mujoco")
+
+
+# -- through the nodes -------------------------------------------------------
+
+@pytest.mark.ros
+def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
+    """``carry_world`` in lockstep with the real controller: the core
+    simulator's world, bit for bit (distances and torques), the tight band
+    held and the load never dropped."""
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+
+    from carry_follower.control import status as st
+    from carry_follower.ros.lockstep import LockstepRunner
+    from conftest import wait_for
+    cfg = load_config(overrides=TIGHT)
+    sc = load_scenario("circle")
+    runner = LockstepRunner(cfg, sc, ros_context, world="mujoco")
+    assert runner.nodes.leader is runner.nodes.follower
+    dist, torque = [], []
+    probe = Node("probe", context=ros_context)
+    probe.create_subscription(
+        Float64MultiArray, "follower_controller/status",
+        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
+                                             [m.data])["distance"][0]), 1000)
+    probe.create_subscription(
+        Float64MultiArray, "follower/wheel_torques",
+        lambda m: torque.append(list(m.data)), 1000)
+    runner.executor.add_node(probe)
+    world = runner.nodes.leader
+    try:
+        n = runner.run(2.0)
+        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
+        stats = world.world.stats()
+    finally:
+        runner.executor.remove_node(probe)
+        probe.destroy_node()
+        runner.shutdown()
+    core = simulate(cfg, sc, duration=2.0, world="mujoco")
+    assert np.array_equal(np.array(dist[:n]), np.array(core.distance))
+    assert np.array_equal(np.array(torque[:n])[:, ::-1],
+                          np.array(core.torque))
+    s = core.summary()
+    assert s["violations"] == 0 and s["load_dropped"] == 0
+    assert stats["load_dropped"] == 0
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("guard", [False, True], ids=["no_guard", "guard"])
+def test_deactivated_follower_drops_the_load_into_the_bag(tmp_path, guard,
+                                                          domain_id):
+    """``run_scenario --world mujoco --pause-at``: the controller is
+    deactivated mid-drive (it brakes the follower to rest).  Without the
+    carry guard the world drops the load, and the drop is in the bag
+    (``/load/dropped``, ``/diagnostics`` at ERROR) and in its analysis;
+    with the guard it is not dropped."""
+    from carry_follower.io.bag import BagReader, deserialize
+    from carry_follower.tools import analyze_bag, run_scenario
+    bag = tmp_path / "bag"
+    argv = ["--mode", "lockstep", "--world", "mujoco", "--scenario",
+            "straight", "--dmin", "0.45", "--dmax", "0.55", "--duration",
+            "3.0", "--pause-at", "1.5", "--resume-at", "100", "--record",
+            str(bag), "--summary-json", str(tmp_path / "s.json"), "--quiet"]
+    if not guard:
+        argv.append("--no-guard")
+    assert run_scenario.main(argv) == 0
+    reader = BagReader(bag)
+    drops = list(reader.messages(["/load/dropped"]))
+    levels = []
+    for _, type_name, _, cdr in reader.messages(["/diagnostics"]):
+        for status in deserialize(type_name, cdr).status:
+            if status.name == "carry_world: load":
+                levels.append((int.from_bytes(status.level, "little")
+                               if isinstance(status.level, bytes)
+                               else int(status.level),
+                               {kv.key: kv.value for kv in status.values}))
+    _, summary = analyze_bag.bag_summary(bag)
+    assert levels
+    if guard:
+        assert drops == []
+        assert summary["load_dropped"] == 0
+        assert all(lv < 2 for lv, _ in levels)
+    else:
+        assert len(drops) == 1
+        assert summary["load_dropped"] == 1
+        assert summary["load_force_max"] > 40.0
+        assert levels[-1][0] == 2 and levels[-1][1]["load_dropped"] == "1"
+        stamp = deserialize(drops[0][1], drops[0][3]).stamp
+        assert 1.5 < stamp.sec + stamp.nanosec * 1e-9 < 3.0

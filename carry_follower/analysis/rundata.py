@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from .metrics import latency_summary, summarize
+from .metrics import latency_summary, summarize, world_summary
 from ..control.status import SOURCES, decode_many
 
 #: Status fields of the latency budget, in latency_summary's order.
@@ -31,6 +31,11 @@ class RunData:
         self.follower: dict[int, tuple] = {}
         self.status_label: str | None = None
         self.status_rows: list[list[float]] = []
+        # the MuJoCo world's load: stamp_ns -> (travel, end force), the
+        # drops' stamps, and the world's newest totals (its /diagnostics)
+        self.slide: dict[int, tuple[float, float]] = {}
+        self.drops: list[int] = []
+        self.world_stats: dict[str, float] = {}
 
     # -- feeding ------------------------------------------------------------
     def add_odom(self, which: str, stamp_ns: int, pose, twist) -> None:
@@ -44,6 +49,40 @@ class RunData:
         elif label != self.status_label:
             raise ValueError("status records with different layouts")
         self.status_rows.append([float(x) for x in data])
+
+    def add_slide(self, stamp_ns: int, travel: float, force: float) -> None:
+        self.slide[int(stamp_ns)] = (float(travel), float(force))
+
+    def add_drop(self, stamp_ns: int) -> None:
+        self.drops.append(int(stamp_ns))
+
+    def add_world_diagnostics(self, values: dict) -> None:
+        """The ``carry_world: load`` status's key/values (strings)."""
+        for k in ("load_force_max", "wheel_slip_max",
+                  "leader_wheel_slip_max"):
+            if k in values:
+                try:
+                    self.world_stats[k] = float(values[k])
+                except ValueError:
+                    pass
+
+    def world_summary(self, a: dict, d_min: float, d_max: float) -> dict:
+        """The world's keys (:func:`~.metrics.world_summary`), from the
+        load's slide at the odometry pairs' stamps; empty without them."""
+        if not self.slide:
+            return {}
+        pairs = self.pairs()
+        force = [self.slide.get(f, (math.nan, 0.0))[1] for _, f in pairs]
+        seen = max((f for _, f in self.slide.values()), default=0.0)
+        stats = {"load_dropped": len(self.drops),
+                 "load_force_max": max(seen, self.world_stats.get(
+                     "load_force_max", 0.0)),
+                 "wheel_slip_max": self.world_stats.get("wheel_slip_max",
+                                                        0.0),
+                 "leader_wheel_slip_max": self.world_stats.get(
+                     "leader_wheel_slip_max", 0.0)}
+        return world_summary(stats, a["t_sub"], a["d_sub"], force, d_min,
+                             d_max)
 
     # -- results ------------------------------------------------------------
     def pairs(self) -> list[tuple[int, int]]:
@@ -147,6 +186,7 @@ class RunData:
             fallbacks=int(np.sum(source != "qp")))
         if n and all(k in a for k in LATENCY_FIELDS):
             out.update(latency_summary(*(a[k] for k in LATENCY_FIELDS)))
+        out.update(self.world_summary(a, float(d_min), float(d_max)))
         return out
 
 
@@ -155,3 +195,35 @@ def margin(d: float, d_min: float, d_max: float) -> float:
     if not math.isfinite(d):
         return math.nan
     return min(d - d_min, d_max - d)
+
+
+#: The MuJoCo world's topics a run's data takes (``carry_world``).
+WORLD_TOPICS = {
+    "/load/pose": "geometry_msgs/msg/PoseStamped",
+    "/load/slide": "sensor_msgs/msg/JointState",
+    "/load/dropped": "std_msgs/msg/Header",
+    "/leader/joint_states": "sensor_msgs/msg/JointState",
+}
+#: ``/diagnostics`` status of the world's load (``carry_world: load``).
+WORLD_STATUS_SUFFIX = ": load"
+
+
+def _ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def add_world_message(data: RunData, topic: str, msg) -> None:
+    """Feed ``data`` one message of the world's topics (or a
+    ``/diagnostics`` array), as a bag or a live subscription gives it."""
+    topic = "/" + topic.lstrip("/")
+    if topic == "/load/slide":
+        if len(msg.position) and len(msg.effort):
+            data.add_slide(_ns(msg.header.stamp), msg.position[0],
+                           msg.effort[0])
+    elif topic == "/load/dropped":
+        data.add_drop(_ns(msg.stamp))
+    elif topic == "/diagnostics":
+        for status in msg.status:
+            if status.name.endswith(WORLD_STATUS_SUFFIX):
+                data.add_world_diagnostics({kv.key: kv.value
+                                            for kv in status.values})

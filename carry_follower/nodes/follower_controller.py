@@ -218,6 +218,8 @@ class FollowerControllerNode(LifecycleNode):
             Float64MultiArray, "follower/wheel_torques", 100)
         self.status_pub = self.create_publisher(Float64MultiArray,
                                                 "~/status", 100)
+        #: status records published so far
+        self.status_sent = 0
         self.marker_pub = self.create_publisher(MarkerArray, "~/markers", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray,
                                               "/diagnostics", 10)
@@ -435,6 +437,10 @@ class FollowerControllerNode(LifecycleNode):
         self.level, self.level_msg = st.OK, msg
         self.publish_diagnostics(self.get_clock().now().nanoseconds)
 
+    def _publish_status(self, rec: dict) -> None:
+        self.status_pub.publish(_status_msg(st.encode(rec)))
+        self.status_sent += 1
+
     def _on_idle(self) -> None:
         if self.lifecycle_state != ACTIVE and self._braking_since_ns is None:
             self.publish_diagnostics(self.get_clock().now().nanoseconds)
@@ -473,7 +479,7 @@ class FollowerControllerNode(LifecycleNode):
         rec.update(torque_right=torque[0], torque_left=torque[1],
                    source=st.SOURCE_CODE[source], level=st.OK)
         self.torque_pub.publish(torques_to_msg(torque, self.order))
-        self.status_pub.publish(_status_msg(st.encode(rec)))
+        self._publish_status(rec)
         if source == "lifecycle_zero":
             self._stop_stepping()
             self.marker_pub.publish(self.marker_conv.delete_all(now_ns))
@@ -730,7 +736,7 @@ class FollowerControllerNode(LifecycleNode):
         self.level, self.level_msg = level, msg
         self.torque_pub.publish(torques_to_msg(torque, self.order))
         rec.update(self._cycle_timing(now_ns, foll_ok and lead_ok))
-        self.status_pub.publish(_status_msg(st.encode(rec)))
+        self._publish_status(rec)
         self._maybe_markers(now_ns, dec, res)
         self._maybe_diagnostics(now_ns)
 

@@ -92,7 +92,11 @@ class LockstepNodes:
     guard: Node | None = None
 
     def all(self) -> list[Node]:
-        nodes = [self.clock, self.leader, self.follower, self.controller]
+        """Every node once (in a MuJoCo world one node is both robots)."""
+        nodes = [self.clock, self.leader]
+        if self.follower is not self.leader:
+            nodes.append(self.follower)
+        nodes.append(self.controller)
         if self.twist is not None:
             nodes.append(self.twist)
         if self.guard is not None:
@@ -106,7 +110,8 @@ class LockstepRunner:
     def __init__(self, cfg: Config, scenario: Scenario, context: Context,
                  cli_args: list[str] | None = None,
                  node_params: dict | None = None, extra_nodes=(),
-                 leader_records=None, faults=None, guard: bool = False):
+                 leader_records=None, faults=None, guard: bool = False,
+                 world: str = "plant"):
         """``leader_records`` (from ``bag_leader.recorded_leader``) replace
         the simulated leader and its Twist source by a recorded leader.
 
@@ -116,7 +121,12 @@ class LockstepRunner:
         ``lockstep/tick``, after the relay has released what is due.
 
         ``guard`` puts the ``carry_guard`` node between the Twist source
-        and the leader (``leader/cmd_vel_in`` -> ``leader/cmd_vel``)."""
+        and the leader (``leader/cmd_vel_in`` -> ``leader/cmd_vel``).
+
+        ``world="mujoco"``: one ``carry_world`` node (both robots and the
+        load, :mod:`carry_follower.nodes.carry_world`) in place of
+        ``leader_sim`` and ``follower_sim``, behind the same topics; it is
+        both :attr:`LockstepNodes.leader` and ``.follower``."""
         from ..nodes.bag_leader import BagLeader
         from ..nodes.carry_guard import CarryGuardNode
         from ..nodes.follower_controller import FollowerControllerNode
@@ -151,7 +161,7 @@ class LockstepRunner:
             if leader_records is not None:
                 raise ValueError("faults need the simulated leader, not a "
                                  "recorded one")
-            for name in ("leader_sim", "follower_sim"):
+            for name in ("leader_sim", "follower_sim", "carry_world"):
                 if node_params.get(name, {}).get("publish_substeps") is False:
                     raise ValueError("faults need the states of every "
                                      "sub-step (publish_substeps true)")
@@ -179,18 +189,32 @@ class LockstepRunner:
         self._clock_pub = clock.create_publisher(Clock, "/clock", CLOCK_QOS)
         self._tick_pub = clock.create_publisher(Clock, "lockstep/tick",
                                                 CLOCK_QOS)
-        if leader_records is not None:
+        if world not in ("plant", "mujoco"):
+            raise ValueError(f"world = {world!r}: 'plant' or 'mujoco'")
+        if world == "mujoco":
+            if leader_records is not None:
+                raise ValueError("the MuJoCo world simulates its leader: "
+                                 "not a recorded one")
+            from ..nodes.carry_world import CarryWorldNode
+            leader = follower = CarryWorldNode(parameter_overrides=params(
+                "carry_world", {
+                    "leader_initial_pose": list(scenario.leader_start),
+                    "follower_initial_pose": list(scenario.follower_start)}),
+                **plant_kw)
+        elif leader_records is not None:
             leader = BagLeader(leader_records, context=context)
         else:
             leader = LeaderSim(parameter_overrides=params(
                 "leader_sim", {"initial_pose": list(scenario.leader_start)}),
                 **kw)
+        if world == "plant":
+            follower = FollowerSim(parameter_overrides=params(
+                "follower_sim",
+                {"initial_pose": list(scenario.follower_start)}), **plant_kw)
         self.nodes = LockstepNodes(
             clock=clock,
             leader=leader,
-            follower=FollowerSim(parameter_overrides=params(
-                "follower_sim",
-                {"initial_pose": list(scenario.follower_start)}), **plant_kw),
+            follower=follower,
             controller=FollowerControllerNode(
                 parameter_overrides=params("follower_controller", {}),
                 **ctrl_kw),
@@ -208,6 +232,8 @@ class LockstepRunner:
             self.nodes.guard = CarryGuardNode(
                 parameter_overrides=params("carry_guard", {}), **kw)
         self.controller_dead = False
+        #: deactivated over its lifecycle (:meth:`deactivate_controller`)
+        self.controller_inactive = False
         self.relay = None
         if faults is not None:
             from ..nodes.fault_relay import FaultRelayNode
@@ -318,10 +344,29 @@ class LockstepRunner:
             self.executor.remove_node(c)
         self.controller_dead = True
 
+    def deactivate_controller(self) -> None:
+        """Deactivate the controller over its lifecycle, as ``lifecycle
+        deactivate`` does: it brakes the follower to rest over the next
+        control instants, publishes zero torque and goes quiet; the
+        coordinator then waits for its brake steps while they last."""
+        if self.relay is not None:
+            raise ValueError("deactivating the controller in lockstep: not "
+                             "with faults")
+        c = self.nodes.controller
+        c.trigger_deactivate()
+        self.controller_inactive = True
+
+    def activate_controller(self) -> None:
+        """Activate it again (:meth:`deactivate_controller`)."""
+        self.nodes.controller.trigger_activate()
+        self.controller_inactive = False
+
     def step(self) -> None:
         """One control period: tick ``k`` at ``t_k = k T_s``."""
         if self.relay is not None:
             return self._step_with_faults()
+        if self.controller_inactive and not self.controller_dead:
+            return self._step_inactive()
         if self.intent_first and not self.controller_dead:
             return self._step_intent_first()
         n = self.nodes
@@ -384,7 +429,35 @@ class LockstepRunner:
                    "follower_controller step and follower_sim torque")
         self.tick += 1
 
-    def _leader_command(self, t_ns: int) -> None:
+    def _step_inactive(self) -> None:
+        """:meth:`step` with the controller deactivated: the states of
+        ``t_k``, then its brake step while it brakes (torque and status),
+        nothing once it is quiet; then the leader's command."""
+        n = self.nodes
+        t_ns = self.tick * self.ts_ns
+        leader, follower, c = n.leader, n.follower, n.controller
+        torques = follower.torque_count
+        braking = c._braking_since_ns is not None
+        self.publish_clock(t_ns)
+        self._wait(lambda: leader.last_ns == t_ns and follower.last_ns == t_ns
+                   and (c.lockstep_trigger == "tick" or not braking
+                        or (c.last_step_ns == t_ns
+                            and follower.torque_count > torques)),
+                   "simulator states and follower_controller brake step")
+        if braking and c.lockstep_trigger == "tick":
+            def states_in():
+                got = c.states
+                return all(got[k] is not None and got[k][0] == t_ns
+                           for k in ("leader", "follower"))
+            self._wait(states_in, "follower_controller states")
+            self._tick_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+            self._wait(lambda: c.last_step_ns == t_ns
+                       and follower.torque_count > torques,
+                       "follower_controller brake step")
+        self._leader_command(t_ns, status=braking)
+        self.tick += 1
+
+    def _leader_command(self, t_ns: int, status: bool = True) -> None:
         """The Twist source's command for ``t_k``, held by the leader
         (through the guard, once it holds what it judges ``t_k`` by)."""
         n = self.nodes
@@ -396,14 +469,14 @@ class LockstepRunner:
             self._wait(lambda: g.state_stamp_ns["leader"] == t_ns
                        and g.state_stamp_ns["follower"] == t_ns,
                        "carry_guard states")
-            if not self.controller_dead:
+            if status and not self.controller_dead:
                 self._wait(lambda: g.status_stamp_ns == t_ns,
                            "carry_guard status")
         # (with the guard, heard by the controller too before the next
         # step; with the relay, it is released at the next tick instead)
         self._publish_command(t_ns, heard_by_controller=(
             g is not None and not self.controller_dead
-            and self.relay is None))
+            and not self.controller_inactive and self.relay is None))
 
     def _publish_command(self, t_ns: int, heard_by_controller: bool) -> None:
         """The Twist source's command for ``t_k``, held by the leader (and
@@ -476,12 +549,19 @@ class LockstepRunner:
             self._leader_command(t_ns)
         self.tick += 1
 
-    def run(self, duration: float | None = None, progress=None) -> int:
+    def run(self, duration: float | None = None, progress=None,
+            plan=()) -> int:
         """Run ``duration`` seconds (default: the scenario's); returns the
-        number of control steps."""
+        number of control steps.  ``plan``: ``(t [s], "deactivate" or
+        "activate")`` lifecycle transitions of the controller, each made
+        before the first tick at or after its ``t``."""
         duration = self.scenario.duration if duration is None else duration
         n_steps = int(round(duration / self.cfg.controller.ts))
+        plan = sorted(plan)
         for k in range(n_steps):
+            while plan and k * self.ts_ns >= round(plan[0][0] * 1e9):
+                _, transition = plan.pop(0)
+                getattr(self, f"{transition}_controller")()
             self.step()
             if progress is not None:
                 progress(k, n_steps)

@@ -1,7 +1,10 @@
 """``analyze_bag BAG [BAG ...]``: summary and plots from recorded bags.
 
 Reads only the bag (it works on a bag from another machine): leader and
-follower odometry and the controller's status records.  One bag: prints the
+follower odometry and the controller's status records, and in a bag of the
+MuJoCo world (``run_scenario --world mujoco``) the load's slide, its drops
+and the world's ``/diagnostics`` (``load_dropped``, ``load_force_max``,
+``wheel_slip_max``).  One bag: prints the
 same summary ``run_scenario --summary-json`` writes (the same code computes
 both) and, with ``--plots``, the figures.  Several bags: one comparison
 table and an overlay of D(t).
@@ -14,16 +17,19 @@ import json
 import sys
 from pathlib import Path
 
-from ..analysis.rundata import RunData
+from ..analysis.rundata import RunData, add_world_message
 from ..io.bag import BagError, BagReader, deserialize, normalize_type_name
 from ..analysis.metrics import TIMING_KEYS
 from ..simulation.sim import print_summary
 
 WANTED = ("/leader/odom", "/follower/odom", "/follower_controller/status")
+#: A MuJoCo world's load (its drops, end force and wheel slip), where a bag
+#: has it.
+WORLD_WANTED = ("/load/slide", "/load/dropped", "/diagnostics")
 ODOMETRY = "nav_msgs/msg/Odometry"
 COMPARE_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
                 "d_rms_error", "steps", "solver_failures", "slack_max",
-                "step_time_median_us")
+                "step_time_median_us", "load_dropped", "load_force_max")
 
 
 def load_run(path, reader: BagReader | None = None) -> RunData:
@@ -41,7 +47,11 @@ def load_run(path, reader: BagReader | None = None) -> RunData:
     if wrong:
         raise BagError(f"{path}: {wrong}: expected {ODOMETRY}")
     data = RunData()
-    for topic, type_name, _, cdr in reader.messages(WANTED):
+    wanted = WANTED + tuple(t for t in WORLD_WANTED if t in topics)
+    for topic, type_name, _, cdr in reader.messages(wanted):
+        if topic in WORLD_WANTED:
+            add_world_message(data, topic, deserialize(type_name, cdr))
+            continue
         if topic == "/follower_controller/status":
             msg = deserialize(type_name, cdr)
             label = msg.layout.dim[0].label if msg.layout.dim else ""

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import yaml
 
-from ..analysis.rundata import RunData, margin
+from ..analysis.rundata import (WORLD_TOPICS, RunData, add_world_message,
+                                margin)
 from ..params import Config, ParameterError
 from ..simulation.scenarios import (PAPER_FOLLOWER_START, PAPER_LEADER_START, Scenario,
                          TwistProfile)
@@ -57,13 +58,21 @@ TOPICS = {
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 CLOCK_TOPIC = {"/clock": "rosgraph_msgs/msg/Clock"}
+#: What a run's data takes of the MuJoCo world's topics (the load's slide
+#: and drops, the world's /diagnostics).
+WORLD_MESSAGES = {"/load/slide": WORLD_TOPICS["/load/slide"],
+                  "/load/dropped": WORLD_TOPICS["/load/dropped"],
+                  "/diagnostics": TOPICS["/diagnostics"]}
 
 #: How long a realtime system may take to come up and connect.
 STARTUP_TIMEOUT_S = 30.0
 
 
-def topics_for(lockstep: bool, stamped: bool = False) -> dict[str, str]:
+def topics_for(lockstep: bool, stamped: bool = False,
+               world: str = "plant") -> dict[str, str]:
     t = dict(TOPICS)
+    if world == "mujoco":
+        t.update(WORLD_TOPICS)
     if stamped:
         t["/leader/cmd_vel"] = "geometry_msgs/msg/TwistStamped"
         t["/leader/cmd_vel_in"] = "geometry_msgs/msg/TwistStamped"
@@ -89,7 +98,7 @@ class Collector:
     """Feeds a :class:`RunData` from the live topics and prints progress."""
 
     def __init__(self, node, cfg: Config, progress_period_s: float,
-                 quiet: bool, recorder=None):
+                 quiet: bool, recorder=None, world: str = "plant"):
         """``recorder``: a :class:`~carry_follower.nodes.recorder.Recorder`
         in the same process that records these topics; the collector then
         reads the messages it records (the same bytes, in the same order)
@@ -130,6 +139,15 @@ class Collector:
             recorder.add_listener(
                 "follower_controller/status", lambda data: self._on_status(
                     deserialize_message(data, Float64MultiArray)))
+            if world == "mujoco":
+                from ..io.bag import get_message_class as get_message
+                for topic, type_name in WORLD_MESSAGES.items():
+                    cls = get_message(type_name)
+
+                    def listen(data, topic=topic, cls=cls):
+                        add_world_message(self.data, topic,
+                                          deserialize_message(data, cls))
+                    recorder.add_listener(topic.lstrip("/"), listen)
             return
         node.create_subscription(Odometry, "leader/odom", odom("leader"),
                                  1000, raw=True)
@@ -138,6 +156,13 @@ class Collector:
         node.create_subscription(Float64MultiArray,
                                  "follower_controller/status",
                                  self._on_status, 1000)
+        if world == "mujoco":
+            from ..io.bag import get_message_class as get_message
+            for topic, type_name in WORLD_MESSAGES.items():
+                node.create_subscription(
+                    get_message(type_name), topic,
+                    lambda msg, topic=topic: add_world_message(
+                        self.data, topic, msg), 1000)
 
     def _on_status(self, msg) -> None:
         from ..control.status import decode_many
@@ -282,7 +307,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
             nonlocal collector, live
             # With a recorder (made first), from what it records.
             collector = Collector(node, cfg, args.progress_period,
-                                  args.quiet, recorder=recorder)
+                                  args.quiet, recorder=recorder,
+                                  world=args.world)
             live = start_live_view(node, args)
             return node
 
@@ -290,7 +316,7 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
         if args.record:
             def make_recorder(context):
                 from ..nodes.recorder import Recorder
-                topics = topics_for(True)
+                topics = topics_for(True, world=args.world)
                 nonlocal recorder
                 # Without message info, each message in its own callback:
                 # the EventsExecutor of the lockstep cannot hand the info
@@ -308,7 +334,8 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                if args.params_file else None)
         plant = plant_from_args(args, cfg)
         sims = {"publish_substeps": not args.control_rate_states}
-        node_params = {"leader_sim": dict(sims), "follower_sim": dict(sims)}
+        node_params = {"leader_sim": dict(sims), "follower_sim": dict(sims),
+                       "carry_world": dict(sims)}
         if plant is not None:
             node_params["follower_sim"].update({
                 f"robot.{k}": v for k, v in plant.to_mapping().items()})
@@ -316,16 +343,24 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                                 extra_nodes=extra, node_params=node_params,
                                 leader_records=leader_records, faults=faults,
                                 guard=not args.no_guard
-                                and leader_records is None)
+                                and leader_records is None,
+                                world=args.world)
         previous = {sig: signal.signal(sig, runner.interrupt)
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"lockstep: {scenario.name}, {args.duration or scenario.duration}"
               f" s simulated", file=sys.stderr)
         t0, c0 = time.monotonic(), time.process_time()
-        n = runner.run(args.duration)
+        plan = []
+        if args.pause_at is not None:
+            plan = [(args.pause_at, "deactivate"),
+                    (args.resume_at, "activate")]
+        n = runner.run(args.duration, plan=plan)
         wall = time.monotonic() - t0
         cpu = time.process_time() - c0
-        runner.spin_until(lambda: collector.status_count >= n + 1, 5.0)
+        # every status record the controller published (one a step; fewer
+        # while it was deactivated)
+        sent = runner.nodes.controller.status_sent
+        runner.spin_until(lambda: collector.status_count >= sent, 5.0)
         sim_s = n * cfg.controller.ts
         # CPU time beside wall time: on a shared machine it is the figure
         # that does not depend on the others' load.
@@ -427,7 +462,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     rclpy.init(context=ctx, signal_handler_options=(
         rclpy.signals.SignalHandlerOptions.NO))
     node = Node("run_scenario", context=ctx)
-    collector = Collector(node, cfg, args.progress_period, args.quiet)
+    collector = Collector(node, cfg, args.progress_period, args.quiet,
+                          world=args.world)
     try:
         live = start_live_view(node, args, args.stamped)
     except RuntimeError as exc:
@@ -459,17 +495,18 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     t_start = time.monotonic()
     try:
         if args.record:
-            topics = topics_for(False, args.stamped)
+            topics = topics_for(False, args.stamped, args.world)
             procs.append(NodeProcess(
                 "recorder", "recorder",
                 ["-p", f"output:={Path(args.record).resolve()}",
                  "-p", f"topics:=[{','.join(topics)}]",
                  "-p", f"types:=[{','.join(topics.values())}]"],
                 env, log_dir, nice=args.nice))
-        procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
-            "-p", f"initial_pose:={fmt(leader_start)}",
-            "-p", f"stamped:={'true' if args.stamped else 'false'}"],
-            env, log_dir))
+        if args.world == "plant":
+            procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
+                "-p", f"initial_pose:={fmt(leader_start)}",
+                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
+                env, log_dir))
         ctrl_remaps, plant_remaps = [], []
         if faults is not None:
             # The relay sits between the simulators and the controller and
@@ -489,9 +526,18 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             plant_remaps = [a for r in PLANT_REMAPS for a in ("-r", r)]
         elif args.stamped:
             ctrl_remaps = ["-p", "intent_stamped:=true"]
-        procs.append(NodeProcess("follower_sim", "follower_sim",
-                                 ros_args + plant_args + plant_remaps + [
-            "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        if args.world == "plant":
+            procs.append(NodeProcess("follower_sim", "follower_sim",
+                                     ros_args + plant_args + plant_remaps + [
+                "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
+        else:
+            # both robots and the load, behind the simulators' topics
+            procs.append(NodeProcess("carry_world", "carry_world",
+                                     ros_args + plant_remaps + [
+                "-p", f"leader_initial_pose:={fmt(leader_start)}",
+                "-p", f"follower_initial_pose:={fmt(follower_start)}",
+                "-p", f"stamped:={'true' if args.stamped else 'false'}"],
+                env, log_dir))
         # Managed: configured and activated below, over its services.
         ctrl_params = [a for kv in args.controller_param
                        for a in ("-p", kv)]
@@ -704,12 +750,13 @@ def build_parser():
                     help="(realtime) a ROS parameter of the controller node, "
                          "e.g. realtime_trigger:=timer; repeatable")
     ap.add_argument("--pause-at", type=float, metavar="T",
-                    help="(realtime) deactivate the controller T seconds "
-                         "into the drive: it brakes the follower to rest, "
-                         "then publishes zero torque")
+                    help="deactivate the controller T seconds into the "
+                         "drive: it brakes the follower to rest, then "
+                         "publishes zero torque (lockstep: not with "
+                         "--faults)")
     ap.add_argument("--resume-at", type=float, metavar="T",
-                    help="(realtime, with --pause-at) activate it again T "
-                         "seconds into the drive")
+                    help="(with --pause-at) activate it again T seconds "
+                         "into the drive (past the drive's end: never)")
     ap.add_argument("--foxglove", type=int, nargs="?", const=8765,
                     metavar="PORT",
                     help="serve the run's topics live on a Foxglove "
@@ -739,6 +786,19 @@ def main(argv=None) -> int:
                              "states of every sub-step (not "
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
+        if args.world == "mujoco":
+            if args.plant_params:
+                raise ValueError("--plant-params: the MuJoCo world builds "
+                                 "its robots from robot.* of the run's "
+                                 "parameters (--params-file)")
+            if args.leader_from_bag:
+                raise ValueError("--leader-from-bag needs the package's "
+                                 "plant (--world plant): the MuJoCo world "
+                                 "simulates its leader")
+            import importlib.util
+            if importlib.util.find_spec("mujoco") is None:
+                raise ValueError("--world mujoco needs the mujoco package "
+                                 "(make setup installs it)")
         if args.plots:
             from ..analysis.plotting import check_dpi_env
             check_dpi_env()
@@ -780,8 +840,9 @@ def main(argv=None) -> int:
 def _check_pause(args) -> None:
     if args.pause_at is None and args.resume_at is None:
         return
-    if args.mode != "realtime":
-        raise ValueError("--pause-at/--resume-at need --mode realtime")
+    if args.mode == "lockstep" and args.faults:
+        raise ValueError("--pause-at/--resume-at in lockstep: not with "
+                         "--faults")
     if args.pause_at is None or args.resume_at is None:
         raise ValueError("--pause-at and --resume-at go together")
     if not 0.0 <= args.pause_at < args.resume_at:
