@@ -4,12 +4,12 @@ load and its drop, determinism, and the ``carry_world`` node in lockstep
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from carry_follower.control.model import DiffDriveModel
+from carry_follower.analysis.worlds import (OPEN_LOOP, eq5_response,
+                                            full_torque_slip, step_response)
 from carry_follower.params import ParameterError, load_config
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
@@ -21,36 +21,15 @@ TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
 STEADY_TOL, TAU_TOL = 0.01, 0.03
 
 
-def _step_response(cfg, torque, which: int, seconds: float = 2.0,
-                   h: float = 0.001):
-    """The follower's [v, omega][which] under constant ``torque`` from rest:
-    the steady value (mean of the last 0.2 s) and the time to 63.2 % of
-    it."""
-    w = CarryWorld(cfg, (5.0, 5.0, 0.0), (0.0, 0.0, 0.0))
-    t, x = [], []
-    for k in range(int(round(seconds / h))):
-        w.advance((0.0, 0.0), np.asarray(torque, float), h)
-        t.append((k + 1) * h)
-        x.append(w.twist("follower")[which])
-    t, x = np.array(t), np.array(x)
-    steady = float(np.mean(x[t > seconds - 0.2]))
-    tau = float(t[np.argmax(x >= (1 - math.exp(-1)) * steady)])
-    return steady, tau, w
-
-
-@pytest.mark.parametrize("motion", ["straight", "spin"])
+@pytest.mark.parametrize("motion", list(OPEN_LOOP))
 def test_open_loop_robot_matches_eq5(motion):
     cfg = load_config(overrides={"world.load": False})
+    u, which = OPEN_LOOP[motion]
+    steady, tau, w = step_response(cfg, u, which)
+    steady_model, tau_model = eq5_response(cfg, u, which)
+    # the figures docs/world.md gives, checked against eq. 5 by hand
     m = DiffDriveModel.from_params(cfg.robot)
-    if motion == "straight":
-        u, which = (0.4, 0.4), 0
-        steady_model = -m.b1 * 0.8 / m.a1
-        tau_model = -1.0 / m.a1
-    else:
-        u, which = (0.15, -0.15), 1
-        steady_model = -m.b2 * 0.3 / m.a2
-        tau_model = -1.0 / m.a2
-    steady, tau, w = _step_response(cfg, u, which)
+    assert tau_model == pytest.approx(-1.0 / (m.a1 if which == 0 else m.a2))
     assert abs(steady / steady_model - 1.0) < STEADY_TOL, (steady,
                                                            steady_model)
     assert abs(tau / tau_model - 1.0) < TAU_TOL, (tau, tau_model)
@@ -61,17 +40,8 @@ def test_open_loop_robot_matches_eq5(motion):
 def test_full_torque_start_slips_on_a_slippery_floor():
     """About 30 N of the floor at full torque: a friction of 1.0 holds it,
     0.6 does not (the wheels spin up faster than the robot)."""
-    slips = {}
-    for mu in (1.0, 0.6):
-        cfg = load_config(overrides={"world.load": False,
-                                     "world.wheel_friction": mu})
-        w = CarryWorld(cfg, (5.0, 5.0, 0.0), (0.0, 0.0, 0.0))
-        top = cfg.robot.torque_max
-        for _ in range(100):
-            w.advance((0.0, 0.0), np.array([top, top]), 0.002)
-        slips[mu] = w.slip_max["follower"]
-    assert slips[1.0] < 0.03
-    assert slips[0.6] > 0.1
+    assert full_torque_slip(1.0) < 0.03
+    assert full_torque_slip(0.6) > 0.1
 
 
 def test_world_runs_are_deterministic():
@@ -215,3 +185,33 @@ def test_deactivated_follower_drops_the_load_into_the_bag(tmp_path, guard,
         assert levels[-1][0] == 2 and levels[-1][1]["load_dropped"] == "1"
         stamp = deserialize(drops[0][1], drops[0][3]).stamp
         assert 1.5 < stamp.sec + stamp.nanosec * 1e-9 < 3.0
+
+
+@pytest.mark.ros
+def test_the_same_world_run_twice_gives_the_same_bag(tmp_path, domain_id):
+    """Lockstep in the world is deterministic down to the bag: every
+    message of the robots, the load, the commands and the torques the same
+    bytes, in the same order (the controller's status and /diagnostics
+    carry its step times, which are the machine's)."""
+    from carry_follower.io.bag import BagReader
+    from carry_follower.tools import run_scenario
+    TIMED = {"/diagnostics", "/follower_controller/status",
+             "/follower_controller/markers"}
+    bags = []
+    for i in range(2):
+        bag = tmp_path / f"bag{i}"
+        assert run_scenario.main([
+            "--mode", "lockstep", "--world", "mujoco", "--scenario",
+            "u_turn", "--duration", "1.5", "--record", str(bag),
+            "--quiet"]) == 0
+        per_topic: dict = {}
+        for topic, _, log_ns, cdr in BagReader(bag).messages():
+            if topic in TIMED:
+                continue
+            per_topic.setdefault(topic, []).append((log_ns, bytes(cdr)))
+        bags.append(per_topic)
+    assert bags[0].keys() == bags[1].keys()
+    assert {"/load/slide", "/load/pose", "/leader/joint_states",
+            "/follower/odom", "/follower/wheel_torques"} <= bags[0].keys()
+    for topic in bags[0]:
+        assert bags[0][topic] == bags[1][topic], topic
