@@ -102,9 +102,10 @@ def test_world_parameters_are_checked():
 
 @pytest.mark.ros
 def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
-    """``carry_world`` in lockstep with the real controller: the core
-    simulator's world, bit for bit (distances and torques), the tight band
-    held and the load never dropped."""
+    """``carry_world`` in lockstep with the real controller, a whole drive
+    of the hard set (the leader's hardest start): the core simulator's
+    world, bit for bit (distances and torques), the tight band held and the
+    load never dropped nor against its slide's end."""
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
@@ -112,7 +113,7 @@ def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
     from carry_follower.ros.lockstep import LockstepRunner
     from conftest import wait_for
     cfg = load_config(overrides=TIGHT)
-    sc = load_scenario("circle")
+    sc = load_scenario("start_full_accel")
     runner = LockstepRunner(cfg, sc, ros_context, world="mujoco")
     assert runner.nodes.leader is runner.nodes.follower
     dist, torque = [], []
@@ -127,20 +128,22 @@ def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
     runner.executor.add_node(probe)
     world = runner.nodes.leader
     try:
-        n = runner.run(2.0)
+        n = runner.run()
         assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
         stats = world.world.stats()
     finally:
         runner.executor.remove_node(probe)
         probe.destroy_node()
         runner.shutdown()
-    core = simulate(cfg, sc, duration=2.0, world="mujoco")
+    core = simulate(cfg, sc, world="mujoco")
+    assert n == len(core.distance) == 800
     assert np.array_equal(np.array(dist[:n]), np.array(core.distance))
     assert np.array_equal(np.array(torque[:n])[:, ::-1],
                           np.array(core.torque))
     s = core.summary()
     assert s["violations"] == 0 and s["load_dropped"] == 0
-    assert stats["load_dropped"] == 0
+    assert s["load_end_samples"] == 0
+    assert stats["load_dropped"] == 0 and stats["load_force_max"] == 0.0
 
 
 @pytest.mark.ros
@@ -215,3 +218,28 @@ def test_the_same_world_run_twice_gives_the_same_bag(tmp_path, domain_id):
             "/follower/odom", "/follower/wheel_torques"} <= bags[0].keys()
     for topic in bags[0]:
         assert bags[0][topic] == bags[1][topic], topic
+
+
+def test_compare_worlds_table_counts_drives_out_and_drops():
+    from carry_follower.analysis.worlds import table
+    row = {"variant": "mujoco", "set": "hard", "band": [0.45, 0.55],
+           "violations": 0, "d_min": 0.49, "d_max": 0.51, "rms": 0.001,
+           "load_force_max": 0.0, "load_dropped": 0, "wheel_slip_max": 0.1}
+    bad = dict(row, drive="stop", violations=12, d_max=0.58,
+               load_force_max=55.0, load_dropped=1)
+    lines = table([dict(row, drive="spin"), bad]).splitlines()
+    assert len(lines) == 2
+    line = lines[1]
+    assert "1 of 2" in line and "[0.490, 0.580]" in line
+    assert " 55.0 " in line and line.split()[-3] == "1"
+
+
+def test_world_picture_draws_a_drop(tmp_path):
+    from carry_follower.tools import world_picture
+    res = world_picture.draw(duration=2.6, stop_at=0.5,
+                             out=tmp_path / "w.png", render="none")
+    assert (tmp_path / "w.png").stat().st_size > 10_000
+    assert res["no_guard"]["load_dropped"] == 1
+    assert res["guard"]["load_dropped"] == 0
+    t0, t_end, t_drop = res["instants"]
+    assert t0 < t_end < t_drop
