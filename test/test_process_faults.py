@@ -52,9 +52,13 @@ def test_killed_and_restarted_processes(workspace, domain_id, tmp_path):
     assert fig.guard
     assert d.d_min <= fig.d_min_outage_m <= fig.d_max_outage_m <= d.d_max, fig
     # Frozen follower: the leader does not walk away.  (D_min is not
-    # asserted: when continued, the simulator integrates the frozen time,
-    # sometimes under its last torque, and the follower rolls toward the
-    # stopped leader while its odometry was silent; docs/carry_guard.md.)
+    # asserted: when continued, the simulator integrates the frozen time
+    # under the torque its driver held, the last before the freeze, until
+    # torque_timeout, and the follower rolls toward the stopped leader
+    # while its odometry was silent; docs/carry_guard.md.  The commands
+    # that waited in its queue during the freeze apply from their arrival
+    # on: applied to the frozen second, a queued brake once backed the
+    # follower away from its leader to D = 0.771 m.)
     assert fig.freeze_d_max_m <= d.d_max, fig
     assert fig.kill_leader_rest_s <= fig.rolled_s + 0.25, fig
     g = load_config().guard

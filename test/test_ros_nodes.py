@@ -76,16 +76,20 @@ def _lockstep_distances(ctx, cfg, scenario, duration=None, sim_params=None,
 def test_lockstep_nodes_equal_core_simulator(ros_context, substeps):
     cfg = load_config()
     scenario = load_scenario("straight")
+    # The whole drive with the states of every sub-step; with the states at
+    # the control instants only, its first 6 s (the start and the first
+    # corner): the same nodes, fewer messages.
+    duration = scenario.duration if substeps else 6.0
     stamps = []
     n, d_ros, u_ros = _lockstep_distances(
-        ros_context, cfg, scenario, sim_params={"publish_substeps": substeps},
-        odom_stamps=stamps)
-    trace = simulate(cfg, scenario)
+        ros_context, cfg, scenario, duration=duration,
+        sim_params={"publish_substeps": substeps}, odom_stamps=stamps)
+    trace = simulate(cfg, scenario, duration=duration)
     d_core = np.array(trace.distance)
     # the default: 100 Hz with the leader's command heard before each step
     assert cfg.controller.leader_intent
     assert trace.intent_fallbacks == 0
-    assert n == len(d_core) == round(scenario.duration / cfg.controller.ts)
+    assert n == len(d_core) == round(duration / cfg.controller.ts)
     # Both run the same arithmetic on the same inputs: the traces agree to
     # far better than 1e-9 m.
     np.testing.assert_allclose(d_ros, d_core, rtol=0, atol=1e-9)
@@ -448,6 +452,42 @@ def test_follower_sim_rejects_bad_torques_and_times_out(ros_context):
         assert all(np.isfinite(o.pose.pose.position.x) for o in odoms)
     finally:
         _close(ex, io, sim)
+
+
+def test_a_command_queued_while_the_plant_was_paused_applies_from_its_arrival():
+    """follower_sim's motor driver (TorqueHold): a plant frozen for a second
+    (SIGSTOP) and continued integrates that second under the command it
+    held before the pause (until torque_timeout), not under the ones sent
+    meanwhile; a plant in step with its clock takes each command from the
+    state it answers, as in lockstep."""
+    from carry_follower.nodes.follower_sim import TorqueHold
+    ms = 1_000_000
+    drive, brake, zero = np.array([1.0, 1.0]), np.array([-1.5, -1.5]), \
+        np.zeros(2)
+    hold = TorqueHold(0.5, 10 * ms)
+    assert hold.applied(0) is None                      # nothing yet: zero
+    # in step: a command 3 ms after the state it answers applies from it
+    assert hold.record(drive, 100 * ms, 103 * ms) == 100 * ms
+    assert hold.applied(100 * ms) is drive
+    # paused at 100 ms; brake and zero commands wait in the queue and are
+    # taken at 1.1 s on the clock, the plant still at 100 ms
+    assert hold.record(brake, 100 * ms, 1100 * ms) == 1100 * ms
+    assert hold.record(zero, 100 * ms, 1101 * ms) == 1101 * ms
+    # the catch-up: the driver held the drive torque until its timeout ...
+    assert hold.applied(400 * ms) is drive
+    assert hold.applied(600 * ms) is drive
+    assert hold.applied(601 * ms) is None
+    assert hold.applied(1099 * ms) is None
+    # ... and the commands from their arrival on, the newest last
+    assert hold.applied(1100 * ms) is brake
+    assert hold.applied(1200 * ms) is zero
+    # back in step; no clock (lockstep): the plant's time
+    assert hold.record(drive, 1205 * ms, 1207 * ms) == 1205 * ms
+    assert hold.record(brake, 1210 * ms) == 1210 * ms
+    assert hold.applied(1209 * ms) is drive and hold.applied(1210 * ms) \
+        is brake
+    # the old rule would have braked the paused second from 100 ms: the
+    # follower, frozen while it drove forward, backed away from its leader
 
 
 @pytest.mark.parametrize("stamped", [False, True])

@@ -16,6 +16,7 @@ mismatch.
 
 from __future__ import annotations
 
+import bisect
 import sys
 
 import numpy as np
@@ -52,6 +53,52 @@ def declare_wheels(node) -> tuple[list[str], tuple[int, int]]:
     return joints, order
 
 
+class TorqueHold:
+    """The motor driver: the newest torque command, held for ``timeout_s``
+    after it arrived, then zero.
+
+    A command applies from the simulated time the plant had reached when it
+    arrived, as a plant integrating in step with its clock receives it.  A
+    plant behind its clock by more than ``grace_ns`` was not running (its
+    process paused, e.g. SIGSTOP): a command that waited in its queue then
+    applies from the clock's time of arrival, not from the start of the
+    pause, so the catch-up integrates the paused interval under what the
+    driver held during it (the command before the pause, until its
+    timeout), not under commands sent while the plant stood still.
+    """
+
+    def __init__(self, timeout_s: float, grace_ns: int):
+        self.timeout_ns = int(round(timeout_s * 1e9))
+        self.grace_ns = int(grace_ns)
+        self._times: list[int] = []
+        self._torques: list[np.ndarray] = []
+
+    def record(self, u: np.ndarray, sim_ns: int,
+               clock_ns: int | None = None) -> int:
+        """Take command ``u``; returns the time it applies from."""
+        t = sim_ns
+        if clock_ns is not None and clock_ns - sim_ns > self.grace_ns:
+            t = clock_ns
+        if self._times and t < self._times[-1]:
+            t = self._times[-1]
+        self._times.append(t)
+        self._torques.append(u)
+        return t
+
+    def applied(self, at_ns: int) -> np.ndarray | None:
+        """The command in force at ``at_ns`` (None: zero torque).  The
+        plant asks in time order: commands superseded before ``at_ns`` are
+        forgotten."""
+        i = bisect.bisect_right(self._times, at_ns) - 1
+        if i < 0:
+            return None
+        if i > 0:
+            del self._times[:i], self._torques[:i]
+        if at_ns - self._times[0] > self.timeout_ns:
+            return None
+        return self._torques[0]
+
+
 class FollowerSim(SimNodeBase):
 
     def __init__(self, **kwargs):
@@ -69,7 +116,9 @@ class FollowerSim(SimNodeBase):
         self.state = np.array([*start, 0.0, 0.0])
         self.wheel_angle = np.zeros(2)  # right, left [rad]
         self.torque = np.zeros(2)       # [u_r, u_l] as received
-        self.torque_ns: int | None = None
+        # (a plant two sub-steps behind its clock is not keeping up with
+        # it: paused; see TorqueHold)
+        self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
         self.torque_count = 0
         self.rejected: dict[str, int] = {}
         self.odom_pub = self.create_publisher(Odometry, "follower/odom", 100)
@@ -87,16 +136,19 @@ class FollowerSim(SimNodeBase):
                                    f"wheel_torques rejected: {exc}")
             return
         self.torque = u
-        self.torque_ns = self.now_ns
+        # In lockstep the plant is never behind /clock: the command applies
+        # from the state it answers (the core simulator's timing).
+        clock_ns = None if self.lockstep or self.last_ns is None else \
+            self.get_clock().now().nanoseconds
+        self.hold.record(u, self.now_ns, clock_ns)
         self.torque_count += 1
 
     def applied_torque(self, at_ns: int) -> np.ndarray:
-        """Motor output: the last command, saturated; zero when stale."""
-        if (self.torque_ns is None
-                or at_ns - self.torque_ns > self.torque_timeout * 1e9):
+        """Motor output: the command in force, saturated; zero when stale."""
+        u = self.hold.applied(at_ns)
+        if u is None:
             return np.zeros(2)
-        return np.clip(self.torque, self.robot.torque_min,
-                       self.robot.torque_max)
+        return np.clip(u, self.robot.torque_min, self.robot.torque_max)
 
     def integrate(self, start_ns: int, duration_s: float) -> None:
         self._u = self.applied_torque(start_ns)
