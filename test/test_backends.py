@@ -8,7 +8,7 @@ import pytest
 from carry_follower.analysis import evaluate, falsify, sweep
 from carry_follower.analysis.backends import DaskBackend, LocalBackend, make_backend
 from carry_follower.analysis.metrics import TIMING_KEYS
-from carry_follower.params import load_config
+from carry_follower.params import load_config, overlay
 
 pytestmark = pytest.mark.slow
 
@@ -33,8 +33,14 @@ def test_backend_choice():
         LocalBackend(-1)
 
 
+#: Dask against local runs on the 20 Hz follower: a fifth of the default's
+#: steps through the same code.
+HZ20 = overlay("20hz")
+HZ20_FILE = "config/20hz.yaml"
+
+
 def test_falsifier_on_dask_equals_local(scheduler):
-    cfg = load_config(overrides={"controller.d_min": 0.45,
+    cfg = load_config(overrides={**HZ20, "controller.d_min": 0.45,
                                  "controller.d_max": 0.55})
     env = falsify.Envelope(segments=2)
     with LocalBackend(2) as local:
@@ -50,7 +56,8 @@ def test_falsify_cli_on_a_scheduler(scheduler, tmp_path):
     out = tmp_path / "s.json"
     assert falsify.main(["--scheduler", scheduler, "--budget", "4",
                          "--segments", "2", "--popsize", "4", "--write",
-                         "1", "--out", str(tmp_path), "--summary-json",
+                         "1", "--params-file", HZ20_FILE,
+                         "--out", str(tmp_path), "--summary-json",
                          str(out), "--quiet", "--no-clairvoyant"]) == 0
     assert '"backend": "dask"' in out.read_text()
     assert falsify.main(["--scheduler", "tcp://127.0.0.1:1",
@@ -65,7 +72,7 @@ def _short_csv(tmp_path):
 
 
 def test_sweep_on_dask_equals_local(scheduler, tmp_path):
-    base = load_config()
+    base = load_config(overrides=HZ20)
     points = sweep.grid_points({"controller.horizon": [5, 10]})
     drives = sweep.expand_drives([], [str(_short_csv(tmp_path))], [])
     jobs = sweep.make_jobs(points, drives)
@@ -75,8 +82,9 @@ def test_sweep_on_dask_equals_local(scheduler, tmp_path):
     assert sweep.numbers(remote) == sweep.numbers(local)
     assert sweep.main(["--grid", str(_grid(tmp_path)), "--csv",
                        str(_short_csv(tmp_path)), "--scheduler", scheduler,
-                       "--out", str(tmp_path / "sw"), "--quiet"]) == 0
-    assert (tmp_path / "sw" / "sweep.csv").is_file()
+                       "--params-file", HZ20_FILE,
+                       "--out", str(out := tmp_path / "sw"), "--quiet"]) == 0
+    assert (out / "sweep.csv").is_file()
 
 
 def _grid(tmp_path):

@@ -12,10 +12,13 @@ import pytest
 from carry_follower.analysis import falsify
 from carry_follower.simulation import sim
 from carry_follower.analysis.backends import LocalBackend
-from carry_follower.params import load_config
+from carry_follower.params import load_config, overlay
 from carry_follower.simulation.scenarios import csv_scenario
 
 TIGHT = {"controller.d_min": 0.45, "controller.d_max": 0.55}
+#: The search's own machinery (seeds, workers, sampling) on the 20 Hz
+#: follower: a fifth of the default's steps, the same code.
+TIGHT_20HZ = {**overlay("20hz"), **TIGHT}
 #: Short drives keep the tests fast: 3 commands of 0.2-2 s, then the stop.
 SHORT = falsify.Envelope(segments=3)
 
@@ -52,7 +55,7 @@ def _margins(search):
 
 @pytest.mark.slow
 def test_a_seed_gives_the_same_search_on_any_number_of_workers():
-    cfg = load_config(overrides=TIGHT)
+    cfg = load_config(overrides=TIGHT_20HZ)
     a = falsify.falsify(cfg, SHORT, 14, seed=3, popsize=5)
     with LocalBackend(2) as backend:
         b = falsify.falsify(cfg, SHORT, 14, seed=3, popsize=5,
@@ -81,7 +84,7 @@ def test_it_finds_a_planted_weakness_quickly():
 
 
 def test_random_sampling_is_uniform_in_the_box():
-    cfg = load_config(overrides=TIGHT)
+    cfg = load_config(overrides=TIGHT_20HZ)
     s = falsify.falsify(cfg, SHORT, 10, seed=1, method="random")
     xs = np.array([e.x for e in s.evals])
     assert xs.shape == (10, SHORT.dim)

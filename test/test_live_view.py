@@ -36,8 +36,10 @@ WATCHED = ["/follower_controller/markers", "/follower_controller/status"]
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
-    """The demo's drive (lockstep s_curve, band [0.45, 0.55]) recorded and
-    served live on a free port; a client collects while it plays."""
+    """The demo's drive (lockstep s_curve, band [0.45, 0.55]), its first
+    8 s (two arcs: 80 marker arrays at 10 Hz for a client that takes 40),
+    recorded and served live on a free port; a client collects while it
+    plays."""
     d = tmp_path_factory.mktemp("live")
     env = os.environ.copy()
     env["ROS_DOMAIN_ID"] = str(next_domain_id())
@@ -46,6 +48,7 @@ def live_run(tmp_path_factory):
         proc = subprocess.Popen(
             [sys.executable, "-m", "carry_follower.tools.run_scenario",
              "--scenario", "s_curve", "--dmin", "0.45", "--dmax", "0.55",
+             "--duration", "8",
              "--record", str(d / "bag"), "--foxglove", "0",
              "--foxglove-wait", "30", "--quiet"],
             env=env, stdout=subprocess.PIPE, stderr=err, text=True)

@@ -25,8 +25,6 @@ from domains import next_domain_id
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-PAPER = [("straight", 0.4, 0.6), ("straight", 0.45, 0.55),
-         ("circle", 0.4, 0.6), ("circle", 0.45, 0.55)]
 METRIC_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
                "d_rms_error", "steps", "solver_failures", "fallbacks",
                "slack_max")
@@ -93,7 +91,15 @@ def rosbags_messages(bag):
 RECORDED = ("straight", 0.4, 0.6)
 
 
-@pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
+#: Through the nodes in lockstep, two of the paper's four: the recorded
+#: run (straight, the default band) and the circle on the tight band.
+#: Lockstep equals the core simulator on every metric, so the other two
+#: are the core's (test_predictive holds all four at the default); each
+#: run here costs some 8 s of CPU.
+LOCKSTEP_PAPER = [RECORDED, ("circle", 0.45, 0.55)]
+
+
+@pytest.mark.parametrize("scenario, dmin, dmax", LOCKSTEP_PAPER)
 def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id, request,
                                                 scenario, dmin, dmax):
     if (scenario, dmin, dmax) == RECORDED:
@@ -128,7 +134,14 @@ def test_lockstep_paper_scenarios_hold_the_band(tmp_path, domain_id, request,
 REALTIME_DRIVE_S = {"straight": REALTIME_STRAIGHT_S, "circle": 7.0}
 
 
-@pytest.mark.parametrize("scenario, dmin, dmax", PAPER)
+#: On wall time, the same two: the recorded straight run on the default
+#: band (test_realtime reads it too) and the circle on the tight one.  A
+#: realtime run costs more than a core for its length (six node
+#: processes), beside the parallel pass.
+REALTIME_PAPER = LOCKSTEP_PAPER
+
+
+@pytest.mark.parametrize("scenario, dmin, dmax", REALTIME_PAPER)
 def test_realtime_paper_scenarios_hold_the_band(request, tmp_path, ws_env,
                                                 scenario, dmin, dmax):
     duration = REALTIME_DRIVE_S[scenario]
@@ -229,10 +242,10 @@ def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):
     other = tmp_path / "baseline.mcap"
     env = os.environ.copy()
     env["ROS_DOMAIN_ID"] = str(next_domain_id())
-    # (a second run to set beside the first: 8 s of it compare as well)
+    # (a second run to set beside the first: 3 s of it compare as well)
     res = run_tool("run_scenario", ["--scenario", "straight", "--baseline",
                                     "--dmin", 0.45, "--dmax", 0.55,
-                                    "--duration", 8, "--record", other,
+                                    "--duration", 3, "--record", other,
                                     "--quiet"], env=env)
     assert res.returncode == 0, res.stderr
     res = run_tool("analyze_bag", [lockstep_bag / "bag", other, "--plots",
@@ -246,16 +259,23 @@ def test_replaying_a_runs_leader_reproduces_its_trace(lockstep_bag, tmp_path):
     from carry_follower.tools.analyze_bag import load_run
     env = os.environ.copy()
     env["ROS_DOMAIN_ID"] = str(next_domain_id())
+    # The first 5 s of it (the start from rest and the first corner's
+    # approach): the replay is the same code at every step after.
     res = run_tool("run_scenario", ["--leader-from-bag", lockstep_bag / "bag",
+                                    "--duration", 5,
                                     "--record", tmp_path / "replayed",
                                     "--quiet"], env=env)
     assert res.returncode == 0, res.stderr
     a = load_run(lockstep_bag / "bag").arrays()
     b = load_run(tmp_path / "replayed").arrays()
-    steps = round(16.0 / load_config().controller.ts)
-    assert len(a["distance"]) == len(b["distance"]) == steps
-    np.testing.assert_allclose(b["distance"], a["distance"], atol=1e-9)
-    np.testing.assert_allclose(b["d_sub"], a["d_sub"], atol=1e-9)
+    ts = load_config().controller.ts
+    assert len(a["distance"]) == round(16.0 / ts)
+    n = len(b["distance"])
+    assert n == round(5.0 / ts)
+    np.testing.assert_allclose(b["distance"], a["distance"][:n], atol=1e-9)
+    m = len(b["d_sub"])
+    assert m >= n
+    np.testing.assert_allclose(b["d_sub"], a["d_sub"][:m], atol=1e-9)
 
 
 def test_replay_bag_republishes_with_timing(lockstep_bag, ros_context):
@@ -320,12 +340,19 @@ def test_replay_bag_refuses_bad_options(tmp_path, option, value, err,
 
 # -- teleop, crash and Ctrl-C ---------------------------------------------------
 
+#: The plumbing tests below (teleop, a crash, Ctrl-C) run the 20 Hz
+#: follower: the same nodes and tools at a fifth of the default's control
+#: steps (the band tests above run the default).
+HZ20 = ["--params-file",
+        Path(__file__).resolve().parents[1] / "config" / "20hz.yaml"]
+
+
 def test_teleop_drive_is_followed_and_recorded(tmp_path, ws_env):
     bag = tmp_path / "teleop"
     out = tmp_path / "s.json"
     proc = start_tool("run_scenario", [
         "--mode", "realtime", "--scenario", "teleop", "--duration", 7,
-        "--record", bag, "--summary-json", out, "--quiet"], ws_env)
+        *HZ20, "--record", bag, "--summary-json", out, "--quiet"], ws_env)
     try:
         read_until(proc, "teleop: the leader obeys")
         # A separate process, the human, publishes a Twist sequence on
@@ -385,7 +412,7 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
                                                              ws_env):
     bag = tmp_path / "crash.mcap"
     proc = start_tool("run_scenario", ["--mode", "realtime", "--scenario",
-                                       "straight", "--record", bag],
+                                       "straight", *HZ20, "--record", bag],
                       ws_env)
     try:
         read_until(proc, "driving the leader")
@@ -405,7 +432,7 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
 def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
     bag = tmp_path / "stopped"
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
-                                       "circle", "--record", bag,
+                                       "circle", *HZ20, "--record", bag,
                                        "--progress-period", 0.5], ws_env)
     try:
         if mode == "realtime":

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from carry_follower.analysis import sweep
-from carry_follower.params import load_config
+from carry_follower.params import load_config, overlay
 from carry_follower.simulation.scenarios import HARD_SET, PAPER_SCENARIOS
 from carry_follower.simulation.sim import simulate
 from carry_follower.simulation.scenarios import load_scenario, random_drive
@@ -29,6 +29,11 @@ def _short_drive(tmp_path):
 def _read_csv(path):
     with path.open() as f:
         return list(csv.DictReader(f))
+
+
+#: Parallel against serial runs, on the 20 Hz follower: a fifth of the
+#: default's steps through the same code.
+HZ20_FILE = "config/20hz.yaml"
 
 
 def test_grid_points_are_the_cartesian_product(tmp_path):
@@ -61,7 +66,7 @@ def test_drives_expand_named_sets_csvs_and_seeds(tmp_path):
 
 
 def test_one_run_is_the_core_simulator():
-    base = load_config()
+    base = load_config(overrides=overlay("20hz"))
     job = sweep.make_jobs([{"controller.d_min": 0.45}],
                           sweep.expand_drives(["straight"]))[0]
     row = sweep.run_job(job, base)
@@ -74,7 +79,7 @@ def test_one_run_is_the_core_simulator():
 
 
 def test_two_workers_give_the_numbers_of_one(tmp_path):
-    base = load_config()
+    base = load_config(overrides=overlay("20hz"))
     points = sweep.grid_points({"controller.d_min": [0.40, 0.45]})
     jobs = sweep.make_jobs(points, sweep.expand_drives(
         (), [str(_short_drive(tmp_path))], [1]))
@@ -111,6 +116,7 @@ def test_cli_writes_table_summary_and_plot(tmp_path, capsys):
     out = tmp_path / "out"
     code = sweep.main(["--grid", str(grid), "--drive", "stop",
                        "--csv", str(_short_drive(tmp_path)), "--workers", "2",
+                       "--params-file", HZ20_FILE,
                        "--out", str(out), "--quiet", "--speedup"])
     assert code == 0
     printed = capsys.readouterr().out
