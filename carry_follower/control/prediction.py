@@ -334,6 +334,27 @@ def leader_command_arc(pose, twist, command, limits, times,
     wc = min(max(float(command[1]), -w_max), w_max)
     t = np.asarray(times, float)
     end = float(t[-1]) if t.size else 0.0
+    # A step asks twice, at the band's instants and at the horizon's, both
+    # ending at the horizon: one integration serves both (the same grid).
+    key = (x0, y0, th0, v0, w0, vc, wc, a_max, al_max, end, float(grid_s))
+    global _COMMAND_ARC_LAST
+    last_key, grid = _COMMAND_ARC_LAST   # (one tuple: read and set whole)
+    if last_key != key:
+        grid = _command_arc_grid(x0, y0, th0, v0, w0, vc, wc, a_max,
+                                 al_max, end, grid_s)
+        _COMMAND_ARC_LAST = (key, grid)
+    tg, xs, ys = grid
+    return np.stack([np.interp(t, tg, xs), np.interp(t, tg, ys)], axis=1)
+
+
+#: The last grid :func:`leader_command_arc` integrated, and its key.
+_COMMAND_ARC_LAST: tuple = (None, None)
+
+
+def _command_arc_grid(x0, y0, th0, v0, w0, vc, wc, a_max, al_max, end,
+                      grid_s):
+    """The leader's positions on the ``grid_s`` grid up to ``end``:
+    ``(tg, xs, ys)`` (:func:`leader_command_arc`)."""
     m = max(1, int(math.ceil(end / grid_s - 1e-9)))
     tg = np.linspace(0.0, end, m + 1)
     tm = 0.5 * (tg[1:] + tg[:-1])
@@ -356,4 +377,4 @@ def leader_command_arc(pose, twist, command, limits, times,
     dt = np.diff(tg)
     xs = np.concatenate([[x0], x0 + np.cumsum(v_mid * np.cos(th) * dt)])
     ys = np.concatenate([[y0], y0 + np.cumsum(v_mid * np.sin(th) * dt)])
-    return np.stack([np.interp(t, tg, xs), np.interp(t, tg, ys)], axis=1)
+    return tg, xs, ys
