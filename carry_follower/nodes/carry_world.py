@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 import sys
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
@@ -47,7 +46,7 @@ from ..ros.params import declare_group, declare_plain, declare_value
 from ..ros.simbase import SimNodeBase, _ro
 from ..ros.spin import run_node
 from ..simulation.scenarios import PAPER_FOLLOWER_START, PAPER_LEADER_START
-from .follower_sim import declare_wheels
+from .follower_sim import TorqueHold, declare_wheels
 
 #: Joint names of the leader's wheels in its JointState.
 LEADER_JOINTS = ["leader_left_wheel_joint", "leader_right_wheel_joint"]
@@ -111,8 +110,9 @@ class CarryWorldNode(SimNodeBase):
         self.cmd = (0.0, 0.0)
         self.cmd_ns: int | None = None
         self.cmd_count = 0
-        self.torque = np.zeros(2)
-        self.torque_ns: int | None = None
+        # the follower's motor driver, as follower_sim's (a command queued
+        # while the world was paused applies from its arrival)
+        self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
         self.torque_count = 0
         #: torque messages rejected, by reason (the lockstep runner counts
         #: them with the accepted ones)
@@ -152,8 +152,7 @@ class CarryWorldNode(SimNodeBase):
         except Rejected as exc:
             self._reject(self.rejected, "wheel_torques_rejected", exc)
             return
-        self.torque = u
-        self.torque_ns = self.now_ns
+        self.hold.record(u, self.now_ns, self.arrival_clock_ns())
         self.torque_count += 1
 
     def _accept(self, twist: Twist) -> None:
@@ -184,10 +183,7 @@ class CarryWorldNode(SimNodeBase):
     def applied_torque(self, at_ns: int):
         """The follower's torque command, or None when there is none (the
         world saturates it, or brakes the wheels)."""
-        if (self.torque_ns is None
-                or at_ns - self.torque_ns > self.torque_timeout * 1e9):
-            return None
-        return self.torque
+        return self.hold.applied(at_ns)
 
     # -- simulation -----------------------------------------------------------
     def integrate(self, start_ns: int, duration_s: float) -> None:

@@ -115,7 +115,6 @@ class FollowerSim(SimNodeBase):
         self.model = DiffDriveModel.from_params(self.robot)
         self.state = np.array([*start, 0.0, 0.0])
         self.wheel_angle = np.zeros(2)  # right, left [rad]
-        self.torque = np.zeros(2)       # [u_r, u_l] as received
         # (a plant two sub-steps behind its clock is not keeping up with
         # it: paused; see TorqueHold)
         self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
@@ -135,12 +134,9 @@ class FollowerSim(SimNodeBase):
             self.throttled.warning("torque_rejected",
                                    f"wheel_torques rejected: {exc}")
             return
-        self.torque = u
         # In lockstep the plant is never behind /clock: the command applies
         # from the state it answers (the core simulator's timing).
-        clock_ns = None if self.lockstep or self.last_ns is None else \
-            self.get_clock().now().nanoseconds
-        self.hold.record(u, self.now_ns, clock_ns)
+        self.hold.record(u, self.now_ns, self.arrival_clock_ns())
         self.torque_count += 1
 
     def applied_torque(self, at_ns: int) -> np.ndarray:

@@ -119,6 +119,15 @@ class SimNodeBase(Node):
             return self.last_ns
         return self.get_clock().now().nanoseconds
 
+    def arrival_clock_ns(self) -> int | None:
+        """The clock's time now, for dating an input that arrives while
+        the state may lag the clock (free-running, once begun); None in
+        lockstep or before the first state, where the state's time
+        (:attr:`now_ns`) is the input's time."""
+        if self.lockstep or self.last_ns is None:
+            return None
+        return self.get_clock().now().nanoseconds
+
     # -- subclass interface -------------------------------------------------
     def integrate(self, start_ns: int, duration_s: float) -> None:
         """Advance the state by one sub-step starting at ``start_ns``."""
