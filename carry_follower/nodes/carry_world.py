@@ -32,7 +32,7 @@ import math
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
+from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
@@ -40,19 +40,19 @@ from std_msgs.msg import Float64MultiArray, Header
 from ..params import (Config, ControllerParams, LeaderParams, ParameterError,
                       RobotParams, WorldParams, check_band)
 from ..ros.cdr import JointStateEncoder, OdometryEncoder, twist_bytes
-from ..ros.convert import (Rejected, msg_to_torques, ns_to_stamp, stamp_to_ns,
-                           twist_to_cmd)
+from ..ros.convert import Rejected, msg_to_torques, ns_to_stamp
 from ..ros.params import declare_group, declare_plain, declare_value
 from ..ros.simbase import SimNodeBase, _ro
 from ..ros.spin import run_node
 from ..simulation.scenarios import PAPER_FOLLOWER_START, PAPER_LEADER_START
 from .follower_sim import TorqueHold, declare_wheels
+from .leader_sim import LeaderCommandInput
 
 #: Joint names of the leader's wheels in its JointState.
 LEADER_JOINTS = ["leader_left_wheel_joint", "leader_right_wheel_joint"]
 
 
-class CarryWorldNode(SimNodeBase):
+class CarryWorldNode(LeaderCommandInput, SimNodeBase):
 
     def __init__(self, **kwargs):
         super().__init__("carry_world", **kwargs)
@@ -107,9 +107,6 @@ class CarryWorldNode(SimNodeBase):
                         "follower": JointStateEncoder(self.joints)}
         self._leader_order = (1, 0)    # right, left -> LEADER_JOINTS
         self._slide_enc = JointStateEncoder(["load_slide"])
-        self.cmd = (0.0, 0.0)
-        self.cmd_ns: int | None = None
-        self.cmd_count = 0
         # the follower's motor driver, as follower_sim's (a command queued
         # while the world was paused applies from its arrival)
         self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
@@ -134,51 +131,19 @@ class CarryWorldNode(SimNodeBase):
         self.diag_pub = pub(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Float64MultiArray, "follower/wheel_torques",
                                  self._on_torque, 100)
-        if self.stamped:
-            self.create_subscription(TwistStamped, "leader/cmd_vel",
-                                     self._on_cmd_stamped, 100)
-        else:
-            self.create_subscription(Twist, "leader/cmd_vel", self._on_cmd,
-                                     100)
+        self._subscribe_command(self.cmd_rejected)
 
     # -- inputs ---------------------------------------------------------------
-    def _reject(self, counts: dict, key: str, exc: Exception) -> None:
-        counts[exc.reason] = counts.get(exc.reason, 0) + 1
-        self.throttled.warning(key, f"{key.split('_')[0]} rejected: {exc}")
-
     def _on_torque(self, msg: Float64MultiArray) -> None:
         try:
             u = msg_to_torques(msg, self.order)
         except Rejected as exc:
-            self._reject(self.rejected, "wheel_torques_rejected", exc)
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            self.throttled.warning("wheel_torques_rejected",
+                                   f"wheel_torques rejected: {exc}")
             return
         self.hold.record(u, self.now_ns, self.arrival_clock_ns())
         self.torque_count += 1
-
-    def _accept(self, twist: Twist) -> None:
-        try:
-            self.cmd = twist_to_cmd(twist)
-        except Rejected as exc:
-            self._reject(self.cmd_rejected, "cmd_vel_rejected", exc)
-            return
-        self.cmd_ns = self.now_ns
-        self.cmd_count += 1
-
-    def _on_cmd(self, msg: Twist) -> None:
-        self._accept(msg)
-
-    def _on_cmd_stamped(self, msg: TwistStamped) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
-        if stamp and self.now_ns - stamp > self.cmd_timeout * 1e9:
-            self.cmd_rejected["stale"] = self.cmd_rejected.get("stale", 0) + 1
-            self.throttled.warning("cmd_stale", "cmd_vel rejected: stale stamp")
-            return
-        self._accept(msg.twist)
-
-    def active_cmd(self, at_ns: int) -> tuple[float, float]:
-        if self.cmd_ns is None or at_ns - self.cmd_ns > self.cmd_timeout * 1e9:
-            return 0.0, 0.0
-        return self.cmd
 
     def applied_torque(self, at_ns: int):
         """The follower's torque command, or None when there is none (the

@@ -25,7 +25,57 @@ from ..ros.simbase import SimNodeBase
 from ..simulation.scenarios import PAPER_LEADER_START
 
 
-class LeaderSim(SimNodeBase):
+class LeaderCommandInput:
+    """The leader's velocity command, for a simulator node that moves the
+    leader: ``leader/cmd_vel`` as Twist, or TwistStamped with ``stamped``
+    (a stamp older than ``cmd_timeout`` rejected as stale), validated,
+    counted, and held for ``cmd_timeout``, zero after (as
+    diff_drive_controller's ``cmd_vel_timeout``)."""
+
+    def _subscribe_command(self, rejected: dict[str, int]) -> None:
+        """Subscribe (after ``stamped`` and ``cmd_timeout`` are declared);
+        rejected commands are counted by reason in ``rejected``."""
+        self.cmd = (0.0, 0.0)
+        self.cmd_ns: int | None = None
+        self.cmd_count = 0
+        self._cmd_rejected = rejected
+        if self.stamped:
+            self.create_subscription(TwistStamped, "leader/cmd_vel",
+                                     self._on_cmd_stamped, 100)
+        else:
+            self.create_subscription(Twist, "leader/cmd_vel", self._on_cmd,
+                                     100)
+
+    def _accept(self, twist: Twist) -> None:
+        try:
+            self.cmd = twist_to_cmd(twist)
+        except Rejected as exc:
+            counts = self._cmd_rejected
+            counts[exc.reason] = counts.get(exc.reason, 0) + 1
+            self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
+            return
+        self.cmd_ns = self.now_ns
+        self.cmd_count += 1
+
+    def _on_cmd(self, msg: Twist) -> None:
+        self._accept(msg)
+
+    def _on_cmd_stamped(self, msg: TwistStamped) -> None:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if stamp and self.now_ns - stamp > self.cmd_timeout * 1e9:
+            counts = self._cmd_rejected
+            counts["stale"] = counts.get("stale", 0) + 1
+            self.throttled.warning("cmd_stale", "cmd_vel rejected: stale stamp")
+            return
+        self._accept(msg.twist)
+
+    def active_cmd(self, at_ns: int) -> tuple[float, float]:
+        if self.cmd_ns is None or at_ns - self.cmd_ns > self.cmd_timeout * 1e9:
+            return 0.0, 0.0
+        return self.cmd
+
+
+class LeaderSim(LeaderCommandInput, SimNodeBase):
 
     def __init__(self, **kwargs):
         super().__init__("leader_sim", **kwargs)
@@ -40,44 +90,10 @@ class LeaderSim(SimNodeBase):
         start = self.declare_body("leader/base_link", PAPER_LEADER_START)
         self._odom_enc = OdometryEncoder(self.frame_id, self.child_frame_id)
         self.model = LeaderModel.at(self.params, start)
-        self.cmd = (0.0, 0.0)
-        self.cmd_ns: int | None = None
-        self.cmd_count = 0
         self.rejected: dict[str, int] = {}
         self.odom_pub = self.create_publisher(Odometry, "leader/odom", 100)
         self.twist_pub = self.create_publisher(Twist, "leader/twist", 100)
-        if self.stamped:
-            self.create_subscription(TwistStamped, "leader/cmd_vel",
-                                     self._on_cmd_stamped, 100)
-        else:
-            self.create_subscription(Twist, "leader/cmd_vel", self._on_cmd,
-                                     100)
-
-    def _accept(self, twist: Twist) -> None:
-        try:
-            self.cmd = twist_to_cmd(twist)
-        except Rejected as exc:
-            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-            self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
-            return
-        self.cmd_ns = self.now_ns
-        self.cmd_count += 1
-
-    def _on_cmd(self, msg: Twist) -> None:
-        self._accept(msg)
-
-    def _on_cmd_stamped(self, msg: TwistStamped) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
-        if stamp and self.now_ns - stamp > self.cmd_timeout * 1e9:
-            self.rejected["stale"] = self.rejected.get("stale", 0) + 1
-            self.throttled.warning("cmd_stale", "cmd_vel rejected: stale stamp")
-            return
-        self._accept(msg.twist)
-
-    def active_cmd(self, at_ns: int) -> tuple[float, float]:
-        if self.cmd_ns is None or at_ns - self.cmd_ns > self.cmd_timeout * 1e9:
-            return 0.0, 0.0
-        return self.cmd
+        self._subscribe_command(self.rejected)
 
     def integrate(self, start_ns: int, duration_s: float) -> None:
         self.model.advance(self.active_cmd(start_ns), duration_s, 1)
