@@ -231,3 +231,19 @@ def progress_printer(label: str, stream=None, every: int | None = None):
 def chunks(seq: Iterable[Any], n: int) -> list[list[Any]]:
     seq = list(seq)
     return [seq[i:i + n] for i in range(0, len(seq), n)]
+
+
+def map_with_progress(backend, fn: Callable, jobs: Sequence[Any],
+                      progress: bool = True) -> list:
+    """``backend.map(fn, jobs)``, printing ``  done/total runs, N s`` to
+    stderr some twenty times along the way (and at the end) when
+    ``progress``."""
+    import time
+    t0 = time.monotonic()
+    step = max(1, len(jobs) // 20)
+
+    def cb(done, total, _row):
+        if progress and (done % step == 0 or done == total):
+            print(f"  {done}/{total} runs, {time.monotonic() - t0:.0f} s",
+                  file=sys.stderr, flush=True)
+    return backend.map(fn, jobs, cb)

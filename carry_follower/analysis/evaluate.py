@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from .feasibility import forced_excursions, forced_out_of_band
-from .backends import LocalBackend, add_backend_args, make_backend
+from .backends import (LocalBackend, add_backend_args, make_backend,
+                       map_with_progress)
 from ..params import (Config, ParameterError, load_config,
                       paper_faithful_overrides, read_params_file)
 from ..simulation.scenarios import HARD_SET, PAPER_SCENARIOS, load_scenario, random_drive
@@ -112,14 +113,7 @@ def run_all(jobs, workers, progress=True) -> list[dict]:
     if isinstance(workers, int):
         with LocalBackend(workers) as backend:
             return run_all(jobs, backend, progress)
-    t0 = time.monotonic()
-    step = max(1, len(jobs) // 20)
-
-    def cb(done, total, _row):
-        if progress and (done % step == 0 or done == total):
-            print(f"  {done}/{total} runs, {time.monotonic() - t0:.0f} s",
-                  file=sys.stderr, flush=True)
-    return workers.map(run_case, jobs, cb)
+    return map_with_progress(workers, run_case, jobs, progress)
 
 
 def clairvoyant_case(job) -> dict:

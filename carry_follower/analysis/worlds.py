@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .backends import LocalBackend, add_backend_args, make_backend
+from .backends import (LocalBackend, add_backend_args, make_backend,
+                       map_with_progress)
 from ..params import ParameterError, load_config
 from ..simulation.scenarios import (HARD_SET, PAPER_SCENARIOS, load_scenario,
                                     random_drive)
@@ -175,14 +176,7 @@ def jobs_for(n_random: int, random_variants=RANDOM_VARIANTS) -> list:
 
 
 def run_all(jobs, backend, progress=True) -> list[dict]:
-    t0 = time.monotonic()
-    step = max(1, len(jobs) // 20)
-
-    def cb(done, total, _row):
-        if progress and (done % step == 0 or done == total):
-            print(f"  {done}/{total} runs, {time.monotonic() - t0:.0f} s",
-                  file=sys.stderr, flush=True)
-    return backend.map(run_case, jobs, cb)
+    return map_with_progress(backend, run_case, jobs, progress)
 
 
 def table(rows: list[dict]) -> str:
