@@ -57,9 +57,18 @@ class StepResult:
     linearizations: int = 1     # QP solves this sample (predictive band)
     #: the leader's command the prediction used, with the leader's limits
     _leader_command: tuple | None = None
+    #: the (nonlinear) follower positions along ``u_pred`` if the step
+    #: already computed them (its relinearization check), else None
+    _follower_positions: np.ndarray | None = None
 
     @property
     def slack_max(self) -> float:
+        # the common case, every slack finite: two reductions
+        m = float(self.slack.max())
+        if self.slack_pos is not None and self.slack_pos.size:
+            m = max(m, float(self.slack_pos.max()))
+        if math.isfinite(m):
+            return m
         sl = self.slack if self.slack_pos is None else np.concatenate(
             [self.slack.reshape(-1), self.slack_pos])
         return float(np.nanmax(sl)) if np.any(np.isfinite(sl)) else math.nan
@@ -75,6 +84,8 @@ class StepResult:
         torque-driven model, not linearized); NaN if the QP failed."""
         if not self.success:
             return np.full((self._predictor.n, 2), math.nan)
+        if self._follower_positions is not None:
+            return self._follower_positions
         _, _, fp, ft = self._poses
         return self._predictor.positions(fp, ft, self.u_pred,
                                          self.disturbance)
@@ -395,6 +406,7 @@ class FollowerController:
         u_nom = (self._nominal_plan(ft) if self.mode.position_rows else None)
         self.linearizations = 0
         good = None
+        checked = (None, None)    # (solution, its nonlinear positions)
         while True:
             rows = self.mode.rows(StepInputs(
                 leader_pose=lp, leader_twist=lt, follower_pose=fp,
@@ -421,8 +433,10 @@ class FollowerController:
             # iteration within the sample).
             lin = rows.info.linearization
             u_new = sol.u.reshape(-1)
+            pos = self.predictor.positions(fp, ft, u_new, w)
+            checked = (sol, pos)
             err = np.max(np.abs(self.predictor.linearized_positions(lin, u_new)
-                                - self.predictor.positions(fp, ft, u_new, w)))
+                                - pos))
             if err <= c.band_relinearize_tol:
                 break
             u_nom = u_new
@@ -459,4 +473,6 @@ class FollowerController:
             constraint_info=rows.info, _predictor=self.predictor,
             _poses=(lp, lt, fp, ft), linearizations=self.linearizations,
             _leader_command=(None if cmd is None
-                             else (cmd, self.leader_limits)))
+                             else (cmd, self.leader_limits)),
+            _follower_positions=(checked[1] if checked[0] is sol
+                                 and sol.success else None))
