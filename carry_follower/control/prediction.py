@@ -27,6 +27,7 @@ and are computed once.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -344,20 +345,34 @@ def leader_command_arc(pose, twist, command, limits, times,
                                  al_max, end, grid_s)
         _COMMAND_ARC_LAST = (key, grid)
     tg, xs, ys = grid
-    return np.stack([np.interp(t, tg, xs), np.interp(t, tg, ys)], axis=1)
+    out = np.empty((t.shape[0], 2))
+    out[:, 0] = np.interp(t, tg, xs)
+    out[:, 1] = np.interp(t, tg, ys)
+    return out
 
 
 #: The last grid :func:`leader_command_arc` integrated, and its key.
 _COMMAND_ARC_LAST: tuple = (None, None)
 
 
+@functools.lru_cache(maxsize=8)
+def _arc_times(end: float, grid_s: float):
+    """The grid's instants, their midpoints and steps up to ``end``
+    (read-only: shared by every call with the same horizon)."""
+    m = max(1, int(math.ceil(end / grid_s - 1e-9)))
+    tg = np.linspace(0.0, end, m + 1)
+    tm = 0.5 * (tg[1:] + tg[:-1])
+    dt = np.diff(tg)
+    for a in (tg, tm, dt):
+        a.flags.writeable = False
+    return tg, tm, dt
+
+
 def _command_arc_grid(x0, y0, th0, v0, w0, vc, wc, a_max, al_max, end,
                       grid_s):
     """The leader's positions on the ``grid_s`` grid up to ``end``:
     ``(tg, xs, ys)`` (:func:`leader_command_arc`)."""
-    m = max(1, int(math.ceil(end / grid_s - 1e-9)))
-    tg = np.linspace(0.0, end, m + 1)
-    tm = 0.5 * (tg[1:] + tg[:-1])
+    tg, tm, dt = _arc_times(end, grid_s)
 
     def ramp(t_, s0, s1, rate):
         """Speed and its integral for a ramp s0 -> s1 at ``rate``."""
@@ -374,7 +389,6 @@ def _command_arc_grid(x0, y0, th0, v0, w0, vc, wc, a_max, al_max, end,
     v_mid, _ = ramp(tm, v0, vc, a_max)
     _, th_int = ramp(tm, w0, wc, al_max)
     th = th0 + th_int
-    dt = np.diff(tg)
     xs = np.concatenate([[x0], x0 + np.cumsum(v_mid * np.cos(th) * dt)])
     ys = np.concatenate([[y0], y0 + np.cumsum(v_mid * np.sin(th) * dt)])
     return tg, xs, ys
