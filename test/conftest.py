@@ -72,6 +72,52 @@ def wait_for(cond, executor, timeout_s: float = 5.0) -> bool:
     return True
 
 
+def lockstep_run(ctx, cfg, scenario, duration=None, sim_params=None,
+                 odom_stamps=None, world="plant", inspect=None):
+    """The nodes in lockstep (:class:`LockstepRunner`) with a probe on the
+    controller's status and torques: ``(steps, D per step, torques per
+    step [left, right], inspect(runner) before shutdown or None)``.
+    ``odom_stamps``: a list the follower's odometry stamps go to."""
+    import numpy as np
+    from nav_msgs.msg import Odometry
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+
+    from carry_follower.control import status as st
+    from carry_follower.ros.lockstep import LockstepRunner
+    sims = sim_params or {}
+    node_params = ({"leader_sim": sims, "follower_sim": sims}
+                   if world == "plant" else {"carry_world": sims})
+    runner = LockstepRunner(cfg, scenario, ctx, node_params=node_params,
+                            world=world)
+    ctrl = runner.nodes.controller
+    dist, torque = [], []
+    probe = Node("probe", context=ctx)
+    if odom_stamps is not None:
+        probe.create_subscription(
+            Odometry, "follower/odom",
+            lambda m: odom_stamps.append(m.header.stamp.sec * 10**9
+                                         + m.header.stamp.nanosec), 1000)
+    probe.create_subscription(
+        Float64MultiArray, "follower_controller/status",
+        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
+                                             [m.data])["distance"][0]), 1000)
+    probe.create_subscription(
+        Float64MultiArray, "follower/wheel_torques",
+        lambda m: torque.append(list(m.data)), 1000)
+    runner.executor.add_node(probe)
+    try:
+        n = runner.run(duration)
+        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
+        assert ctrl.rejected == {}
+        extra = inspect(runner) if inspect is not None else None
+    finally:
+        runner.executor.remove_node(probe)
+        probe.destroy_node()
+        runner.shutdown()
+    return n, np.array(dist[:n]), np.array(torque[:n]), extra
+
+
 @pytest.fixture(scope="session")
 def workspace(tmp_path_factory, worker_id):
     """This package built with colcon (a plain install, not symlinked) into

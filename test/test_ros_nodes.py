@@ -34,41 +34,16 @@ from carry_follower.ros.simbase import CLOCK_QOS  # noqa: E402
 from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
 from carry_follower.simulation.sim import simulate  # noqa: E402
 
-from conftest import wait_for  # noqa: E402
+from conftest import lockstep_run, wait_for  # noqa: E402
 
 
 # -- lockstep against the core ------------------------------------------------
 
 def _lockstep_distances(ctx, cfg, scenario, duration=None, sim_params=None,
                         odom_stamps=None):
-    sims = sim_params or {}
-    runner = LockstepRunner(cfg, scenario, ctx, node_params={
-        "leader_sim": sims, "follower_sim": sims})
-    ctrl = runner.nodes.controller
-    dist, torque = [], []
-    probe = Node("probe", context=ctx)
-    if odom_stamps is not None:
-        probe.create_subscription(
-            Odometry, "follower/odom",
-            lambda m: odom_stamps.append(m.header.stamp.sec * 10**9
-                                         + m.header.stamp.nanosec), 1000)
-    probe.create_subscription(
-        Float64MultiArray, "follower_controller/status",
-        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
-                                             [m.data])["distance"][0]), 1000)
-    probe.create_subscription(
-        Float64MultiArray, "follower/wheel_torques",
-        lambda m: torque.append(list(m.data)), 1000)
-    runner.executor.add_node(probe)
-    try:
-        n = runner.run(duration)
-        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
-        assert ctrl.rejected == {}
-    finally:
-        runner.executor.remove_node(probe)
-        probe.destroy_node()
-        runner.shutdown()
-    return n, np.array(dist[:n]), np.array(torque[:n])
+    n, d, u, _ = lockstep_run(ctx, cfg, scenario, duration, sim_params,
+                              odom_stamps)
+    return n, d, u
 
 
 @pytest.mark.parametrize("substeps", [True, False],

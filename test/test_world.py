@@ -106,40 +106,19 @@ def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
     of the hard set (the leader's hardest start): the core simulator's
     world, bit for bit (distances and torques), the tight band held and the
     load never dropped nor against its slide's end."""
-    from rclpy.node import Node
-    from std_msgs.msg import Float64MultiArray
-
-    from carry_follower.control import status as st
-    from carry_follower.ros.lockstep import LockstepRunner
-    from conftest import wait_for
+    from conftest import lockstep_run
     cfg = load_config(overrides=TIGHT)
     sc = load_scenario("start_full_accel")
-    runner = LockstepRunner(cfg, sc, ros_context, world="mujoco")
-    assert runner.nodes.leader is runner.nodes.follower
-    dist, torque = [], []
-    probe = Node("probe", context=ros_context)
-    probe.create_subscription(
-        Float64MultiArray, "follower_controller/status",
-        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
-                                             [m.data])["distance"][0]), 1000)
-    probe.create_subscription(
-        Float64MultiArray, "follower/wheel_torques",
-        lambda m: torque.append(list(m.data)), 1000)
-    runner.executor.add_node(probe)
-    world = runner.nodes.leader
-    try:
-        n = runner.run()
-        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
-        stats = world.world.stats()
-    finally:
-        runner.executor.remove_node(probe)
-        probe.destroy_node()
-        runner.shutdown()
+
+    def world_stats(runner):
+        assert runner.nodes.leader is runner.nodes.follower
+        return runner.nodes.leader.world.stats()
+    n, dist, torque, stats = lockstep_run(ros_context, cfg, sc,
+                                          world="mujoco", inspect=world_stats)
     core = simulate(cfg, sc, world="mujoco")
     assert n == len(core.distance) == 800
-    assert np.array_equal(np.array(dist[:n]), np.array(core.distance))
-    assert np.array_equal(np.array(torque[:n])[:, ::-1],
-                          np.array(core.torque))
+    assert np.array_equal(dist, np.array(core.distance))
+    assert np.array_equal(torque[:, ::-1], np.array(core.torque))
     s = core.summary()
     assert s["violations"] == 0 and s["load_dropped"] == 0
     assert s["load_end_samples"] == 0
