@@ -13,8 +13,12 @@ import numpy as np
 import pytest
 
 from carry_follower.control import status as st
+from carry_follower.params import config_dir
 
 pytestmark = [pytest.mark.ros, pytest.mark.wallclock]
+
+#: The 20 Hz follower: these tests check the lifecycle, not the control.
+HZ20_FILE = config_dir() / "20hz.yaml"
 
 #: The leader's drive: 0.3 m/s, at rest from 2 s to 6 s, then an arc.
 DRIVE = "t,v,omega\n0,0.3,0\n2.0,0,0\n6.0,0.3,0.2\n8.0,0,0\n"
@@ -30,14 +34,16 @@ def test_transitions_on_a_running_controller_process(tmp_path, ws_env):
 
     from carry_follower.nodes.follower_controller import (ACTIVE, INACTIVE,
                                                           UNCONFIGURED)
-    from carry_follower.params import Config
+    from carry_follower.params import load_config, overlay
     from carry_follower.ros.lifecycle import LifecycleClient
     from carry_follower.ros.processes import (NodeProcess, check_alive,
                                               set_parameters_of, stop_all,
                                               wait_until)
     from carry_follower.tools.run_scenario import write_params_file
 
-    cfg = Config()
+    # Lifecycle plumbing, not control quality: the 20 Hz follower, a fifth
+    # of the default's steps (docs/testing.md).
+    cfg = load_config(overrides=overlay("20hz"))
     c = cfg.controller
     params = write_params_file(cfg, tmp_path / "params.yaml")
     csv = tmp_path / "drive.csv"
@@ -194,7 +200,8 @@ def test_run_scenario_pauses_and_resumes_the_follower(tmp_path, ws_env):
         [sys.executable, "-m", "carry_follower.tools.run_scenario",
          "--mode", "realtime", "--leader-twist", str(csv), "--duration",
          "5", "--pause-at", "1.5", "--resume-at", "3.5", "--record",
-         str(bag), "--quiet"], env=ws_env, capture_output=True, text=True,
+         str(bag), "--quiet", "--params-file", str(HZ20_FILE)],
+        env=ws_env, capture_output=True, text=True,
         timeout=120)
     assert res.returncode == 0, res.stderr
     assert "deactivate the controller: done" in res.stderr

@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from carry_follower.params import config_dir
 from carry_follower.tools.two_hosts import NO_NETNS, netns_unavailable
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -30,6 +31,8 @@ def test_straight_scenario_across_two_network_namespaces(workspace,
     res = subprocess.run(
         [sys.executable, "-m", "carry_follower.tools.two_hosts",
          "--scenario", "straight", "--duration", str(DRIVE_S),
+         # the transport between hosts, not the control: the 20 Hz follower
+         "--params-file", str(config_dir() / "20hz.yaml"),
          "--prefix", str(workspace),
          "--domain", str(domain_id), "--work", str(tmp_path / "work"),
          "--summary-json", str(out)],
