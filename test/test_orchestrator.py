@@ -232,8 +232,14 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     assert res.returncode == 0, res.stderr
     a = json.loads(out.read_text())
     run = json.loads((lockstep_bag / "run.json").read_text())
-    for k in METRIC_KEYS + TIMING_KEYS + ("band", "d_des"):
+    for k in METRIC_KEYS + TIMING_KEYS + ("band", "d_des", "intent_used",
+                                          "intent_fallbacks"):
         assert a[k] == run[k], k
+    # The leader's command as intent on every step but the first: at t = 0
+    # the carry guard (on by default) has released no command yet, and the
+    # core simulator with the guard counts that one fallback too.
+    assert (run["intent_used"], run["intent_fallbacks"]) == (
+        run["steps"] - 1, 1)
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     assert "bag_distance.png" in pngs and "bag_path.png" in pngs
 

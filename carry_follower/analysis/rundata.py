@@ -22,6 +22,9 @@ from ..control.status import SOURCES, decode_many
 #: Status fields of the latency budget, in latency_summary's order.
 LATENCY_FIELDS = ("readiness", "state_age_leader_s", "state_age_follower_s",
                   "cycle_latency_s", "late_cycles", "skipped_cycles")
+#: Status counters of the leader's command as intent (running totals):
+#: steps that used a command, steps that found none fresh.
+INTENT_FIELDS = ("intent_used", "intent_stale")
 
 
 class RunData:
@@ -138,7 +141,7 @@ class RunData:
             out["source"] = np.array([SOURCES[int(s)] for s in
                                       cols["source"]])
             out["level"] = cols["level"]
-            for k in LATENCY_FIELDS:
+            for k in LATENCY_FIELDS + INTENT_FIELDS:
                 if k in cols:
                     out[k] = cols[k]
             out["band_d_min"] = cols["d_min"]
@@ -186,6 +189,13 @@ class RunData:
             fallbacks=int(np.sum(source != "qp")))
         if n and all(k in a for k in LATENCY_FIELDS):
             out.update(latency_summary(*(a[k] for k in LATENCY_FIELDS)))
+        if n and all(k in a for k in INTENT_FIELDS):
+            used, stale = (int(np.max(a[k])) for k in INTENT_FIELDS)
+            if used or stale:
+                # the leader's command as intent was on (the core
+                # simulator's key for the steps that found none fresh)
+                out["intent_used"] = used
+                out["intent_fallbacks"] = stale
         out.update(self.world_summary(a, float(d_min), float(d_max)))
         return out
 
