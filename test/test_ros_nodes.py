@@ -500,6 +500,55 @@ def test_leader_sim_limits_and_command_timeout(ros_context, stamped):
         _close(ex, io, sim)
 
 
+def test_leader_sim_executes_a_command_from_its_arrival(ros_context):
+    """Free-running, a command that arrives 2 ms into a 5 ms sub-step
+    moves the leader from then on: the sub-step is split there (the
+    controller dates the command by its arrival too).  In lockstep it
+    arrives at the sub-step's start: one step, as before."""
+    from carry_follower.control.leader import LeaderModel
+    ms = 1_000_000
+    sim = LeaderSim(context=ros_context, parameter_overrides=[
+        Parameter("lockstep", value=True)])
+    try:
+        tw = Twist()
+        tw.linear.x, tw.angular.z = 0.5, 1.0
+        sim.last_ns = 100 * ms
+        start = (sim.model.pose.copy(), sim.model.twist.copy())
+        sim._accept(tw)                       # lockstep: from the state
+        assert sim.cmd_from_ns == 100 * ms
+        sim.integrate(100 * ms, 0.005)
+        whole = LeaderModel(sim.params, start[0].copy(), start[1].copy())
+        whole.advance((0.5, 1.0), 0.005, 1)
+        assert np.array_equal(sim.model.pose, whole.pose)
+        # free-running: the clock 2 ms past the state when it arrives
+        sim.lockstep = False
+        sim.arrival_clock_ns = lambda: 107 * ms
+        sim.last_ns = 105 * ms
+        before = (sim.model.pose.copy(), sim.model.twist.copy())
+        tw.linear.x, tw.angular.z = -0.5, 0.0
+        sim._accept(tw)
+        assert sim.cmd_from_ns == 107 * ms
+        assert sim.cmd_before == (0.5, 1.0)
+        sim.integrate(105 * ms, 0.005)
+        split = LeaderModel(sim.params, before[0].copy(), before[1].copy())
+        split.advance((0.5, 1.0), 0.002, 1)
+        split.advance((-0.5, 0.0), 0.003, 1)
+        np.testing.assert_allclose(sim.model.pose, split.pose, atol=1e-15)
+        np.testing.assert_allclose(sim.model.twist, split.twist, atol=1e-15)
+        # the old rule (the whole sub-step under the new command) differs
+        old = LeaderModel(sim.params, before[0].copy(), before[1].copy())
+        old.advance((-0.5, 0.0), 0.005, 1)
+        assert not np.allclose(sim.model.pose, old.pose, atol=1e-9)
+        # the next sub-step: the new command only
+        after = sim.model.pose.copy(), sim.model.twist.copy()
+        sim.integrate(110 * ms, 0.005)
+        nxt = LeaderModel(sim.params, after[0].copy(), after[1].copy())
+        nxt.advance((-0.5, 0.0), 0.005, 1)
+        np.testing.assert_allclose(sim.model.pose, nxt.pose, atol=1e-15)
+    finally:
+        sim.destroy_node()
+
+
 def test_phase_locked_trigger_steps_on_both_states_of_a_period(ros_context):
     """realtime_trigger 'states' on a synthetic clock: a step as soon as
     both robots' states of the period are in, none on a state of the same

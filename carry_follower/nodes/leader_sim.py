@@ -37,6 +37,11 @@ class LeaderCommandInput:
         rejected commands are counted by reason in ``rejected``."""
         self.cmd = (0.0, 0.0)
         self.cmd_ns: int | None = None
+        #: the instant the newest command applies from (its arrival on the
+        #: clock when the state keeps up with it, free-running), and the
+        #: command in force before it
+        self.cmd_from_ns: int | None = None
+        self.cmd_before = (0.0, 0.0)
         self.cmd_count = 0
         self._cmd_rejected = rejected
         if self.stamped:
@@ -48,13 +53,18 @@ class LeaderCommandInput:
 
     def _accept(self, twist: Twist) -> None:
         try:
-            self.cmd = twist_to_cmd(twist)
+            cmd = twist_to_cmd(twist)
         except Rejected as exc:
             counts = self._cmd_rejected
             counts[exc.reason] = counts.get(exc.reason, 0) + 1
             self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
             return
+        self.cmd_before = self.active_cmd(self.now_ns)
+        self.cmd = cmd
         self.cmd_ns = self.now_ns
+        arrived = self.arrival_clock_ns()
+        self.cmd_from_ns = (self.now_ns if arrived is None
+                            else max(self.now_ns, arrived))
         self.cmd_count += 1
 
     def _on_cmd(self, msg: Twist) -> None:
@@ -96,7 +106,20 @@ class LeaderSim(LeaderCommandInput, SimNodeBase):
         self._subscribe_command(self.rejected)
 
     def integrate(self, start_ns: int, duration_s: float) -> None:
-        self.model.advance(self.active_cmd(start_ns), duration_s, 1)
+        # A command executes from its arrival, not from the start of the
+        # sub-step it came in: free-running, the sub-step it arrived in is
+        # split there (in lockstep it arrives at the sub-step's start).
+        frm = self.cmd_from_ns
+        end_ns = start_ns + int(round(duration_s * 1e9))
+        if frm is None or frm <= start_ns:
+            self.model.advance(self.active_cmd(start_ns), duration_s, 1)
+        elif frm >= end_ns:
+            self.model.advance(self.cmd_before, duration_s, 1)
+        else:
+            before = (frm - start_ns) * 1e-9
+            self.model.advance(self.cmd_before, before, 1)
+            self.model.advance(self.active_cmd(start_ns),
+                               duration_s - before, 1)
 
     def publish_state(self, stamp_ns: int) -> None:
         # Serialized here (carry_follower.ros.cdr): building the message
