@@ -528,7 +528,10 @@ def test_leader_sim_executes_a_command_from_its_arrival(ros_context):
         tw.linear.x, tw.angular.z = -0.5, 0.0
         sim._accept(tw)
         assert sim.cmd_from_ns == 107 * ms
-        assert sim.cmd_before == (0.5, 1.0)
+        assert sim.command_before(105 * ms) == (0.5, 1.0)
+        # (held for cmd_timeout after it came, as the newest command is)
+        assert sim.command_before(100 * ms + int(sim.cmd_timeout * 1e9)
+                                  + 1) == (0.0, 0.0)
         sim.integrate(105 * ms, 0.005)
         split = LeaderModel(sim.params, before[0].copy(), before[1].copy())
         split.advance((0.5, 1.0), 0.002, 1)

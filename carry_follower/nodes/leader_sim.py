@@ -38,10 +38,10 @@ class LeaderCommandInput:
         self.cmd = (0.0, 0.0)
         self.cmd_ns: int | None = None
         #: the instant the newest command applies from (its arrival on the
-        #: clock when the state keeps up with it, free-running), and the
-        #: command in force before it
+        #: clock, free-running), and the command before it with its time
         self.cmd_from_ns: int | None = None
         self.cmd_before = (0.0, 0.0)
+        self.cmd_before_ns: int | None = None
         self.cmd_count = 0
         self._cmd_rejected = rejected
         if self.stamped:
@@ -59,7 +59,7 @@ class LeaderCommandInput:
             counts[exc.reason] = counts.get(exc.reason, 0) + 1
             self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
             return
-        self.cmd_before = self.active_cmd(self.now_ns)
+        self.cmd_before, self.cmd_before_ns = self.cmd, self.cmd_ns
         self.cmd = cmd
         self.cmd_ns = self.now_ns
         arrived = self.arrival_clock_ns()
@@ -80,9 +80,16 @@ class LeaderCommandInput:
         self._accept(msg.twist)
 
     def active_cmd(self, at_ns: int) -> tuple[float, float]:
-        if self.cmd_ns is None or at_ns - self.cmd_ns > self.cmd_timeout * 1e9:
+        return self._held(self.cmd, self.cmd_ns, at_ns)
+
+    def command_before(self, at_ns: int) -> tuple[float, float]:
+        """The command the newest one replaced, as held at ``at_ns``."""
+        return self._held(self.cmd_before, self.cmd_before_ns, at_ns)
+
+    def _held(self, cmd, cmd_ns, at_ns: int) -> tuple[float, float]:
+        if cmd_ns is None or at_ns - cmd_ns > self.cmd_timeout * 1e9:
             return 0.0, 0.0
-        return self.cmd
+        return cmd
 
 
 class LeaderSim(LeaderCommandInput, SimNodeBase):
@@ -114,10 +121,10 @@ class LeaderSim(LeaderCommandInput, SimNodeBase):
         if frm is None or frm <= start_ns:
             self.model.advance(self.active_cmd(start_ns), duration_s, 1)
         elif frm >= end_ns:
-            self.model.advance(self.cmd_before, duration_s, 1)
+            self.model.advance(self.command_before(start_ns), duration_s, 1)
         else:
             before = (frm - start_ns) * 1e-9
-            self.model.advance(self.cmd_before, before, 1)
+            self.model.advance(self.command_before(start_ns), before, 1)
             self.model.advance(self.active_cmd(start_ns),
                                duration_s - before, 1)
 
