@@ -430,16 +430,16 @@ def test_follower_sim_rejects_bad_torques_and_times_out(ros_context):
 
 
 def test_a_command_queued_while_the_plant_was_paused_applies_from_its_arrival():
-    """follower_sim's motor driver (TorqueHold): a plant frozen for a second
+    """follower_sim's motor driver (CommandHold): a plant frozen for a second
     (SIGSTOP) and continued integrates that second under the command it
     held before the pause (until torque_timeout), not under the ones sent
     meanwhile; a plant in step with its clock takes each command from the
     state it answers, as in lockstep."""
-    from carry_follower.nodes.follower_sim import TorqueHold
+    from carry_follower.ros.simbase import CommandHold
     ms = 1_000_000
     drive, brake, zero = np.array([1.0, 1.0]), np.array([-1.5, -1.5]), \
         np.zeros(2)
-    hold = TorqueHold(0.5, 10 * ms)
+    hold = CommandHold(0.5, 10 * ms)
     assert hold.applied(0) is None                      # nothing yet: zero
     # in step: a command 3 ms after the state it answers applies from it
     assert hold.record(drive, 100 * ms, 103 * ms) == 100 * ms
@@ -514,8 +514,7 @@ def test_leader_sim_executes_a_command_from_its_arrival(ros_context):
         tw.linear.x, tw.angular.z = 0.5, 1.0
         sim.last_ns = 100 * ms
         start = (sim.model.pose.copy(), sim.model.twist.copy())
-        sim._accept(tw)                       # lockstep: from the state
-        assert sim.cmd_from_ns == 100 * ms
+        assert sim._accept(tw) == 100 * ms    # lockstep: from the state
         sim.integrate(100 * ms, 0.005)
         whole = LeaderModel(sim.params, start[0].copy(), start[1].copy())
         whole.advance((0.5, 1.0), 0.005, 1)
@@ -526,12 +525,8 @@ def test_leader_sim_executes_a_command_from_its_arrival(ros_context):
         sim.last_ns = 105 * ms
         before = (sim.model.pose.copy(), sim.model.twist.copy())
         tw.linear.x, tw.angular.z = -0.5, 0.0
-        sim._accept(tw)
-        assert sim.cmd_from_ns == 107 * ms
-        assert sim.command_before(105 * ms) == (0.5, 1.0)
-        # (held for cmd_timeout after it came, as the newest command is)
-        assert sim.command_before(100 * ms + int(sim.cmd_timeout * 1e9)
-                                  + 1) == (0.0, 0.0)
+        assert sim._accept(tw) == 107 * ms
+        assert sim.cmd_hold.changes(105 * ms, 110 * ms) == [107 * ms]
         sim.integrate(105 * ms, 0.005)
         split = LeaderModel(sim.params, before[0].copy(), before[1].copy())
         split.advance((0.5, 1.0), 0.002, 1)
@@ -548,6 +543,10 @@ def test_leader_sim_executes_a_command_from_its_arrival(ros_context):
         nxt = LeaderModel(sim.params, after[0].copy(), after[1].copy())
         nxt.advance((-0.5, 0.0), 0.005, 1)
         np.testing.assert_allclose(sim.model.pose, nxt.pose, atol=1e-15)
+        # held for cmd_timeout from its arrival, as any command
+        timeout_ns = int(sim.cmd_timeout * 1e9)
+        assert sim.active_cmd(107 * ms + timeout_ns) == (-0.5, 0.0)
+        assert sim.active_cmd(107 * ms + timeout_ns + 1) == (0.0, 0.0)
     finally:
         sim.destroy_node()
 

@@ -42,10 +42,10 @@ from ..params import (Config, ControllerParams, LeaderParams, ParameterError,
 from ..ros.cdr import JointStateEncoder, OdometryEncoder, twist_bytes
 from ..ros.convert import Rejected, msg_to_torques, ns_to_stamp
 from ..ros.params import declare_group, declare_plain, declare_value
-from ..ros.simbase import SimNodeBase, _ro
+from ..ros.simbase import CommandHold, SimNodeBase, _ro
 from ..ros.spin import run_node
 from ..simulation.scenarios import PAPER_FOLLOWER_START, PAPER_LEADER_START
-from .follower_sim import TorqueHold, declare_wheels
+from .follower_sim import declare_wheels
 from .leader_sim import LeaderCommandInput
 
 #: Joint names of the leader's wheels in its JointState.
@@ -109,7 +109,7 @@ class CarryWorldNode(LeaderCommandInput, SimNodeBase):
         self._slide_enc = JointStateEncoder(["load_slide"])
         # the follower's motor driver, as follower_sim's (a command queued
         # while the world was paused applies from its arrival)
-        self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
+        self.hold = CommandHold(self.torque_timeout, 2 * self.substep_ns)
         self.torque_count = 0
         #: torque messages rejected, by reason (the lockstep runner counts
         #: them with the accepted ones)

@@ -16,7 +16,6 @@ mismatch.
 
 from __future__ import annotations
 
-import bisect
 import sys
 
 import numpy as np
@@ -30,7 +29,7 @@ from ..ros.cdr import JointStateEncoder, OdometryEncoder
 from ..ros.convert import Rejected, msg_to_torques, wheel_order
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
-from ..ros.simbase import SimNodeBase
+from ..ros.simbase import CommandHold, SimNodeBase
 from ..simulation.scenarios import PAPER_FOLLOWER_START
 
 DEFAULT_JOINTS = ["left_wheel_joint", "right_wheel_joint"]
@@ -53,52 +52,6 @@ def declare_wheels(node) -> tuple[list[str], tuple[int, int]]:
     return joints, order
 
 
-class TorqueHold:
-    """The motor driver: the newest torque command, held for ``timeout_s``
-    after it arrived, then zero.
-
-    A command applies from the simulated time the plant had reached when it
-    arrived, as a plant integrating in step with its clock receives it.  A
-    plant behind its clock by more than ``grace_ns`` was not running (its
-    process paused, e.g. SIGSTOP): a command that waited in its queue then
-    applies from the clock's time of arrival, not from the start of the
-    pause, so the catch-up integrates the paused interval under what the
-    driver held during it (the command before the pause, until its
-    timeout), not under commands sent while the plant stood still.
-    """
-
-    def __init__(self, timeout_s: float, grace_ns: int):
-        self.timeout_ns = int(round(timeout_s * 1e9))
-        self.grace_ns = int(grace_ns)
-        self._times: list[int] = []
-        self._torques: list[np.ndarray] = []
-
-    def record(self, u: np.ndarray, sim_ns: int,
-               clock_ns: int | None = None) -> int:
-        """Take command ``u``; returns the time it applies from."""
-        t = sim_ns
-        if clock_ns is not None and clock_ns - sim_ns > self.grace_ns:
-            t = clock_ns
-        if self._times and t < self._times[-1]:
-            t = self._times[-1]
-        self._times.append(t)
-        self._torques.append(u)
-        return t
-
-    def applied(self, at_ns: int) -> np.ndarray | None:
-        """The command in force at ``at_ns`` (None: zero torque).  The
-        plant asks in time order: commands superseded before ``at_ns`` are
-        forgotten."""
-        i = bisect.bisect_right(self._times, at_ns) - 1
-        if i < 0:
-            return None
-        if i > 0:
-            del self._times[:i], self._torques[:i]
-        if at_ns - self._times[0] > self.timeout_ns:
-            return None
-        return self._torques[0]
-
-
 class FollowerSim(SimNodeBase):
 
     def __init__(self, **kwargs):
@@ -115,9 +68,9 @@ class FollowerSim(SimNodeBase):
         self.model = DiffDriveModel.from_params(self.robot)
         self.state = np.array([*start, 0.0, 0.0])
         self.wheel_angle = np.zeros(2)  # right, left [rad]
-        # (a plant two sub-steps behind its clock is not keeping up with
-        # it: paused; see TorqueHold)
-        self.hold = TorqueHold(self.torque_timeout, 2 * self.substep_ns)
+        # the motor driver (a plant two sub-steps behind its clock is not
+        # keeping up with it: paused; see CommandHold)
+        self.hold = CommandHold(self.torque_timeout, 2 * self.substep_ns)
         self.torque_count = 0
         self.rejected: dict[str, int] = {}
         self.odom_pub = self.create_publisher(Odometry, "follower/odom", 100)

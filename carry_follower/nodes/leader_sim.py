@@ -21,7 +21,7 @@ from ..ros.cdr import OdometryEncoder, twist_bytes
 from ..ros.convert import Rejected, stamp_to_ns, twist_to_cmd
 from ..ros.spin import run_node
 from ..ros.params import declare_group, declare_plain
-from ..ros.simbase import SimNodeBase
+from ..ros.simbase import CommandHold, SimNodeBase
 from ..simulation.scenarios import PAPER_LEADER_START
 
 
@@ -30,18 +30,19 @@ class LeaderCommandInput:
     leader: ``leader/cmd_vel`` as Twist, or TwistStamped with ``stamped``
     (a stamp older than ``cmd_timeout`` rejected as stale), validated,
     counted, and held for ``cmd_timeout``, zero after (as
-    diff_drive_controller's ``cmd_vel_timeout``)."""
+    diff_drive_controller's ``cmd_vel_timeout``), in a
+    :class:`~carry_follower.ros.simbase.CommandHold`."""
+
+    #: Free-running, a command applies from its arrival on the clock (the
+    #: node splits the sub-step it came in there); False: from the state
+    #: the node had reached (its sub-step's start).  In lockstep both are
+    #: the state's time.
+    COMMAND_FROM_ARRIVAL = False
 
     def _subscribe_command(self, rejected: dict[str, int]) -> None:
         """Subscribe (after ``stamped`` and ``cmd_timeout`` are declared);
         rejected commands are counted by reason in ``rejected``."""
-        self.cmd = (0.0, 0.0)
-        self.cmd_ns: int | None = None
-        #: the instant the newest command applies from (its arrival on the
-        #: clock, free-running), and the command before it with its time
-        self.cmd_from_ns: int | None = None
-        self.cmd_before = (0.0, 0.0)
-        self.cmd_before_ns: int | None = None
+        self.cmd_hold = CommandHold(self.cmd_timeout, 0)
         self.cmd_count = 0
         self._cmd_rejected = rejected
         if self.stamped:
@@ -51,21 +52,19 @@ class LeaderCommandInput:
             self.create_subscription(Twist, "leader/cmd_vel", self._on_cmd,
                                      100)
 
-    def _accept(self, twist: Twist) -> None:
+    def _accept(self, twist: Twist) -> int | None:
+        """Take the command; the time it applies from (None: rejected)."""
         try:
             cmd = twist_to_cmd(twist)
         except Rejected as exc:
             counts = self._cmd_rejected
             counts[exc.reason] = counts.get(exc.reason, 0) + 1
             self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
-            return
-        self.cmd_before, self.cmd_before_ns = self.cmd, self.cmd_ns
-        self.cmd = cmd
-        self.cmd_ns = self.now_ns
-        arrived = self.arrival_clock_ns()
-        self.cmd_from_ns = (self.now_ns if arrived is None
-                            else max(self.now_ns, arrived))
+            return None
         self.cmd_count += 1
+        return self.cmd_hold.record(
+            cmd, self.now_ns,
+            self.arrival_clock_ns() if self.COMMAND_FROM_ARRIVAL else None)
 
     def _on_cmd(self, msg: Twist) -> None:
         self._accept(msg)
@@ -80,19 +79,13 @@ class LeaderCommandInput:
         self._accept(msg.twist)
 
     def active_cmd(self, at_ns: int) -> tuple[float, float]:
-        return self._held(self.cmd, self.cmd_ns, at_ns)
-
-    def command_before(self, at_ns: int) -> tuple[float, float]:
-        """The command the newest one replaced, as held at ``at_ns``."""
-        return self._held(self.cmd_before, self.cmd_before_ns, at_ns)
-
-    def _held(self, cmd, cmd_ns, at_ns: int) -> tuple[float, float]:
-        if cmd_ns is None or at_ns - cmd_ns > self.cmd_timeout * 1e9:
-            return 0.0, 0.0
-        return cmd
+        cmd = self.cmd_hold.applied(at_ns)
+        return (0.0, 0.0) if cmd is None else cmd
 
 
 class LeaderSim(LeaderCommandInput, SimNodeBase):
+
+    COMMAND_FROM_ARRIVAL = True
 
     def __init__(self, **kwargs):
         super().__init__("leader_sim", **kwargs)
@@ -114,19 +107,16 @@ class LeaderSim(LeaderCommandInput, SimNodeBase):
 
     def integrate(self, start_ns: int, duration_s: float) -> None:
         # A command executes from its arrival, not from the start of the
-        # sub-step it came in: free-running, the sub-step it arrived in is
-        # split there (in lockstep it arrives at the sub-step's start).
-        frm = self.cmd_from_ns
+        # sub-step it came in: free-running, the sub-step is split there
+        # (in lockstep a command arrives at the sub-step's start).
         end_ns = start_ns + int(round(duration_s * 1e9))
-        if frm is None or frm <= start_ns:
+        cuts = self.cmd_hold.changes(start_ns, end_ns)
+        if not cuts:
             self.model.advance(self.active_cmd(start_ns), duration_s, 1)
-        elif frm >= end_ns:
-            self.model.advance(self.command_before(start_ns), duration_s, 1)
-        else:
-            before = (frm - start_ns) * 1e-9
-            self.model.advance(self.command_before(start_ns), before, 1)
-            self.model.advance(self.active_cmd(start_ns),
-                               duration_s - before, 1)
+            return
+        edges = [start_ns, *cuts, end_ns]
+        for a, b in zip(edges[:-1], edges[1:]):
+            self.model.advance(self.active_cmd(a), (b - a) * 1e-9, 1)
 
     def publish_state(self, stamp_ns: int) -> None:
         # Serialized here (carry_follower.ros.cdr): building the message

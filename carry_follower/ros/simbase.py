@@ -28,6 +28,7 @@ The sub-step period comes from the same parameters the core simulator uses
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -47,6 +48,61 @@ CLOCK_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 #: In free-running mode a gap longer than this many sub-steps is integrated
 #: with that many sub-steps at most (e.g. after the process was paused).
 MAX_CATCHUP_SUBSTEPS = 100
+
+
+class CommandHold:
+    """A simulated robot's input driver: the newest command (a wheel torque,
+    a velocity), held for ``timeout_s`` from the time it applies from, then
+    none.
+
+    A command applies from the simulated time the plant had reached when it
+    arrived, as a plant integrating in step with its clock receives it,
+    unless the clock's time of arrival (``clock_ns``) is more than
+    ``grace_ns`` later: then from that arrival.  With a ``grace_ns`` of two
+    sub-steps that is a plant that was not running (its process paused,
+    e.g. SIGSTOP): a command that waited in its queue then applies from
+    its arrival, not from the start of the pause, so the catch-up
+    integrates the paused interval under what the driver held during it
+    (the command before the pause, until its timeout).  With ``grace_ns =
+    0`` every command applies from its arrival on the clock.
+    """
+
+    def __init__(self, timeout_s: float, grace_ns: int):
+        self.timeout_ns = int(round(timeout_s * 1e9))
+        self.grace_ns = int(grace_ns)
+        self._times: list[int] = []
+        self._commands: list = []
+
+    def record(self, u, sim_ns: int, clock_ns: int | None = None) -> int:
+        """Take command ``u``; returns the time it applies from."""
+        t = sim_ns
+        if clock_ns is not None and clock_ns - sim_ns > self.grace_ns:
+            t = clock_ns
+        if self._times and t < self._times[-1]:
+            t = self._times[-1]
+        self._times.append(t)
+        self._commands.append(u)
+        return t
+
+    def applied(self, at_ns: int):
+        """The command in force at ``at_ns`` (None: none, or timed out).
+        The plant asks in time order: commands superseded before ``at_ns``
+        are forgotten."""
+        i = bisect.bisect_right(self._times, at_ns) - 1
+        if i < 0:
+            return None
+        if i > 0:
+            del self._times[:i], self._commands[:i]
+        if at_ns - self._times[0] > self.timeout_ns:
+            return None
+        return self._commands[0]
+
+    def changes(self, start_ns: int, end_ns: int) -> list[int]:
+        """The times strictly between ``start_ns`` and ``end_ns`` from which
+        a newer command applies (where a sub-step is to be split)."""
+        lo = bisect.bisect_right(self._times, start_ns)
+        hi = bisect.bisect_left(self._times, end_ns)
+        return self._times[lo:hi]
 
 
 class SimNodeBase(Node):
