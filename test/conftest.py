@@ -73,11 +73,13 @@ def wait_for(cond, executor, timeout_s: float = 5.0) -> bool:
 
 
 def lockstep_run(ctx, cfg, scenario, duration=None, sim_params=None,
-                 odom_stamps=None, world="plant", inspect=None):
-    """The nodes in lockstep (:class:`LockstepRunner`) with a probe on the
-    controller's status and torques: ``(steps, D per step, torques per
-    step [left, right], inspect(runner) before shutdown or None)``.
-    ``odom_stamps``: a list the follower's odometry stamps go to."""
+                 odom_stamps=None, world="plant", faults=None, inspect=None):
+    """The nodes in lockstep (:class:`LockstepRunner`, with the fault relay
+    for ``faults``) with a probe on the controller's status and torques:
+    ``(steps, status fields per step as arrays, torques per step [left,
+    right], inspect(runner) before shutdown or None)``.  Without faults the
+    controller must have rejected nothing.  ``odom_stamps``: a list the
+    follower's odometry stamps go to."""
     import numpy as np
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
@@ -89,9 +91,9 @@ def lockstep_run(ctx, cfg, scenario, duration=None, sim_params=None,
     node_params = ({"leader_sim": sims, "follower_sim": sims}
                    if world == "plant" else {"carry_world": sims})
     runner = LockstepRunner(cfg, scenario, ctx, node_params=node_params,
-                            world=world)
+                            world=world, faults=faults)
     ctrl = runner.nodes.controller
-    dist, torque = [], []
+    rows, torque = [], []
     probe = Node("probe", context=ctx)
     if odom_stamps is not None:
         probe.create_subscription(
@@ -100,22 +102,24 @@ def lockstep_run(ctx, cfg, scenario, duration=None, sim_params=None,
                                          + m.header.stamp.nanosec), 1000)
     probe.create_subscription(
         Float64MultiArray, "follower_controller/status",
-        lambda m: dist.append(st.decode_many(m.layout.dim[0].label,
-                                             [m.data])["distance"][0]), 1000)
+        lambda m: rows.append(st.decode_many(m.layout.dim[0].label,
+                                             [m.data])), 1000)
     probe.create_subscription(
         Float64MultiArray, "follower/wheel_torques",
         lambda m: torque.append(list(m.data)), 1000)
     runner.executor.add_node(probe)
     try:
         n = runner.run(duration)
-        assert wait_for(lambda: len(dist) >= n + 1, runner.executor, 5.0)
-        assert ctrl.rejected == {}
+        assert wait_for(lambda: len(rows) >= n + 1, runner.executor, 5.0)
+        if faults is None:
+            assert ctrl.rejected == {}
         extra = inspect(runner) if inspect is not None else None
     finally:
         runner.executor.remove_node(probe)
         probe.destroy_node()
         runner.shutdown()
-    return n, np.array(dist[:n]), np.array(torque[:n]), extra
+    col = {k: np.array([r[k][0] for r in rows[:n]]) for k in rows[0]}
+    return n, col, np.array(torque[:n]), extra
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,6 @@ pytestmark = pytest.mark.ros
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from carry_follower.control import status as st  # noqa: E402
 from carry_follower.simulation.faults import FaultSpec, spec_from_mapping  # noqa: E402
@@ -24,11 +23,10 @@ from carry_follower.nodes.fault_relay import FaultRelayNode  # noqa: E402
 from carry_follower.params import load_config  # noqa: E402
 from carry_follower.ros.convert import (odometry_to_state,  # noqa: E402
                                         state_to_odometry)
-from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
 from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
 from carry_follower.simulation.sim import simulate  # noqa: E402
 
-from conftest import wait_for  # noqa: E402
+from conftest import lockstep_run, wait_for  # noqa: E402
 
 #: Every fault at once, torques included.
 EVERYTHING = {
@@ -46,29 +44,13 @@ EVERYTHING = {
 
 
 def _lockstep(ctx, cfg, scenario, duration, faults):
-    runner = LockstepRunner(cfg, scenario, ctx, faults=faults)
-    rows, torques = [], []
-    probe = Node("probe", context=ctx)
-    probe.create_subscription(
-        Float64MultiArray, "follower_controller/status",
-        lambda m: rows.append(st.decode_many(m.layout.dim[0].label,
-                                             [m.data])), 1000)
-    probe.create_subscription(
-        Float64MultiArray, "follower/wheel_torques",
-        lambda m: torques.append(list(m.data)), 1000)
-    runner.executor.add_node(probe)
-    try:
-        n = runner.run(duration)
-        assert wait_for(lambda: len(rows) >= n + 1, runner.executor, 5.0)
+    def counts(runner):
         relay = runner.relay
-        counts = relay.counts() if relay is not None else None
-        discarded = dict(runner.nodes.controller.rejected)
-    finally:
-        runner.executor.remove_node(probe)
-        probe.destroy_node()
-        runner.shutdown()
-    col = {k: np.array([r[k][0] for r in rows[:n]]) for k in rows[0]}
-    return n, col, np.array(torques[:n]), counts, discarded
+        return (relay.counts() if relay is not None else None,
+                dict(runner.nodes.controller.rejected))
+    n, col, torques, (relayed, discarded) = lockstep_run(
+        ctx, cfg, scenario, duration, faults=faults, inspect=counts)
+    return n, col, torques, relayed, discarded
 
 
 def test_lockstep_nodes_equal_core_simulator_under_faults(ros_context):

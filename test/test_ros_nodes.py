@@ -41,9 +41,9 @@ from conftest import lockstep_run, wait_for  # noqa: E402
 
 def _lockstep_distances(ctx, cfg, scenario, duration=None, sim_params=None,
                         odom_stamps=None):
-    n, d, u, _ = lockstep_run(ctx, cfg, scenario, duration, sim_params,
-                              odom_stamps)
-    return n, d, u
+    n, col, u, _ = lockstep_run(ctx, cfg, scenario, duration, sim_params,
+                                odom_stamps)
+    return n, col["distance"], u
 
 
 @pytest.mark.parametrize("substeps", [True, False],

@@ -113,11 +113,11 @@ def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
     def world_stats(runner):
         assert runner.nodes.leader is runner.nodes.follower
         return runner.nodes.leader.world.stats()
-    n, dist, torque, stats = lockstep_run(ros_context, cfg, sc,
-                                          world="mujoco", inspect=world_stats)
+    n, col, torque, stats = lockstep_run(ros_context, cfg, sc,
+                                         world="mujoco", inspect=world_stats)
     core = simulate(cfg, sc, world="mujoco")
     assert n == len(core.distance) == 800
-    assert np.array_equal(dist, np.array(core.distance))
+    assert np.array_equal(col["distance"], np.array(core.distance))
     assert np.array_equal(torque[:, ::-1], np.array(core.torque))
     s = core.summary()
     assert s["violations"] == 0 and s["load_dropped"] == 0
