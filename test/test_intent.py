@@ -173,3 +173,54 @@ def test_a_command_as_late_as_the_odometry_is_never_worse_than_none():
     assert with_["d_min"] > without["d_min"]
     assert with_["d_max"] < without["d_max"]
     assert with_["d_rms_error"] < without["d_rms_error"]
+
+
+# -- a command heard within a sample: the sample's step taken again -------------
+
+def test_a_step_taken_again_is_the_same_sample():
+    """``step(again=True)`` re-takes the last sample with newer inputs: it
+    starts from what the controller held before that step, so with the same
+    inputs it gives the same torque, and the samples after it are those of
+    a controller that took each sample once.  Taken twice as two samples
+    instead, the disturbance observer and the shifted plan see one more
+    sample and the next torque differs."""
+    cfg = Config().with_overrides(TIGHT)
+    s1 = ([1.0, 1.0, math.pi / 2], [0.5, 0.0], [1.0, 0.5, math.pi / 2],
+          [0.45, 0.02])
+    s2 = ([1.0, 1.005, math.pi / 2], [0.5, 0.0], [1.0, 0.504, math.pi / 2],
+          [0.47, 0.01])
+    once = FollowerController.from_config(cfg)
+    again = FollowerController.from_config(cfg)
+    twice = FollowerController.from_config(cfg)
+    r1 = once.step(*s1, leader_command=[0.5, 0.0])
+    for c in (again, twice):
+        c.step(*s1, leader_command=[-0.5, 0.0])    # the old news
+    ra = again.step(*s1, leader_command=[0.5, 0.0], again=True)
+    twice.step(*s1, leader_command=[0.5, 0.0])
+    np.testing.assert_allclose(ra.torque, r1.torque, atol=1e-4)
+    np.testing.assert_allclose(again.disturbance, once.disturbance,
+                               atol=1e-9)
+    assert again.intent_used == once.intent_used == 1
+    n1 = once.step(*s2, leader_command=[0.5, 0.0])
+    na = again.step(*s2, leader_command=[0.5, 0.0])
+    nt = twice.step(*s2, leader_command=[0.5, 0.0])
+    np.testing.assert_allclose(na.torque, n1.torque, atol=1e-4)
+    np.testing.assert_allclose(again.disturbance, once.disturbance,
+                               atol=1e-6)
+    assert np.abs(twice.disturbance - once.disturbance).max() > 1e-3
+    assert np.abs(nt.torque - n1.torque).max() > 1e-3
+    # after a brake there is no sample to take again: a plain step
+    b = FollowerController.from_config(cfg)
+    b.brake(np.array([0.45, 0.02]))
+    rb = b.step(*s1, leader_command=[0.5, 0.0], again=True)
+    np.testing.assert_allclose(rb.torque, r1.torque, atol=1e-4)
+
+
+def test_command_changed_compares_v_and_omega_at_the_arm():
+    from carry_follower.control.inputs import command_changed
+    assert command_changed(None, (0.0, 0.0), 0.5, 0.05)
+    assert not command_changed((0.5, 0.0), (0.5, 0.0), 0.5, 0.05)
+    assert not command_changed((0.5, 0.0), (0.54, 0.09), 0.5, 0.05)
+    assert command_changed((0.5, 0.0), (0.56, 0.0), 0.5, 0.05)
+    assert command_changed((0.5, 0.0), (0.5, 0.11), 0.5, 0.05)
+    assert command_changed((0.5, 0.0), (-0.5, 0.0), 0.5, 0.05)

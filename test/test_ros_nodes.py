@@ -589,6 +589,62 @@ def test_phase_locked_trigger_steps_on_both_states_of_a_period(ros_context):
         h.close()
 
 
+def test_a_changed_command_is_used_when_heard(ros_context):
+    """Phase-locked on states, a command that changes what the last step
+    predicted is used at once: within the period the step is taken again
+    (the sample count stays, the torque answers the command), the same
+    command again changes nothing, and heard more than a period after the
+    last step (its states late) it is the next step."""
+    h = Harness(ros_context, realtime_trigger="states",
+                **{"controller.leader_intent": True})
+    pub = h.io.create_publisher(Twist, "leader/cmd_vel", 10)
+    ms = 1_000_000
+    pose_l, pose_f = [1.0, 1.0, math.pi / 2], [1.0, 0.5, math.pi / 2]
+
+    def pair(now):
+        h.clock(now)
+        h.odom("leader", now, pose_l, [0.0, 0.0])
+        h.odom("follower", now, pose_f, [0.0, 0.0])
+        assert wait_for(lambda: h.ctrl.last_step_ns == now, h.ex)
+        assert wait_for(lambda: len(h.status) == h.ctrl.status_sent
+                        and len(h.torques) == len(h.status), h.ex)
+
+    def command(now, v):
+        h.clock(now)
+        n = h.ctrl.intent_received
+        cmd = Twist()
+        cmd.linear.x = v
+        pub.publish(cmd)
+        assert wait_for(lambda: h.ctrl.intent_received == n + 1, h.ex)
+        for _ in range(3):
+            h.ex.spin_once(timeout_sec=0.005)
+
+    try:
+        t = h.t_ns
+        for k in range(3):
+            pair(t + k * 50 * ms)
+        steps, n_status = h.ctrl.steps, len(h.status)
+        held = h.torques[-1]
+        command(t + 110 * ms, -0.5)          # the leader comes back
+        assert wait_for(lambda: len(h.status) == n_status + 1, h.ex)
+        rec = h.status[-1]
+        assert int(round(rec["stamp_s"][0] * 1e9)) == t + 110 * ms
+        assert rec["intent_steps"][0] == 1 and h.ctrl.steps == steps
+        assert wait_for(lambda: len(h.torques) == n_status + 1, h.ex)
+        assert max(h.torques[-1]) < min(held) - 0.05    # backing off
+        command(t + 120 * ms, -0.5)          # nothing new
+        assert len(h.status) == n_status + 1
+        pair(t + 150 * ms)                   # the next period's states
+        assert h.ctrl.steps == steps + 1
+        assert h.status[-1]["intent_steps"][0] == 1
+        command(t + 210 * ms, 0.0)           # a period on, no states yet
+        assert h.ctrl.steps == steps + 2 and h.ctrl.intent_steps == 2
+        assert int(round(h.status[-1]["stamp_s"][0] * 1e9)) == t + 210 * ms
+        assert _all_finite(h.torques)
+    finally:
+        h.close()
+
+
 def test_the_leaders_command_is_heard_as_intent(ros_context):
     """controller.leader_intent: the node predicts the leader toward the
     command on intent_topic while it is fresh; an old command is not used

@@ -23,8 +23,10 @@ from ..control.status import SOURCES, decode_many
 LATENCY_FIELDS = ("readiness", "state_age_leader_s", "state_age_follower_s",
                   "cycle_latency_s", "late_cycles", "skipped_cycles")
 #: Status counters of the leader's command as intent (running totals):
-#: steps that used a command, steps that found none fresh.
+#: steps that used a command, steps that found none fresh, and (free
+#: running) steps taken when a changed command was heard.
 INTENT_FIELDS = ("intent_used", "intent_stale")
+INTENT_STEPS = "intent_steps"
 
 
 class RunData:
@@ -141,7 +143,7 @@ class RunData:
             out["source"] = np.array([SOURCES[int(s)] for s in
                                       cols["source"]])
             out["level"] = cols["level"]
-            for k in LATENCY_FIELDS + INTENT_FIELDS:
+            for k in LATENCY_FIELDS + INTENT_FIELDS + (INTENT_STEPS,):
                 if k in cols:
                     out[k] = cols[k]
             out["band_d_min"] = cols["d_min"]
@@ -196,6 +198,8 @@ class RunData:
                 # simulator's key for the steps that found none fresh)
                 out["intent_used"] = used
                 out["intent_fallbacks"] = stale
+                if INTENT_STEPS in a and len(a[INTENT_STEPS]):
+                    out["intent_steps"] = int(np.max(a[INTENT_STEPS]))
         out.update(self.world_summary(a, float(d_min), float(d_max)))
         return out
 

@@ -269,6 +269,8 @@ class FollowerController:
         self._zref = np.empty((h, 2))   # the reference over the horizon
         self._last_leader_twist: np.ndarray | None = None
         self._last_applied: tuple | None = None  # (z, u) of the last step
+        #: what :meth:`step` held before the last step (``again``)
+        self._before: tuple | None = None
         #: Tightening of the band on both sides [m] (from the configured
         #: input noise and delay); 0 leaves the band as configured.
         self.band_margin = 0.0
@@ -302,6 +304,7 @@ class FollowerController:
         """The defined braking torque for the measured follower twist."""
         self._plan = None
         self._last_applied = None
+        self._before = None
         self.qp.reset_warm_start()
         return deadbeat_brake(self.ad, self.bd,
                               _as_vec("follower_twist", follower_twist, 2),
@@ -356,11 +359,25 @@ class FollowerController:
         return cmd
 
     def step(self, leader_pose, leader_twist, follower_pose,
-             follower_twist, leader_command=None) -> StepResult:
+             follower_twist, leader_command=None,
+             again: bool = False) -> StepResult:
         """One sample: poses ``[x, y, theta]``, twists ``[v, omega]``;
         ``leader_command``: the leader's commanded twist, fresh (the
-        caller judges its age), used with ``controller.leader_intent``."""
+        caller judges its age), used with ``controller.leader_intent``.
+        ``again``: this sample's step taken anew with newer inputs (news
+        heard within the sample): it starts from what the controller held
+        before the last step (plan, disturbance estimate, the leader's
+        last twist), so a sample stays one step; after a brake it is a
+        step like any other."""
         t0 = time.perf_counter()
+        if again and self._before is not None:
+            (self._plan, self._last_applied, self.disturbance,
+             self._last_leader_twist, self.intent_used,
+             self.intent_rejected) = self._before
+        else:
+            self._before = (self._plan, self._last_applied,
+                            self.disturbance, self._last_leader_twist,
+                            self.intent_used, self.intent_rejected)
         lp, lt, fp, ft = _as_state((leader_pose, leader_twist,
                                     follower_pose, follower_twist))
         c, r = self.ctrl, self.robot

@@ -82,6 +82,16 @@ def _keep_from(history: list, t_ns: int) -> None:
             del history[:i]
 
 
+def command_changed(old, new, arm_m: float, threshold: float) -> bool:
+    """Whether the leader's command ``new`` ``[v, omega]`` tells more than
+    ``old`` did (None: no command): ``v`` or ``omega * arm_m`` (a speed at
+    the carrying distance) differs by more than ``threshold`` [m/s]."""
+    if old is None:
+        return True
+    return (abs(float(new[0]) - float(old[0])) > threshold
+            or abs(float(new[1]) - float(old[1])) * arm_m > threshold)
+
+
 @dataclass
 class Estimate:
     stamp_ns: int
@@ -312,7 +322,8 @@ class InputConditioner:
                stale_timeout_s: float = STALE_TIMEOUT_S,
                fresh: tuple[bool, bool] | None = None,
                leader_command=None,
-               intent_timeout_s: float = INTENT_TIMEOUT_S) -> Decision:
+               intent_timeout_s: float = INTENT_TIMEOUT_S,
+               again: bool = False) -> Decision:
         """The control step at ``t_ns``: the conditioned states through
         ``ctrl`` (a :class:`~carry_follower.control.controller.FollowerController`),
         or the defined brake when a state is stale or missing (stale
@@ -323,7 +334,9 @@ class InputConditioner:
         leader's commanded twist, fresh (intent), or None; without it, with
         ``controller.leader_intent`` on, the newest command heard
         (:meth:`command`) if fresh, else none (counted in
-        ``intent_fallbacks``)."""
+        ``intent_fallbacks``).  ``again``: the last control instant's step
+        taken anew at ``t_ns`` with newer inputs (the controller's
+        ``step(again=True)``)."""
         limit_ns = stale_timeout_s * 1e9
         ages = (self.age_s("leader", t_ns), self.age_s("follower", t_ns))
         if fresh is None:
@@ -356,7 +369,7 @@ class InputConditioner:
                 else:
                     leader_command = fc[1]
             res = ctrl.step(lead[0], lead[1], foll[0], foll[1],
-                            leader_command)
+                            leader_command, again=again)
             dec = Decision(res.torque, res.source, res, lead, foll, margin,
                            ages)
         self.applied(t_ns, dec.torque)

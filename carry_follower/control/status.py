@@ -30,8 +30,9 @@ STATUS_FIELDS = (
     # lifecycle_msgs/State primary id: 1 unconfigured, 2 inactive,
     # 3 active, 4 finalized
     "lifecycle_state",
-    # the leader's command as intent: steps that used it, commands too old
-    "intent_used", "intent_stale",
+    # the leader's command as intent: steps that used it, commands too
+    # old, steps taken when a changed command was heard
+    "intent_used", "intent_stale", "intent_steps",
 )
 STATUS_LABEL = ",".join(STATUS_FIELDS)
 

@@ -95,7 +95,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..control import status as st
 from ..control.controller import FollowerController
-from ..control.inputs import InputConditioner
+from ..control.inputs import InputConditioner, command_changed
 from ..io.markers import MarkerThrottle, step_markers
 from ..params import (ControllerParams, InputParams, LeaderParams,
                       ParameterError, RobotParams, SimParams, check_band)
@@ -203,6 +203,13 @@ class FollowerControllerNode(LifecycleNode):
             "a plain Twist carries no stamp: taken as sent this long "
             "before it arrived (the command link's latency) [s]", lo=0.0,
             hi=1.0)
+        self.intent_step_change = declare_plain(
+            self, "intent_step_change", 0.05,
+            "free-running on states: a command whose v, or omega times "
+            "D^d, differs from the one the last step used by more than "
+            "this steps the controller when it is heard, not at the next "
+            "states (up to a period later; counted in intent_steps) "
+            "[m/s]; 0: off", lo=0.0)
         self.autostart = declare_plain(
             self, "autostart", True,
             "configure and activate at start-up (false: wait for the "
@@ -281,6 +288,10 @@ class FollowerControllerNode(LifecycleNode):
         self.intent_received = 0
         self.intent_heard = 0       # received, rejected ones included
         self.intent_stale = 0
+        #: steps taken on a changed command (intent_step_change)
+        self.intent_steps = 0
+        #: the command the last step predicted the leader with, or None
+        self._cmd_stepped = None
         self._intent_fallback_logged = False
 
     # -- lifecycle ------------------------------------------------------------
@@ -551,8 +562,36 @@ class FollowerControllerNode(LifecycleNode):
             sent = now - int(round(self.intent_latency * 1e9))
         sent = min(sent, now)
         self.intent_received += 1
-        if self.inputs is not None:
-            self.inputs.command(sent, np.array([v, w]))
+        if self.inputs is not None and \
+                self.inputs.command(sent, np.array([v, w])):
+            self._maybe_intent_step(now, (v, w))
+
+    def _maybe_intent_step(self, now_ns: int, cmd) -> None:
+        """Free-running on states, a command that changes what the last
+        step predicted the leader doing (``intent_step_change``) is used
+        now: heard between two states it would wait for the next one, up
+        to a period, and a command as late as the odometry would lose that
+        much of its lead.  Within a period of the last step, that step is
+        taken again (the sample stays one step of the controller's, the
+        states' grid is kept); later, the next step comes now."""
+        if (self.lockstep or self.realtime_trigger != "states"
+                or self.intent_step_change <= 0.0
+                or self.lifecycle_state != ACTIVE or self._timer is None
+                or self._timer.is_canceled()
+                or self.phase_lock.last_step_ns is None):
+            return
+        lead, foll = self.states["leader"], self.states["follower"]
+        if lead is None or foll is None or not command_changed(
+                self._cmd_stepped, cmd, self.core.ctrl.d_des,
+                self.intent_step_change):
+            return
+        again = now_ns - self.phase_lock.last_step_ns < self.ts_ns
+        if not again:
+            self.phase_lock.stepped(now_ns, lead[0], foll[0])
+        self._due_ns = now_ns
+        self.intent_steps += 1
+        self.control_step(now_ns, again=again)
+        self._timer.reset()
 
     def _note_intent(self, now_ns: int) -> None:
         """Count the steps that found no fresh command (intent on), and
@@ -655,9 +694,11 @@ class FollowerControllerNode(LifecycleNode):
         # it says nothing about now.
         return self.lockstep or s[0] - now_ns <= self.future_tolerance * 1e9
 
-    def control_step(self, now_ns: int) -> None:
+    def control_step(self, now_ns: int, again: bool = False) -> None:
+        """The step at ``now_ns``; ``again``: the last step taken anew with
+        newer inputs (:meth:`_maybe_intent_step`)."""
         self.last_step_ns = now_ns
-        self.steps += 1
+        self.steps += not again
         c = self.core.ctrl
         rec = {"stamp_s": now_ns * 1e-9, "d_min": c.d_min, "d_des": c.d_des,
                "d_max": c.d_max, "lifecycle_state": self.lifecycle_state}
@@ -674,8 +715,11 @@ class FollowerControllerNode(LifecycleNode):
             # (the same code as the core simulator's).
             dec = self.inputs.decide(self.core, now_ns, self.stale_timeout,
                                      fresh=(lead_ok, foll_ok),
-                                     intent_timeout_s=self.intent_timeout)
+                                     intent_timeout_s=self.intent_timeout,
+                                     again=again)
             self._note_intent(now_ns)
+            fc = self.inputs.fresh_command(now_ns, self.intent_timeout)
+            self._cmd_stepped = None if fc is None else fc[1]
         except ValueError as exc:
             # Inputs passed the checks yet the core refused them (e.g.
             # QP data it cannot represent): brake, count, carry on.
@@ -685,7 +729,8 @@ class FollowerControllerNode(LifecycleNode):
         rec.update(band_margin=dec.margin if dec is not None else 0.0,
                    discarded_states=self._discarded_total(),
                    intent_used=self.core.intent_used,
-                   intent_stale=self.intent_stale)
+                   intent_stale=self.intent_stale,
+                   intent_steps=self.intent_steps)
         if not foll_ok:
             torque = dec.torque
             source, level = "stale_zero", lost
