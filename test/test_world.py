@@ -125,6 +125,54 @@ def test_lockstep_world_node_equals_the_core_and_holds_the_band(ros_context):
     assert stats["load_dropped"] == 0 and stats["load_force_max"] == 0.0
 
 
+def test_world_node_executes_a_command_from_its_arrival(ros_context):
+    """Free-running, ``carry_world``'s leader takes a command from its
+    arrival, as ``leader_sim`` does: a command 2 ms into a 5 ms sub-step
+    splits it there (the same physics as two advances of 2 and 3 ms), not
+    the whole sub-step under it.  In lockstep it arrives at the sub-step's
+    start: one advance."""
+    from geometry_msgs.msg import Twist
+    from rclpy.parameter import Parameter
+    from carry_follower.nodes.carry_world import CarryWorldNode
+    ms = 1_000_000
+
+    def node():
+        n = CarryWorldNode(context=ros_context, parameter_overrides=[
+            Parameter("lockstep", value=True)])
+        n.last_ns = 100 * ms
+        return n
+
+    sim, split, whole = node(), node(), node()
+    try:
+        tw = Twist()
+        tw.linear.x = 0.5
+        for n in (sim, split, whole):
+            assert n._accept(tw) == 100 * ms    # lockstep: from the state
+        sim.integrate(100 * ms, 0.005)
+        for n in (split, whole):
+            n.world.advance((0.5, 0.0), None, 0.005)
+        assert sim.world.pose("leader") == pytest.approx(
+            split.world.pose("leader"), abs=0.0)
+        sim.lockstep = False
+        sim.arrival_clock_ns = lambda: 107 * ms
+        sim.last_ns = 105 * ms
+        tw.linear.x = -0.5
+        assert sim._accept(tw) == 107 * ms
+        sim.integrate(105 * ms, 0.005)
+        split.world.advance((0.5, 0.0), None, 0.002)
+        split.world.advance((-0.5, 0.0), None, 0.003)
+        whole.world.advance((-0.5, 0.0), None, 0.005)
+        got = np.asarray(sim.world.pose("leader"))
+        np.testing.assert_array_equal(got, split.world.pose("leader"))
+        np.testing.assert_array_equal(sim.world.twist("leader"),
+                                      split.world.twist("leader"))
+        assert np.abs(got - np.asarray(whole.world.pose("leader"))).max() \
+            > 1e-7
+    finally:
+        for n in (sim, split, whole):
+            n.destroy_node()
+
+
 @pytest.mark.ros
 @pytest.mark.parametrize("guard", [False, True], ids=["no_guard", "guard"])
 def test_deactivated_follower_drops_the_load_into_the_bag(tmp_path, guard,

@@ -154,8 +154,8 @@ class CarryWorldNode(LeaderCommandInput, SimNodeBase):
     def integrate(self, start_ns: int, duration_s: float) -> None:
         w = self.world
         drops, t0 = w.drops, w.t
-        w.advance(self.active_cmd(start_ns), self.applied_torque(start_ns),
-                  duration_s)
+        for at_ns, seconds, cmd in self.command_spans(start_ns, duration_s):
+            w.advance(cmd, self.applied_torque(at_ns), seconds)
         for t in w.drop_times[drops:]:
             stamp = start_ns + int(round((t - t0) * 1e9))
             self._drop_stamps.append(stamp)

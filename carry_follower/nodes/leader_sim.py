@@ -33,12 +33,6 @@ class LeaderCommandInput:
     diff_drive_controller's ``cmd_vel_timeout``), in a
     :class:`~carry_follower.ros.simbase.CommandHold`."""
 
-    #: Free-running, a command applies from its arrival on the clock (the
-    #: node splits the sub-step it came in there); False: from the state
-    #: the node had reached (its sub-step's start).  In lockstep both are
-    #: the state's time.
-    COMMAND_FROM_ARRIVAL = False
-
     def _subscribe_command(self, rejected: dict[str, int]) -> None:
         """Subscribe (after ``stamped`` and ``cmd_timeout`` are declared);
         rejected commands are counted by reason in ``rejected``."""
@@ -62,9 +56,10 @@ class LeaderCommandInput:
             self.throttled.warning("cmd_rejected", f"cmd_vel rejected: {exc}")
             return None
         self.cmd_count += 1
-        return self.cmd_hold.record(
-            cmd, self.now_ns,
-            self.arrival_clock_ns() if self.COMMAND_FROM_ARRIVAL else None)
+        # free-running, from its arrival on the clock (the sub-step it came
+        # in is split there, :meth:`command_spans`); in lockstep from the
+        # state's time
+        return self.cmd_hold.record(cmd, self.now_ns, self.arrival_clock_ns())
 
     def _on_cmd(self, msg: Twist) -> None:
         self._accept(msg)
@@ -82,10 +77,22 @@ class LeaderCommandInput:
         cmd = self.cmd_hold.applied(at_ns)
         return (0.0, 0.0) if cmd is None else cmd
 
+    def command_spans(self, start_ns: int, duration_s: float) -> list:
+        """The sub-step from ``start_ns`` as ``(from_ns, seconds, command)``
+        parts: split where a newer command applies from, so a command
+        executes from its arrival, not from the start of the sub-step it
+        came in (free-running; in lockstep a command arrives at the
+        sub-step's start, one part)."""
+        end_ns = start_ns + int(round(duration_s * 1e9))
+        cuts = self.cmd_hold.changes(start_ns, end_ns)
+        if not cuts:
+            return [(start_ns, duration_s, self.active_cmd(start_ns))]
+        edges = [start_ns, *cuts, end_ns]
+        return [(a, (b - a) * 1e-9, self.active_cmd(a))
+                for a, b in zip(edges[:-1], edges[1:])]
+
 
 class LeaderSim(LeaderCommandInput, SimNodeBase):
-
-    COMMAND_FROM_ARRIVAL = True
 
     def __init__(self, **kwargs):
         super().__init__("leader_sim", **kwargs)
@@ -106,17 +113,8 @@ class LeaderSim(LeaderCommandInput, SimNodeBase):
         self._subscribe_command(self.rejected)
 
     def integrate(self, start_ns: int, duration_s: float) -> None:
-        # A command executes from its arrival, not from the start of the
-        # sub-step it came in: free-running, the sub-step is split there
-        # (in lockstep a command arrives at the sub-step's start).
-        end_ns = start_ns + int(round(duration_s * 1e9))
-        cuts = self.cmd_hold.changes(start_ns, end_ns)
-        if not cuts:
-            self.model.advance(self.active_cmd(start_ns), duration_s, 1)
-            return
-        edges = [start_ns, *cuts, end_ns]
-        for a, b in zip(edges[:-1], edges[1:]):
-            self.model.advance(self.active_cmd(a), (b - a) * 1e-9, 1)
+        for _, seconds, cmd in self.command_spans(start_ns, duration_s):
+            self.model.advance(cmd, seconds, 1)
 
     def publish_state(self, stamp_ns: int) -> None:
         # Serialized here (carry_follower.ros.cdr): building the message
