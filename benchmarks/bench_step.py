@@ -39,8 +39,8 @@ import osqp
 import scipy
 
 from carry_follower.control.controller import FollowerController
-from carry_follower.params import (ControllerParams, load_config,
-                                   paper_faithful_overrides)
+from carry_follower.params import (ControllerParams, ParameterError,
+                                   load_config, paper_faithful_overrides)
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
 
@@ -246,26 +246,43 @@ def main(argv=None) -> int:
         for h in args.horizons:
             # the states come from one closed-loop run with the fastest
             # variant (the others give the same torques to 1e-6)
-            s0, f0 = ("daqp", "condensed") if h <= 20 else ("osqp",
-                                                            "sparse")
-            states = collect_states(config_for(mode, h, s0, f0, args.band),
-                                    args.scenario, duration_for(h))
+            firsts = ([("daqp", "condensed")] if h <= 20 else
+                      [("osqp", "sparse"), ("daqp", "condensed")])
+            for s0, f0 in firsts:   # the first this problem can be
+                try:
+                    states = collect_states(
+                        config_for(mode, h, s0, f0, args.band),
+                        args.scenario, duration_for(h))
+                    break
+                except ParameterError:
+                    continue
             cfgs = {v: config_for(mode, h, *v, args.band) for v in var}
+            here = []
+            for v in var:
+                try:
+                    FollowerController.from_config(cfgs[v])
+                except ParameterError as exc:
+                    # e.g. the default's band every 20 ms needs the
+                    # condensed form: that variant is not this problem
+                    print(f"{mode:10s} {h:3d} {v[0]:6s} {v[1]:9s} "
+                          f"not run: {exc}")
+                    continue
+                here.append(v)
             out = {v: {"step": [], "solve": [], "iter": [], "cpu": []}
-                   for v in var}
-            fails = {v: 0 for v in var}
-            for v in var:  # warm-up: caches, allocator
+                   for v in here}
+            fails = {v: 0 for v in here}
+            for v in here:  # warm-up: caches, allocator
                 one_pass(cfgs[v], states[:40])
             gc_was = gc.isenabled()
             gc.disable()
             try:
                 for _ in range(passes_for(h, args.passes)):
-                    for v in var:
+                    for v in here:
                         fails[v] += one_pass(cfgs[v], states, out[v])
             finally:
                 if gc_was:
                     gc.enable()
-            for v in var:
+            for v in here:
                 o = out[v]
                 st = np.asarray(o["step"], float) / 1e3
                 so = np.asarray(o["solve"], float) / 1e3
