@@ -233,13 +233,15 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
     a = json.loads(out.read_text())
     run = json.loads((lockstep_bag / "run.json").read_text())
     for k in METRIC_KEYS + TIMING_KEYS + ("band", "d_des", "intent_used",
-                                          "intent_fallbacks"):
+                                          "intent_fallbacks", "intent_steps"):
         assert a[k] == run[k], k
     # The leader's command as intent on every step but the first: at t = 0
     # the carry guard (on by default) has released no command yet, and the
-    # core simulator with the guard counts that one fallback too.
-    assert (run["intent_used"], run["intent_fallbacks"]) == (
-        run["steps"] - 1, 1)
+    # core simulator with the guard counts that one fallback too.  In
+    # lockstep a command reaches the step it belongs to: no step is taken
+    # on a changed command (intent_step_change is for free-running).
+    assert (run["intent_used"], run["intent_fallbacks"],
+            run["intent_steps"]) == (run["steps"] - 1, 1, 0)
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     assert "bag_distance.png" in pngs and "bag_path.png" in pngs
 
