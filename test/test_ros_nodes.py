@@ -113,7 +113,7 @@ def test_lockstep_hooks_every_subscription_also_ones_made_later(ros_context):
     """The runner awaits a stage by wrapping the composed nodes' callbacks
     (each checks the awaited condition after it has run); a subscription
     created after the runner was built (a lifecycle transition, a
-    recorder's re-subscription) is wrapped at the next stage, and every
+    recorder's re-subscription) is wrapped as it is created, and every
     wrapped callback still gets its messages."""
     cfg = load_config()
     runner = LockstepRunner(cfg, load_scenario("straight"), ros_context)
@@ -125,10 +125,9 @@ def test_lockstep_hooks_every_subscription_also_ones_made_later(ros_context):
         late = ctrl.create_subscription(Float64MultiArray,
                                         "follower/wheel_torques",
                                         got.append, 100)
-        assert not getattr(late.callback, "_lockstep_hooked", False)
+        assert getattr(late.callback, "_lockstep_hooked", False)
         for _ in range(4):
             runner.step()
-        assert getattr(late.callback, "_lockstep_hooked", False)
         assert runner.tick == 4 and ctrl.steps == 4
         assert len(got) >= 3 and all(len(m.data) == 2 for m in got)
     finally:

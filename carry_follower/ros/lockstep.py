@@ -275,16 +275,28 @@ class LockstepRunner:
 
     def _hook_callbacks(self, node: Node) -> None:
         """Wrap the node's (message-only) subscription callbacks so that
-        each checks the awaited stage's condition after it has run.
-        Idempotent; :meth:`_wait` calls it again for subscriptions created
-        since (a lifecycle transition, a recorder's re-subscription)."""
-        from rclpy.subscription import Subscription
+        each checks the awaited stage's condition after it has run, and
+        those of the subscriptions it creates from now on (a lifecycle
+        transition, a recorder's re-subscription) as they are created.
+        Idempotent."""
         for sub in node.subscriptions:
-            if (getattr(sub.callback, "_lockstep_hooked", False)
-                    or sub._callback_type
-                    != Subscription.CallbackType.MessageOnly):
-                continue
+            self._hook(sub)
+        if getattr(node, "_lockstep_hooks", False):
+            return
+        create = node.create_subscription
+
+        def create_subscription(*args, **kwargs):
+            return self._hook(create(*args, **kwargs))
+        node.create_subscription = create_subscription
+        node._lockstep_hooks = True
+
+    def _hook(self, sub):
+        from rclpy.subscription import Subscription
+        if not (getattr(sub.callback, "_lockstep_hooked", False)
+                or sub._callback_type
+                != Subscription.CallbackType.MessageOnly):
             sub.callback = self._hooked(sub.callback)
+        return sub
 
     def _hooked(self, callback):
         def run(msg):
@@ -311,8 +323,6 @@ class LockstepRunner:
         function returning the name of the part still missing)."""
         if cond():
             return
-        for node in self.nodes.all():
-            self._hook_callbacks(node)
         future = Future()
         self._pending = (cond, future)
         deadline = time.monotonic() + STAGE_TIMEOUT_S
