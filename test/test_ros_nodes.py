@@ -147,6 +147,7 @@ def test_lockstep_hooks_every_subscription_also_ones_made_later(ros_context):
     ({"controller.constraint_mode": "magic"}, "controller.constraint_mode"),
     ({"controller.d_min": 1}, "controller.d_min"),  # wrong type: integer
     ({"wheel_joints": ["a", "b", "c"]}, "wheel_joints"),
+    ({"intent_step_change": -0.05}, "intent_step_change"),
 ])
 def test_bad_parameters_fail_at_start_up(ros_context, overrides, needle):
     params = [Parameter(k, value=v) for k, v in overrides.items()]
