@@ -519,3 +519,58 @@ def test_stop_all_names_the_nodes_that_outlive_their_signal(tmp_path, capfd):
     assert "warning: stubborn still running 2 s after SIGINT: sending " \
            "SIGTERM" in err
     assert "polite" not in err and "SIGKILL" not in err
+
+
+def test_stop_all_asks_a_hung_node_for_its_stacks(tmp_path, capfd):
+    """A node still running after its SIGINT (its main thread held, here
+    in a C call that blocks SIGINT's Python handler) is asked for its
+    threads' stacks before the SIGTERM, and they are in its log; a child
+    that is no node of the package is not asked (SIGUSR1 would kill it)."""
+    from carry_follower.ros.processes import stop_all
+    ready = tmp_path / "stuck.ready"
+    code = ("import faulthandler, pathlib, signal, sys, threading\n"
+            "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+            "faulthandler.register(signal.SIGUSR1, all_threads=True, "
+            "chain=False)\n"
+            f"pathlib.Path({str(ready)!r}).touch()\n"
+            "def held_here():\n"
+            "    threading.Event().wait(60)\n"
+            "held_here()\n")
+    stuck = _Child("stuck", code, tmp_path)
+    stuck.dumps_stacks = True
+    deadline = time.monotonic() + 60
+    while not ready.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    stop_all([stuck], timeout=1.0)
+    err = capfd.readouterr().err
+    assert stuck.proc.returncode == -signal.SIGTERM
+    assert ("stuck still running 1 s after SIGINT: sending SIGTERM "
+            "(threads' stacks written to the log of stuck)") in err
+    log = (tmp_path / "stuck.log").read_text()
+    assert "most recent call first" in log and "held_here" in log
+
+
+def test_a_node_writes_its_stacks_on_request_and_runs_on(tmp_path, ws_env):
+    """SIGUSR1 to a node executable: every thread's stack in its log, the
+    node still running, and its SIGINT then stops it cleanly (exit 0)."""
+    from carry_follower.ros.processes import NodeProcess, stop_all
+    from carry_follower.ros.spin import DUMP_SIGNAL
+    p = NodeProcess("leader_sim", "leader_sim", [], ws_env, tmp_path)
+    try:
+        deadline = time.monotonic() + 30
+        while "state timer" not in p.tail() and p.alive \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)   # built and spinning: its timer is aligned
+        assert p.alive, p.tail()
+        p.proc.send_signal(DUMP_SIGNAL)
+        deadline = time.monotonic() + 10
+        while "most recent call first" not in p.tail(400) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "most recent call first" in p.tail(400)
+        assert "_spin" in p.tail(400)        # the main thread, spinning
+        time.sleep(0.3)
+        assert p.alive
+    finally:
+        stop_all([p])
+    assert p.returncode == 0, p.tail()

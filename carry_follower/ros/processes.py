@@ -146,6 +146,10 @@ def resolve_executable(executable: str, env: dict,
 class NodeProcess:
     """One node in its own process, output to a log file."""
 
+    #: the package's node executables write their threads' stacks to their
+    #: log on ``spin.DUMP_SIGNAL`` (:func:`stop_all` asks before SIGTERM)
+    dumps_stacks = True
+
     def __init__(self, name: str, executable: str, ros_args: list[str],
                  env: dict, log_dir: Path, wrapper: tuple[str, ...] = (),
                  nice: int = 0):
@@ -179,7 +183,7 @@ class NodeProcess:
     def returncode(self):
         return self.proc.poll()
 
-    def tail(self, lines: int = 20) -> str:
+    def tail(self, lines: int = 60) -> str:
         if not self._log.closed:
             self._log.flush()
         try:
@@ -196,11 +200,18 @@ class NodeProcess:
         return self.proc.poll()
 
 
+#: How long a node is given to write its stacks before the SIGTERM [s].
+DUMP_WAIT_S = 0.3
+
+
 def stop_all(procs, timeout: float = 5.0) -> None:
     """Stop them together: SIGINT to each (in reverse start order), then
     wait for all; SIGTERM, then SIGKILL, to those still running after
     ``timeout``.  (One after the other, each node's clean shutdown, some
-    0.3 s, added up: 1.8 s for a realtime run's five nodes.)"""
+    0.3 s, added up: 1.8 s for a realtime run's five nodes.)  Before the
+    SIGTERM, a node still running is asked for its threads' stacks
+    (``dumps_stacks``: ``spin.DUMP_SIGNAL``), which go to its log."""
+    from .spin import DUMP_SIGNAL
     procs = list(reversed(list(procs)))
     previous = None
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
@@ -210,9 +221,23 @@ def stop_all(procs, timeout: float = 5.0) -> None:
         if previous is not None:
             # A node that outlives its clean shutdown is a fault to see,
             # not to hide behind the harder signal.
+            dumped = []
+            if sig == signal.SIGTERM:
+                for p in running:
+                    if getattr(p, "dumps_stacks", False):
+                        try:
+                            p.proc.send_signal(DUMP_SIGNAL)
+                            dumped.append(p.name)
+                        except ProcessLookupError:
+                            pass
+                if dumped:
+                    time.sleep(DUMP_WAIT_S)
             print(f"warning: {', '.join(p.name for p in running)} still "
                   f"running {timeout:g} s after {previous.name}: sending "
-                  f"{sig.name}", file=sys.stderr)
+                  f"{sig.name}"
+                  + (f" (threads' stacks written to the log of "
+                     f"{', '.join(dumped)})" if dumped else ""),
+                  file=sys.stderr)
         previous = sig
         for p in running:
             try:

@@ -22,10 +22,16 @@ exception raised inside an ``EventsExecutor`` callback would leave it
 mid-event); one that comes while the node is built stops it once built.
 A node that declared ``realtime_priority`` gets its process's threads on
 SCHED_FIFO once built (:mod:`carry_follower.ros.realtime`).
+SIGUSR1 writes every thread's Python stack to stderr and changes nothing
+else (``faulthandler``, in C: it answers even while the main thread is
+held in a C call, where a Python signal handler never runs):
+``stop_all`` asks a node for it before the SIGTERM it sends to one still
+running after its SIGINT, so the node's log says where it hung.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import inspect
 import os
 import signal
@@ -56,6 +62,11 @@ def make_executor(context, default: str = "events"):
         return EventsExecutor(context=context)
     raise ParameterError(f"{EXECUTOR_ENV} = {kind!r}: must be 'events' "
                          f"or 'single'")
+
+
+#: The signal that makes a node built by :func:`run_node` write its
+#: threads' stacks to stderr.
+DUMP_SIGNAL = signal.SIGUSR1
 
 
 def stop_on_signals(escalate=lambda: False) -> tuple[list[int], dict]:
@@ -136,6 +147,8 @@ def run_node(factory, name: str, args=None,
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     building = [True]
     stop, _ = stop_on_signals(escalate=lambda: building[0])
+    faulthandler.register(DUMP_SIGNAL, file=sys.stderr, all_threads=True,
+                          chain=False)
     node = None
     try:
         node = factory()
