@@ -550,6 +550,81 @@ def test_stop_all_asks_a_hung_node_for_its_stacks(tmp_path, capfd):
     assert "most recent call first" in log and "held_here" in log
 
 
+#: A node whose destroy_node never returns: waiting with the interpreter
+#: free (``wait``), or holding it, in a C call (``hold``).
+STUCK_NODE = """
+import ctypes, sys, threading
+from rclpy.node import Node
+from carry_follower.ros.spin import run_node
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("stuck_teardown")
+        self.create_timer(0.05, self.tick)
+        self.said = False
+
+    def tick(self):
+        if not self.said:
+            print("spinning", flush=True)
+            self.said = True
+
+    def destroy_node(self):
+        print("destroying", flush=True)
+        if sys.argv[1] == "wait":
+            threading.Event().wait(60)
+        else:
+            ctypes.PyDLL(None).sleep(60)
+
+sys.exit(run_node(Stuck, "stuck_teardown"))
+"""
+
+
+@pytest.mark.parametrize("how, code", [("wait", 0), ("hold", 1)])
+def test_a_teardown_that_never_returns_is_bounded(tmp_path, domain_id, how,
+                                                   code):
+    """A stopped node whose destroy_node never returns: the process exits
+    TEARDOWN_TIMEOUT_S after the stop with its own code (0) and says so; a
+    call that holds the interpreter is ended TEARDOWN_BACKSTOP_S later by
+    faulthandler, with the threads' stacks (code 1).  Neither needs
+    stop_all's SIGTERM (5 s after the SIGINT)."""
+    from carry_follower.ros.spin import (TEARDOWN_BACKSTOP_S,
+                                         TEARDOWN_TIMEOUT_S)
+    script = tmp_path / "stuck.py"
+    script.write_text(STUCK_NODE)
+    out = open(tmp_path / "out.log", "wb")
+    p = subprocess.Popen([sys.executable, str(script), how], stdout=out,
+                         stderr=subprocess.STDOUT)
+    try:
+        log = tmp_path / "out.log"
+        deadline = time.monotonic() + 30
+        while "spinning" not in log.read_text() and p.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "spinning" in log.read_text(), log.read_text()
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=TEARDOWN_TIMEOUT_S + 10) == code, \
+            log.read_text()
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+        out.close()
+    text = log.read_text()
+    assert "destroying" in text
+    if how == "wait":
+        assert TEARDOWN_TIMEOUT_S <= took < TEARDOWN_TIMEOUT_S + 1.5, took
+        assert (f"stuck_teardown: destroy_node() still running "
+                f"{TEARDOWN_TIMEOUT_S:g} s after the node stopped: exiting "
+                f"without the rest of the teardown") in text
+    else:
+        held = TEARDOWN_TIMEOUT_S + TEARDOWN_BACKSTOP_S
+        assert held <= took < held + 2.5, took
+        assert "most recent call first" in text and "destroy_node" in text
+    # within stop_all's patience: no SIGTERM needed
+    assert took < 5.0
+
+
 def test_a_node_writes_its_stacks_on_request_and_runs_on(tmp_path, ws_env):
     """SIGUSR1 to a node executable: every thread's stack in its log, the
     node still running, and its SIGINT then stops it cleanly (exit 0)."""

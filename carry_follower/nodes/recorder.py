@@ -534,6 +534,10 @@ class Recorder(Node):
             # After a signal the context is shut down and /rosout is gone.
             print(f"[recorder] {text}", file=sys.stderr)
 
+    #: closing the bag is work to finish, not a teardown to bound
+    #: (``carry_follower.ros.spin``)
+    teardown_timeout_s = None
+
     def destroy_node(self) -> None:
         self.close()
         super().destroy_node()

@@ -36,6 +36,7 @@ import inspect
 import os
 import signal
 import sys
+import threading
 import time
 
 import rclpy
@@ -150,6 +151,7 @@ def run_node(factory, name: str, args=None,
     faulthandler.register(DUMP_SIGNAL, file=sys.stderr, all_threads=True,
                           chain=False)
     node = None
+    code = 0
     try:
         node = factory()
         building[0] = False
@@ -159,11 +161,75 @@ def run_node(factory, name: str, args=None,
     except startup_errors as exc:
         what = "bad parameter: " if isinstance(exc, ParameterError) else ""
         print(f"{name}: {what}{exc}", file=sys.stderr)
-        return 2
+        code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        _teardown(name, node, code)
+    return code
+
+
+#: How long each step of a stopped node's teardown (``destroy_node``, the
+#: context's shutdown) may take before the process exits without the rest
+#: [s]; a node whose ``destroy_node`` is work that must finish (the
+#: recorder closes its bag) sets ``teardown_timeout_s = None``.  Below
+#: ``stop_all``'s 5 s, with the controller's wait for its zero torque to be
+#: acknowledged (at most 2 s) inside it.
+TEARDOWN_TIMEOUT_S = 3.5
+#: ``faulthandler``'s exit after a bound passed with the interpreter held [s]
+TEARDOWN_BACKSTOP_S = 1.0
+
+
+def _bounded(call, timeout_s: float) -> bool:
+    """Run ``call()`` in a daemon thread for at most ``timeout_s``; True
+    when it returned in time (what it raised is raised here)."""
+    done = threading.Event()
+    raised: list[BaseException] = []
+
+    def run():
+        try:
+            call()
+        except BaseException as exc:   # handed to the caller below
+            raised.append(exc)
+        finally:
+            done.set()
+    threading.Thread(target=run, name="teardown", daemon=True).start()
+    if not done.wait(timeout_s):
+        return False
+    if raised:
+        raise raised[0]
+    return True
+
+
+def _teardown(name: str, node, code: int) -> None:
+    """``node.destroy_node()`` (its own stop messages first: the
+    controller's zero torque, the Twist source's zero Twist), then the
+    context's shutdown, each bounded by :data:`TEARDOWN_TIMEOUT_S`.  Once in
+    about 20 stops, ``follower_sim``'s ``destroy_node`` never returned: the
+    rcl node's finalization waited inside rmw or Fast DDS, and the process
+    outlived its SIGINT and SIGTERM.  Past the bound the node says so and
+    the process exits with ``code`` without the rest of the teardown (its
+    peers drop it at the end of its discovery lease).  Should the waiting
+    call hold the interpreter, ``faulthandler`` exits the process with its
+    threads' stacks :data:`TEARDOWN_BACKSTOP_S` later (code 1)."""
+    steps = [(rclpy.try_shutdown, TEARDOWN_TIMEOUT_S)]
+    if node is not None:
+        steps.insert(0, (node.destroy_node,
+                         getattr(node, "teardown_timeout_s",
+                                 TEARDOWN_TIMEOUT_S)))
+    for step, bound in steps:
+        if bound is None:
+            step()
+            continue
+        faulthandler.dump_traceback_later(bound + TEARDOWN_BACKSTOP_S,
+                                          exit=True)
+        try:
+            done = _bounded(step, bound)
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+        if not done:
+            print(f"{name}: {step.__name__}() still running {bound:g} s "
+                  f"after the node stopped: exiting without the rest of the "
+                  f"teardown", file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            os._exit(code)
