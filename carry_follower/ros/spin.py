@@ -204,10 +204,11 @@ def _bounded(call, timeout_s: float) -> bool:
 def _teardown(name: str, node, code: int) -> None:
     """``node.destroy_node()`` (its own stop messages first: the
     controller's zero torque, the Twist source's zero Twist), then the
-    context's shutdown, each bounded by :data:`TEARDOWN_TIMEOUT_S`.  Once in
-    about 20 stops, ``follower_sim``'s ``destroy_node`` never returned: the
-    rcl node's finalization waited inside rmw or Fast DDS, and the process
-    outlived its SIGINT and SIGTERM.  Past the bound the node says so and
+    context's shutdown, each bounded by :data:`TEARDOWN_TIMEOUT_S`.  In
+    about one of a few dozen runs of the lifecycle test, ``follower_sim``'s
+    ``destroy_node`` never returned: the rcl node's finalization waited
+    inside rclpy, rmw or Fast DDS, and the process outlived its SIGINT and
+    SIGTERM (docs/testing.md).  Past the bound the node says so and
     the process exits with ``code`` without the rest of the teardown (its
     peers drop it at the end of its discovery lease).  Should the waiting
     call hold the interpreter, ``faulthandler`` exits the process with its
