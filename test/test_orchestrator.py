@@ -522,10 +522,11 @@ def test_stop_all_names_the_nodes_that_outlive_their_signal(tmp_path, capfd):
 
 
 def test_stop_all_asks_a_hung_node_for_its_stacks(tmp_path, capfd):
-    """A node still running after its SIGINT (its main thread held, here
-    in a C call that blocks SIGINT's Python handler) is asked for its
-    threads' stacks before the SIGTERM, and they are in its log; a child
-    that is no node of the package is not asked (SIGUSR1 would kill it)."""
+    """A node still running after its SIGINT (here one that ignores it,
+    waiting in ``held_here``) is asked for its threads' stacks before the
+    SIGTERM, and they are in its log.  (A child that is no node of the
+    package is not asked, SIGUSR1 would kill it: the stubborn child above
+    ends by the SIGTERM.)"""
     from carry_follower.ros.processes import stop_all
     ready = tmp_path / "stuck.ready"
     code = ("import faulthandler, pathlib, signal, sys, threading\n"

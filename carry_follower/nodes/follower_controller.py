@@ -585,13 +585,10 @@ class FollowerControllerNode(LifecycleNode):
                 self._cmd_stepped, cmd, self.core.ctrl.d_des,
                 self.intent_step_change):
             return
-        again = now_ns - self.phase_lock.last_step_ns < self.ts_ns
-        if not again:
-            self.phase_lock.stepped(now_ns, lead[0], foll[0])
-        self._due_ns = now_ns
         self.intent_steps += 1
-        self.control_step(now_ns, again=again)
-        self._timer.reset()
+        self._step_on_states(
+            now_ns, lead[0], foll[0],
+            again=now_ns - self.phase_lock.last_step_ns < self.ts_ns)
 
     def _note_intent(self, now_ns: int) -> None:
         """Count the steps that found no fresh command (intent on), and
@@ -618,9 +615,21 @@ class FollowerControllerNode(LifecycleNode):
         lock = self.phase_lock
         if not lock.ready(now_ns, lead and lead[0], foll and foll[0]):
             return
-        lock.stepped(now_ns, lead[0], foll[0])
+        self._step_on_states(now_ns, lead[0], foll[0])
+
+    def _step_on_states(self, now_ns: int, lead_ns: int, foll_ns: int,
+                        again: bool = False) -> None:
+        """A step of the phase-locked loop on the states stamped
+        ``lead_ns`` and ``foll_ns`` (``again``: the last one taken anew,
+        within its period: the lock's grid stays), then the deadline timer
+        restarts."""
+        if not again:
+            self.phase_lock.stepped(now_ns, lead_ns, foll_ns)
         self._due_ns = now_ns       # the cycle's latency runs from here
-        self._step(now_ns)
+        if again:
+            self.control_step(now_ns, again=True)
+        else:
+            self._step(now_ns)
         if self._timer is not None and not self._timer.is_canceled():
             self._timer.reset()
 
