@@ -52,10 +52,13 @@ class ControllerProbe:
 
     @staticmethod
     def _wrap(pub, keep):
+        from rclpy.serialization import deserialize_message
         real = pub.publish
 
         def publish(msg):
-            keep(msg)
+            # the node publishes CDR bytes; read them as its readers do
+            keep(deserialize_message(msg, pub.msg_type)
+                 if isinstance(msg, bytes) else msg)
             real(msg)
         pub.publish = publish
 

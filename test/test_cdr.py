@@ -14,8 +14,9 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
-from carry_follower.ros.cdr import (JointStateEncoder, OdometryEncoder,
-                                    odometry_view, twist_bytes)
+from carry_follower.ros.cdr import (Float64ArrayEncoder, JointStateEncoder,
+                                    OdometryEncoder, odometry_view,
+                                    twist_bytes)
 from carry_follower.ros.convert import (Rejected, odometry_to_state,
                                         state_to_odometry)
 
@@ -98,6 +99,36 @@ def test_twist_bytes():
     msg = deserialize_message(twist_bytes(0.5, -0.25), Twist)
     assert (msg.linear.x, msg.linear.y, msg.linear.z) == (0.5, 0.0, 0.0)
     assert (msg.angular.x, msg.angular.y, msg.angular.z) == (0.0, 0.0, -0.25)
+
+
+@settings(max_examples=100, deadline=None)
+@given(values=hs.lists(finite, min_size=1, max_size=45),
+       label=hs.one_of(hs.none(), frame))
+def test_float64_array_bytes_are_the_message_rclpy_reads(values, label):
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    n = len(values)
+    data = Float64ArrayEncoder(n, label).encode(values)
+    msg = deserialize_message(data, Float64MultiArray)
+    assert list(msg.data) == values
+    assert msg.layout.data_offset == 0
+    if label is None:
+        assert list(msg.layout.dim) == []
+    else:
+        (dim,) = msg.layout.dim
+        assert (dim.label, dim.size, dim.stride) == (label, n, n)
+    # rclpy's bytes are the same but for what it leaves in the padding
+    ref = Float64MultiArray(data=values)
+    if label is not None:
+        ref.layout.dim = [MultiArrayDimension(label=label, size=n, stride=n)]
+    assert len(serialize_message(ref)) == len(data)
+
+
+def test_float64_array_encoder_checks_its_length():
+    enc = Float64ArrayEncoder(2)
+    with pytest.raises(ValueError, match="3 values, expected 2"):
+        enc.encode([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="must be >= 1"):
+        Float64ArrayEncoder(0)
 
 
 # -- odometry_state: the raw-bytes path of the controller and the collector ---

@@ -90,7 +90,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
 from ..control import status as st
@@ -99,9 +99,9 @@ from ..control.inputs import InputConditioner, command_changed
 from ..io.markers import MarkerThrottle, step_markers
 from ..params import (ControllerParams, InputParams, LeaderParams,
                       ParameterError, RobotParams, SimParams, check_band)
-from ..ros.cdr import odometry_state
+from ..ros.cdr import Float64ArrayEncoder, odometry_state
 from ..ros.convert import (Rejected, ns_to_stamp, stamp_to_ns,
-                           torques_to_msg, twist_to_cmd, wheel_order)
+                           twist_to_cmd, wheel_order)
 from ..ros.markers import MarkerConverter
 from ..ros.spin import run_node
 from ..ros.throttle import LogThrottle
@@ -221,6 +221,11 @@ class FollowerControllerNode(LifecycleNode):
         self.inputs = None
         self.order = (1, 0)   # zero torque is the same in any order
         self._reset_run_state()
+        # Both written as CDR bytes (carry_follower.ros.cdr): the typed
+        # message cost about five times as much to publish, every step.
+        self._torque_enc = Float64ArrayEncoder(2)
+        self._status_enc = Float64ArrayEncoder(len(st.STATUS_FIELDS),
+                                               st.STATUS_LABEL)
         self.torque_pub = self.create_publisher(
             Float64MultiArray, "follower/wheel_torques", 100)
         self.status_pub = self.create_publisher(Float64MultiArray,
@@ -449,7 +454,7 @@ class FollowerControllerNode(LifecycleNode):
         self.publish_diagnostics(self.get_clock().now().nanoseconds)
 
     def _publish_status(self, rec: dict) -> None:
-        self.status_pub.publish(_status_msg(st.encode(rec)))
+        self.status_pub.publish(self._status_enc.encode(st.encode(rec)))
         self.status_sent += 1
 
     def _on_idle(self) -> None:
@@ -489,7 +494,7 @@ class FollowerControllerNode(LifecycleNode):
             rec.update(v=ft[0], omega=ft[1])
         rec.update(torque_right=torque[0], torque_left=torque[1],
                    source=st.SOURCE_CODE[source], level=st.OK)
-        self.torque_pub.publish(torques_to_msg(torque, self.order))
+        self._publish_torque(torque)
         self._publish_status(rec)
         if source == "lifecycle_zero":
             self._stop_stepping()
@@ -768,6 +773,10 @@ class FollowerControllerNode(LifecycleNode):
         elif foll_ok and lead_ok:
             self.last_result = res
             torque, source = res.torque, res.source
+        # The torque first, dated: the rest is the status's bookkeeping.
+        self._publish_torque(torque)
+        timing = self._cycle_timing(now_ns, foll_ok and lead_ok)
+        if foll_ok and lead_ok and res is not None:
             rec.update(
                 distance=res.distance, v_ref=res.reference.v,
                 omega_ref=res.reference.omega, v_min=res.bounds.v_min,
@@ -788,8 +797,7 @@ class FollowerControllerNode(LifecycleNode):
                    source=st.SOURCE_CODE[source], level=level,
                    readiness=readiness)
         self.level, self.level_msg = level, msg
-        self.torque_pub.publish(torques_to_msg(torque, self.order))
-        rec.update(self._cycle_timing(now_ns, foll_ok and lead_ok))
+        rec.update(timing)
         self._publish_status(rec)
         self._maybe_markers(now_ns, dec, res)
         self._maybe_diagnostics(now_ns)
@@ -937,8 +945,15 @@ class FollowerControllerNode(LifecycleNode):
                                band["controller.d_max"])
         return SetParametersResult(successful=True)
 
+    def _publish_torque(self, torque) -> None:
+        """``[u_r, u_l]`` in the message's joint order."""
+        data = [0.0, 0.0]
+        data[self.order[0]] = float(torque[0])
+        data[self.order[1]] = float(torque[1])
+        self.torque_pub.publish(self._torque_enc.encode(data))
+
     def publish_zero(self) -> None:
-        self.torque_pub.publish(torques_to_msg(np.zeros(2), self.order))
+        self._publish_torque(np.zeros(2))
 
     def destroy_node(self):
         try:
@@ -957,13 +972,6 @@ class FollowerControllerNode(LifecycleNode):
                         f"(a reader gone, or starved)")
         finally:
             return super().destroy_node()
-
-
-def _status_msg(values) -> Float64MultiArray:
-    m = Float64MultiArray(data=values)
-    m.layout.dim = [MultiArrayDimension(label=st.STATUS_LABEL,
-                                        size=len(values), stride=len(values))]
-    return m
 
 
 def main(args=None) -> int:

@@ -166,6 +166,34 @@ class JointStateEncoder:
         return b"".join(parts)
 
 
+class Float64ArrayEncoder:
+    """``std_msgs/msg/Float64MultiArray`` bytes of ``n`` values with a
+    fixed layout: one dimension labelled ``label`` (size and stride ``n``),
+    or none (``label`` None), ``data_offset`` 0.  The controller's torque
+    and status at every step: the typed message cost about five times as
+    much to publish."""
+
+    def __init__(self, n: int, label: str | None = None) -> None:
+        if n < 1:
+            raise ValueError(f"n = {n}: must be >= 1")
+        self.n = int(n)
+        head = _U32.pack(0 if label is None else 1)
+        if label is not None:
+            head += _cdr_string(label)
+            head += bytes(_pad(len(head), 4))
+            head += _U32.pack(self.n) + _U32.pack(self.n)
+        head += _U32.pack(0)            # data_offset
+        head += _U32.pack(self.n)       # the data's length
+        head += bytes(_pad(len(head), 8))
+        self._head = _ENCAP_LE + head
+        self._data = struct.Struct(f"<{self.n}d")
+
+    def encode(self, values) -> bytes:
+        if len(values) != self.n:
+            raise ValueError(f"{len(values)} values, expected {self.n}")
+        return self._head + self._data.pack(*values)
+
+
 # -- decoding -----------------------------------------------------------------
 
 def _read_string(data: bytes, offset: int) -> tuple[str, int]:

@@ -138,14 +138,6 @@ def wheel_order(wheel_joints, left: str, right: str) -> tuple[int, int]:
     return joints.index(right), joints.index(left)
 
 
-def torques_to_msg(u_rl, order: tuple[int, int]) -> Float64MultiArray:
-    """``[u_r, u_l]`` in the message's joint order."""
-    data = [0.0, 0.0]
-    data[order[0]] = float(u_rl[0])
-    data[order[1]] = float(u_rl[1])
-    return Float64MultiArray(data=data)
-
-
 def msg_to_torques(msg: Float64MultiArray, order: tuple[int, int]):
     data = list(msg.data)
     if len(data) != 2:
