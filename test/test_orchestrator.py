@@ -196,7 +196,9 @@ def test_bag_holds_every_message_for_an_independent_reader(lockstep_bag):
     expected = {
         "/clock": ticks, "/leader/odom": states,
         "/follower/odom": states, "/leader/twist": states,
-        "/follower/joint_states": states, "/leader/cmd_vel": ticks,
+        "/follower/joint_states": states,
+        # + the stop command the guard leaves the leader with at shutdown
+        "/leader/cmd_vel": ticks + 1, "/leader/cmd_vel_in": ticks + 1,
         "/follower_controller/status": ticks,
         "/follower/wheel_torques": ticks + 1,  # + the shutdown zero torque
     }

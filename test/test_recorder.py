@@ -442,6 +442,56 @@ def test_log_time_is_sim_time_under_use_sim_time(ros, tmp_path):
     assert times == [sim_ns] * 5
 
 
+def test_taken_by_owner_records_what_its_readers_hold_at_its_clock(ros,
+                                                                  tmp_path):
+    """``taken_by_owner``: the node is spun by nobody; each
+    ``take_pending`` takes what every subscription holds, logged at the
+    node's clock (sim time here), and closing takes the rest."""
+    from geometry_msgs.msg import Twist
+    from rosgraph_msgs.msg import Clock
+    from rclpy.clock import ClockType
+    from rclpy.time import Time
+
+    out = tmp_path / "owned.mcap"
+    recorder = Recorder(context=ros.context, taken_by_owner=True,
+                        parameter_overrides=[
+        Parameter("use_sim_time", value=True),
+        Parameter("output", value=str(out)),
+        Parameter("topics", value=["/clock", "/leader/cmd_vel"]),
+        Parameter("types", value=["rosgraph_msgs/msg/Clock",
+                                  "geometry_msgs/msg/Twist"])])
+    try:
+        assert recorder.taken_by_owner
+        talker = ros.add(Node("talker", context=ros.context))
+        clock_pub = talker.create_publisher(Clock, "/clock", 10)
+        cmd_pub = talker.create_publisher(Twist, "/leader/cmd_vel", 10)
+        assert ros.spin_until(lambda: cmd_pub.get_subscription_count() == 1
+                              and clock_pub.get_subscription_count() >= 1)
+        assert recorder.take_pending() == 0
+        clock = recorder.get_clock()
+        assert clock.clock_type == ClockType.ROS_TIME
+        for k, sim_ns in enumerate((5_000_000_000, 5_010_000_000)):
+            clock.set_ros_time_override(Time(nanoseconds=sim_ns))
+            clock_pub.publish(Clock(clock=Time(nanoseconds=sim_ns).to_msg()))
+            for i in range(3):
+                cmd_pub.publish(twist(3 * k + i))
+            deadline = time.monotonic() + 5.0
+            taken = 0
+            while taken < 4 and time.monotonic() < deadline:
+                taken += recorder.take_pending()
+            assert taken == 4
+        cmd_pub.publish(twist(6))     # taken when the bag closes
+        time.sleep(0.2)
+    finally:
+        recorder.destroy_node()
+    got = rosbags_messages(out)
+    assert got["/leader/cmd_vel"][2] == [5_000_000_000] * 3 \
+        + [5_010_000_000] * 4
+    assert [m.linear.x for m in got["/leader/cmd_vel"][1]] == \
+        [twist(i).linear.x for i in range(7)]
+    assert got["/clock"][2] == [5_000_000_000, 5_010_000_000]
+
+
 def test_bad_parameters_fail_at_start_up(ros, tmp_path):
     with pytest.raises(ParameterError, match="types"):
         Recorder(context=ros.context, parameter_overrides=[

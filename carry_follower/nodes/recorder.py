@@ -198,17 +198,30 @@ class Recorder(Node):
     where the sender's wall-clock source timestamp would not match sim-time
     log times anyway.  It needs ``take_period`` 0 (the ``EventsExecutor``
     does not go by callback groups).
+
+    ``taken_by_owner=True``: no executor spins the node; its owner calls
+    :meth:`take_pending`, which takes what every subscription holds, each
+    message logged at the node's clock then, without its info
+    (``take_period`` is not used).  The lockstep runner does so after each
+    tick, before the next ``/clock``: the log times are those of the
+    delivery one by one, the messages of a tick grouped by topic, at
+    about a tenth of the delivery's cost.
     """
 
-    def __init__(self, message_info: bool = True, **kwargs: Any) -> None:
+    def __init__(self, message_info: bool = True, taken_by_owner: bool = False,
+                 **kwargs: Any) -> None:
         super().__init__("recorder", **kwargs)
-        self._message_info = bool(message_info)
+        self._message_info = bool(message_info) and not taken_by_owner
+        #: the node's owner takes what the subscriptions hold
+        #: (:meth:`take_pending`) and spins it with no executor
+        self.taken_by_owner = bool(taken_by_owner)
         self.settings = self._read_parameters()
-        if not self._message_info and self.settings.take_period > 0:
+        if not (self._message_info or taken_by_owner) \
+                and self.settings.take_period > 0:
             raise ParameterError(
                 f"take_period = {self.settings.take_period}: must be 0 for a "
                 "recorder without message info (each message in its own callback)")
-        self._batched = self.settings.take_period > 0
+        self._batched = self.settings.take_period > 0 and not taken_by_owner
         self._group = _TakenByTheRecorder() if self._batched else None
         self._recordings: dict[str, _Recording] = {}
         self._counts: dict[str, int] = {}
@@ -410,7 +423,15 @@ class Recorder(Node):
     def _on_message_only(self, topic: str, data: bytes) -> None:
         self._record(topic, data, None)
 
-    def _take_all(self) -> int:
+    def take_pending(self) -> int:
+        """Take and record every message the subscriptions hold, topic by
+        topic, each logged at this node's clock now; the number taken.  For
+        an owner that calls it (``taken_by_owner``), e.g. the lockstep
+        runner after each tick: a message taken so costs about a tenth of
+        its delivery by the ``EventsExecutor``."""
+        return self._take_all(with_info=False)
+
+    def _take_all(self, with_info: bool = True) -> int:
         """Take and record every message the subscriptions hold (the batch
         timer's callback); the number taken.  ``take_message`` on the
         subscription's handle is what rclpy's executors call to take."""
@@ -427,7 +448,8 @@ class Recorder(Node):
                     got = handle.take_message(sub.msg_type, True)
                     if got is None:
                         break
-                    self._record(rec.topic, got[0], got[1])
+                    self._record(rec.topic, got[0],
+                                 got[1] if with_info else None)
                     taken += 1
         return taken
 
@@ -511,6 +533,8 @@ class Recorder(Node):
             return
         if self._batched and self.context.ok():
             self._take_all()     # what came since the last batch
+        elif self.taken_by_owner and self.context.ok():
+            self.take_pending()
         self._closed = True
         for timer in (self._discovery_timer, self._take_timer):
             try:

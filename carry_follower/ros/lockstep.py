@@ -37,7 +37,12 @@ A stage is awaited with one ``spin_until_future_complete`` rather than a
 ``spin_once`` per message (~95 deliveries per control period with a
 recorder): every subscription callback of the composed nodes is wrapped so
 that, once it has run, it checks the awaited condition and completes the
-stage's future, which stops the executor's loop.
+stage's future, which stops the executor's loop.  A recorder made
+``taken_by_owner`` is not spun at all: the runner takes what its
+subscriptions hold after each tick, before the next ``/clock``, so every
+message keeps the log time of the tick it was published in, at a tenth of
+an executor delivery's cost (the recorder took about 45 % of the run's
+deliveries).
 """
 
 from __future__ import annotations
@@ -249,8 +254,13 @@ class LockstepRunner:
         for n in self.nodes.all():
             self._hook_callbacks(n)
         self.executor = EventsExecutor(context=context)
+        #: nodes whose messages the runner takes after each tick (a
+        #: recorder made ``taken_by_owner``) instead of the executor
+        self._taken = [n for n in self.nodes.all()
+                       if getattr(n, "taken_by_owner", False)]
         for n in self.nodes.all():
-            self.executor.add_node(n)
+            if n not in self._taken:
+                self.executor.add_node(n)
         self.tick = 0
         self.interrupted = False
 
@@ -372,7 +382,17 @@ class LockstepRunner:
         self.controller_inactive = False
 
     def step(self) -> None:
-        """One control period: tick ``k`` at ``t_k = k T_s``."""
+        """One control period: tick ``k`` at ``t_k = k T_s``; then the
+        nodes taken by the runner take what the tick published, on its
+        time (before the next ``/clock``)."""
+        self._step_tick()
+        self._take()
+
+    def _take(self) -> None:
+        for n in self._taken:
+            n.take_pending()
+
+    def _step_tick(self) -> None:
         if self.relay is not None:
             return self._step_with_faults()
         if self.controller_inactive and not self.controller_dead:
@@ -586,6 +606,7 @@ class LockstepRunner:
             if time.monotonic() > deadline:
                 return False
             self.executor.spin_once(timeout_sec=0.02)
+            self._take()
         return True
 
     def stop_controller(self) -> None:
@@ -607,13 +628,15 @@ class LockstepRunner:
         end = time.monotonic() + quiet_s
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=0.01)
+            self._take()
 
     def spin_until_quiet(self, counts, quiet_s: float = 0.5,
                          timeout_s: float = 10.0) -> bool:
         """Spin until ``counts()`` has not changed for ``quiet_s``."""
-        return spin_until_quiet(
-            lambda: self.executor.spin_once(timeout_sec=0.02), counts,
-            quiet_s, timeout_s)
+        def once():
+            self.executor.spin_once(timeout_sec=0.02)
+            self._take()
+        return spin_until_quiet(once, counts, quiet_s, timeout_s)
 
     def shutdown(self) -> None:
         self.stop_controller()
@@ -621,7 +644,8 @@ class LockstepRunner:
             if n is self.nodes.controller:
                 continue
             try:
-                self.executor.remove_node(n)
+                if n not in self._taken:
+                    self.executor.remove_node(n)
             finally:
                 n.destroy_node()
         self.executor.shutdown()

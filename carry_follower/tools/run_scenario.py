@@ -321,7 +321,7 @@ def run_lockstep(args, cfg: Config, scenario: Scenario,
                 # Without message info, each message in its own callback:
                 # the EventsExecutor of the lockstep cannot hand the info
                 # over, and does not go by the batched takes' callback group.
-                recorder = Recorder(context=context, message_info=False,
+                recorder = Recorder(context=context, taken_by_owner=True,
                                     parameter_overrides=[
                     Parameter("output", value=str(args.record)),
                     Parameter("take_period", value=0.0),
