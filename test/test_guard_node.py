@@ -362,10 +362,18 @@ def test_node_band_exceeded_stops_and_release_waits(ros_context):
         assert rig.spin(lambda: rig.guard.status_stamp_ns is not None
                         and rig.guard.guard.distance() is not None
                         and rig.guard.guard.distance() > 0.65)
+        heard = rig.guard.received["cmd"]
         rig.send(0.4, 0.0)
+        assert rig.spin(lambda: rig.guard.received["cmd"] > heard)
+        # stopped for the band, by this command or by the guard's own timer
+        # before it; a start-up stop on stale inputs may have come first,
+        # when the timer judged before the first inputs: then the band adds
+        # no trip, only its count
+        g = rig.guard.guard
+        assert g.stopped and g.counts["band_exceeded"] >= 1
+        assert g.trips["band_exceeded"] + g.trips["leader_stale"] == 1
         assert rig.spin(lambda: rig.out)
         assert rig.out[-1].linear.x == 0.0
-        assert rig.guard.guard.trips["band_exceeded"] == 1
         rig.healthy_inputs(d=0.5)
         assert rig.spin(lambda: rig.guard.guard.distance() < 0.55)
         n = len(rig.out)
