@@ -437,27 +437,51 @@ def test_child_crash_fails_the_run_and_leaves_a_readable_bag(tmp_path,
     assert any(t == "/follower/odom" for t, _, _, _ in msgs)
 
 
+def _await_driving_torque(context, timeout_s: float = 60.0) -> bool:
+    """Listen on ``/follower/wheel_torques`` until a torque that is not
+    zero comes: the controller is driving the follower."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+    node = Node("torque_watch", context=context)
+    seen = []
+    node.create_subscription(
+        Float64MultiArray, "/follower/wheel_torques",
+        lambda m: seen.append(any(abs(x) > 0 for x in m.data)), 100)
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(node)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not any(seen) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        return any(seen)
+    finally:
+        ex.remove_node(node)
+        node.destroy_node()
+        ex.shutdown()
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 @pytest.mark.timing_independent
-def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode):
+def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
+                                                ros_context):
     bag = tmp_path / "stopped"
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
                                        "circle", *HZ20, "--record", bag,
                                        "--progress-period", 0.5], ws_env)
     try:
         if mode == "realtime":
-            # Mid-drive: progress times count from the controller's first
-            # status, which a starved run sends seconds before it engages
-            # (all its torques were zero once); so after the drive began,
-            # three progress lines (0.5 s apart) more.
+            # Mid-drive: once the drive began, the controller seen driving
+            # (a torque that is not zero on the topic: a starved run's
+            # first seconds of statuses and torques can all be zero, and
+            # a guard that holds the leader at start-up keeps them so),
+            # then three progress lines (0.5 s apart) more, so that the
+            # bag holds more than a few statuses.
             read_until(proc, "driving the leader")
-            t_drive = time.monotonic()
+            assert _await_driving_torque(ros_context), \
+                "no torque other than zero within 60 s of the drive's start"
             for _ in range(3):
                 read_until(proc, "  t=")
-            # and 1.5 s of wall time into the drive: a starved run_scenario
-            # can print those lines at once from statuses it took late
-            # (once, the bag then held only 9 statuses)
-            time.sleep(max(0.0, t_drive + 1.5 - time.monotonic()))
         else:
             read_until(proc, "t=   2.")  # mid-drive
         proc.send_signal(signal.SIGINT)
