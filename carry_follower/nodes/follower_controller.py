@@ -221,8 +221,9 @@ class FollowerControllerNode(LifecycleNode):
         self.inputs = None
         self.order = (1, 0)   # zero torque is the same in any order
         self._reset_run_state()
-        # Both written as CDR bytes (carry_follower.ros.cdr): the typed
-        # message cost about five times as much to publish, every step.
+        # Both written as CDR bytes (carry_follower.ros.cdr), every step:
+        # published typed, the status took 29 us against 6.4 us, the torque
+        # 8.6 us against 5.1 us.
         self._torque_enc = Float64ArrayEncoder(2)
         self._status_enc = Float64ArrayEncoder(len(st.STATUS_FIELDS),
                                                st.STATUS_LABEL)

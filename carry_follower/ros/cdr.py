@@ -169,9 +169,9 @@ class JointStateEncoder:
 class Float64ArrayEncoder:
     """``std_msgs/msg/Float64MultiArray`` bytes of ``n`` values with a
     fixed layout: one dimension labelled ``label`` (size and stride ``n``),
-    or none (``label`` None), ``data_offset`` 0.  The controller's torque
-    and status at every step: the typed message cost about five times as
-    much to publish."""
+    or none (``label`` None), ``data_offset`` 0: the controller's torque
+    and status at every step (the typed status took 29 us to publish,
+    its bytes 6.4 us)."""
 
     def __init__(self, n: int, label: str | None = None) -> None:
         if n < 1:
