@@ -14,7 +14,7 @@ moment the Twist source is enabled, straight scenario):
    torque command seen and from the kill; how far the follower rolls from
    the kill until it stands (|v| < 0.01 m/s) or the plant applies a torque
    again, and when it stands.
-2. at 2.5 s: start a new ``follower_controller`` with the same arguments.
+2. at 3.5 s: start a new ``follower_controller`` with the same arguments.
    Measured: the time to its first status record and to its first QP
    torque (re-engaged); then the band recovered: the time from the restart
    to the moment from which D stays inside [D_min, D_max] for 2 s (D from
@@ -74,7 +74,11 @@ from ..params import load_config
 from ..simulation.scenarios import load_scenario
 
 KILL_CONTROLLER_S = 1.5
-RESTART_S = 2.5
+#: 2 s after the kill: the follower stands 1.25-1.29 s after it and the
+#: held leader with it.  At 1 s after the kill, a new controller that
+#: started fast (its first QP step 0.67 s after the restart, 0.4 s after
+#: the follower stood) drove before the leader was seen standing.
+RESTART_S = 3.5
 #: After the restart: wait for the new controller's first QP torque (at
 #: most REENGAGE_TIMEOUT_S), then for D to stay in the band HOLD_S.
 REENGAGE_TIMEOUT_S = 30.0
