@@ -392,6 +392,12 @@ class LockstepRunner:
         for n in self._taken:
             n.take_pending()
 
+    def _spin_once(self, timeout_sec: float) -> None:
+        """One executor event outside the ticks, then what the nodes taken
+        by the runner hold."""
+        self.executor.spin_once(timeout_sec=timeout_sec)
+        self._take()
+
     def _step_tick(self) -> None:
         if self.relay is not None:
             return self._step_with_faults()
@@ -605,8 +611,7 @@ class LockstepRunner:
         while not cond():
             if time.monotonic() > deadline:
                 return False
-            self.executor.spin_once(timeout_sec=0.02)
-            self._take()
+            self._spin_once(0.02)
         return True
 
     def stop_controller(self) -> None:
@@ -627,16 +632,13 @@ class LockstepRunner:
     def _drain(self, quiet_s: float = 0.05) -> None:
         end = time.monotonic() + quiet_s
         while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
-            self._take()
+            self._spin_once(0.01)
 
     def spin_until_quiet(self, counts, quiet_s: float = 0.5,
                          timeout_s: float = 10.0) -> bool:
         """Spin until ``counts()`` has not changed for ``quiet_s``."""
-        def once():
-            self.executor.spin_once(timeout_sec=0.02)
-            self._take()
-        return spin_until_quiet(once, counts, quiet_s, timeout_s)
+        return spin_until_quiet(lambda: self._spin_once(0.02), counts,
+                                quiet_s, timeout_s)
 
     def shutdown(self) -> None:
         self.stop_controller()
