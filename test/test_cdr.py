@@ -14,9 +14,9 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
-from carry_follower.ros.cdr import (Float64ArrayEncoder, JointStateEncoder,
-                                    OdometryEncoder, odometry_view,
-                                    twist_bytes)
+from carry_follower.ros.cdr import (Float64ArrayDecoder, Float64ArrayEncoder,
+                                    JointStateEncoder, OdometryEncoder,
+                                    odometry_view, twist_bytes)
 from carry_follower.ros.convert import (Rejected, odometry_to_state,
                                         state_to_odometry)
 
@@ -129,6 +129,77 @@ def test_float64_array_encoder_checks_its_length():
         enc.encode([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="must be >= 1"):
         Float64ArrayEncoder(0)
+
+
+# -- Float64ArrayDecoder: the status's readers ----------------------------------
+
+def _multiarray(values, dims, offset=0):
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    msg = Float64MultiArray(data=list(values))
+    msg.layout.dim = [MultiArrayDimension(label=lab, size=n, stride=k)
+                      for lab, n, k in dims]
+    msg.layout.data_offset = offset
+    return msg
+
+
+dims = hs.lists(hs.tuples(frame, hs.integers(0, 2**32 - 1),
+                          hs.integers(0, 2**32 - 1)), max_size=3)
+
+
+@settings(max_examples=150, deadline=None)
+@given(values=hs.lists(finite, max_size=45), dims=dims,
+       offset=hs.integers(0, 2**32 - 1), more=hs.lists(finite, max_size=45))
+def test_float64_array_decoder_reads_what_rclpy_writes(values, dims, offset,
+                                                       more):
+    dec = Float64ArrayDecoder()
+    label = dims[0][0] if dims else ""
+    assert dec.decode(serialize_message(_multiarray(values, dims, offset))) \
+        == (label, tuple(values))
+    # the same layout again, other values of the same length: the cached
+    # head; then another length: parsed in full
+    again = [v + 1.0 for v in values]
+    assert dec.decode(serialize_message(_multiarray(again, dims, offset))) \
+        == (label, tuple(again))
+    assert dec.decode(serialize_message(_multiarray(more, dims, offset))) \
+        == (label, tuple(more))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=hs.lists(finite, min_size=1, max_size=45),
+       label=hs.one_of(hs.none(), frame))
+def test_float64_array_decoder_reads_the_encoder_s_bytes(values, label):
+    data = Float64ArrayEncoder(len(values), label).encode(values)
+    dec = Float64ArrayDecoder()
+    assert dec.decode(data) == (label or "", tuple(values))
+    assert dec.decode(memoryview(data)) == (label or "", tuple(values))
+
+
+def test_float64_array_decoder_reads_big_endian_cdr():
+    import struct
+    label = b"stamp_s,distance\x00"
+    body = (struct.pack(">I", 1) + struct.pack(">I", len(label)) + label)
+    body += bytes((-len(body)) % 4) + struct.pack(">III", 2, 2, 0)
+    body += struct.pack(">I", 2)
+    body += bytes((-len(body)) % 8) + struct.pack(">2d", 1.5, -0.25)
+    assert Float64ArrayDecoder().decode(b"\x00\x00\x00\x00" + body) == (
+        "stamp_s,distance", (1.5, -0.25))
+
+
+def test_float64_array_decoder_rejects_malformed_bytes():
+    good = serialize_message(_multiarray([1.0, 2.0, 3.0],
+                                         [("a,b,c", 3, 3)]))
+    dec = Float64ArrayDecoder()
+    for cut in range(len(good)):
+        # every truncation is refused as malformed, never mistaken for a
+        # shorter record, the cached layout's or not
+        with pytest.raises(Rejected) as exc:
+            dec.decode(good[:cut])
+        assert exc.value.reason == "malformed"
+        dec.decode(good)
+    for bad in (b"", b"\x01\x07\x00\x00" + good[4:],
+                good[:4] + b"\xff\xff\xff\xff" + good[8:]):
+        with pytest.raises(Rejected):
+            Float64ArrayDecoder().decode(bad)
 
 
 # -- odometry_state: the raw-bytes path of the controller and the collector ---

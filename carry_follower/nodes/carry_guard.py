@@ -33,9 +33,9 @@ from ..control.guard import (PASS, REASONS, SLOW, STOP, CarryGuard, GuardInputEr
                      parse_status)
 from ..params import (ControllerParams, GuardParams, LeaderParams,
                       ParameterError)
-from ..ros.cdr import odometry_view
+from ..ros.cdr import Float64ArrayDecoder, odometry_state
 from ..ros.convert import (Rejected, cmd_to_twist, ns_to_stamp,
-                           odometry_to_state, stamp_to_ns, twist_to_cmd)
+                           stamp_to_ns, twist_to_cmd)
 from ..ros.params import declare_group, declare_plain, declare_value
 from ..ros.realtime import declare_realtime_priority
 from ..ros.spin import run_node
@@ -114,9 +114,12 @@ class CarryGuardNode(Node):
             self.create_subscription(
                 Odometry, f"{which}/odom",
                 lambda data, w=which: self._on_odom(w, data), 100, raw=True)
+        # the status as bytes (cdr.Float64ArrayDecoder): a record every
+        # control step, whose message object cost more than its use
+        self._status_dec = Float64ArrayDecoder()
         self.create_subscription(Float64MultiArray,
                                  "follower_controller/status",
-                                 self._on_status, 100)
+                                 self._on_status, 100, raw=True)
         self.create_subscription(
             msg_type, "leader/cmd_vel_in",
             self._on_cmd_stamped if self.stamped else self._on_cmd, 100)
@@ -144,8 +147,7 @@ class CarryGuardNode(Node):
             if stamp is not None and stamp % self.ts_ns != 0:
                 return
         try:
-            stamp, pose, twist = odometry_to_state(odometry_view(data),
-                                                   self.frame_id)
+            stamp, pose, twist = odometry_state(data, self.frame_id)
         except Rejected as exc:
             self.guard.reject(which, exc.reason)
             self._warn(f"{which}/odom", exc)
@@ -160,12 +162,11 @@ class CarryGuardNode(Node):
         else:
             self._warn(f"{which}/odom", "stamp")
 
-    def _on_status(self, msg: Float64MultiArray) -> None:
+    def _on_status(self, data: bytes) -> None:
         self.received["status"] += 1
-        label = msg.layout.dim[0].label if msg.layout.dim else ""
         try:
-            rec = parse_status(label, msg.data)
-        except GuardInputError as exc:
+            rec = parse_status(*self._status_dec.decode(data))
+        except (GuardInputError, Rejected) as exc:
             self.guard.reject("status", exc.reason)
             self._warn("controller status", exc)
             return

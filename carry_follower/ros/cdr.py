@@ -196,6 +196,66 @@ class Float64ArrayEncoder:
 
 # -- decoding -----------------------------------------------------------------
 
+class Float64ArrayDecoder:
+    """``(label, values)`` from ``std_msgs/msg/Float64MultiArray`` bytes:
+    the first dimension's label ("" without one) and the data as a tuple
+    of floats; both CDR byte orders.  The readers of the controller's
+    status at every step (the carry guard, ``run_scenario``'s collector)
+    take it this way instead of as a message object (rclpy's took longer
+    to build than the whole record to use).  A message whose bytes up to
+    its data equal the last one's (the same publisher, the same layout)
+    is read with one ``unpack``; any other is parsed in full.  Malformed
+    bytes raise :class:`~carry_follower.ros.convert.Rejected`
+    (``malformed``)."""
+
+    def __init__(self) -> None:
+        self._head: bytes | None = None
+        self._label = ""
+        self._data: struct.Struct | None = None
+
+    def decode(self, data) -> tuple[str, tuple]:
+        head = self._head
+        if head is not None and data[:len(head)] == head:
+            fmt = self._data
+            if len(data) >= len(head) + fmt.size:
+                return self._label, fmt.unpack_from(data, len(head))
+        return self._parse(bytes(data))
+
+    def _parse(self, data: bytes) -> tuple[str, tuple]:
+        order = {b"\x00\x01": "<", b"\x00\x00": ">"}.get(data[:2])
+        if order is None:
+            raise Rejected("malformed", "not a CDR encapsulation")
+        u32 = struct.Struct(order + "I")
+        try:
+            (ndim,) = u32.unpack_from(data, 4)
+            off = 8
+            label = ""
+            if ndim > len(data):
+                raise Rejected("malformed", "bad dimension count")
+            for i in range(ndim):
+                off += _pad(off - 4, 4)
+                (n,) = u32.unpack_from(data, off)
+                end = off + 4 + n
+                if n < 1 or end > len(data) or data[end - 1] != 0:
+                    raise Rejected("malformed", "bad CDR string")
+                if i == 0:
+                    label = data[off + 4:end - 1].decode("utf-8")
+                off = end + _pad(end - 4, 4) + 8      # size, stride
+            off += _pad(off - 4, 4) + 4               # data_offset
+            (n,) = u32.unpack_from(data, off)
+            off += 4
+            off += _pad(off - 4, 8) if n else 0
+            fmt = struct.Struct(f"{order}{n}d")
+            if off + fmt.size > len(data):
+                raise Rejected("malformed", "Float64MultiArray truncated")
+            values = fmt.unpack_from(data, off)
+        except (struct.error, UnicodeDecodeError) as exc:
+            raise Rejected("malformed", str(exc)) from None
+        self._head, self._label, self._data = data[:off], label, fmt
+        return label, values
+
+
+
 def _read_string(data: bytes, offset: int) -> tuple[str, int]:
     offset += _pad(offset - 4, 4)
     (n,) = _U32.unpack_from(data, offset)
@@ -295,5 +355,6 @@ def odometry_state(msg, frame_id: str | None = None):
                          vx, vy, wz, frame_id)
 
 
-__all__ = ["OdometryEncoder", "JointStateEncoder", "twist_bytes",
-           "odometry_state", "odometry_view"]
+__all__ = ["OdometryEncoder", "JointStateEncoder", "Float64ArrayEncoder",
+           "Float64ArrayDecoder", "twist_bytes", "odometry_state",
+           "odometry_view"]

@@ -106,7 +106,7 @@ class Collector:
         from nav_msgs.msg import Odometry
         from std_msgs.msg import Float64MultiArray
 
-        from ..ros.cdr import odometry_state
+        from ..ros.cdr import Float64ArrayDecoder, odometry_state
         from ..ros.convert import Rejected
         self.data = RunData()
         self.cfg = cfg
@@ -132,13 +132,16 @@ class Collector:
                     return
                 self.data.add_odom(which, stamp, pose, twist)
             return cb
+        # The status as bytes too (cdr.Float64ArrayDecoder), a record
+        # every control step.
+        self._status_dec = Float64ArrayDecoder()
+        self._status_index: tuple[str, dict] = ("", {})
         if recorder is not None:
             from rclpy.serialization import deserialize_message
             recorder.add_listener("leader/odom", odom("leader"))
             recorder.add_listener("follower/odom", odom("follower"))
-            recorder.add_listener(
-                "follower_controller/status", lambda data: self._on_status(
-                    deserialize_message(data, Float64MultiArray)))
+            recorder.add_listener("follower_controller/status",
+                                  self._on_status)
             if world == "mujoco":
                 from ..io.bag import get_message_class as get_message
                 for topic, type_name in WORLD_MESSAGES.items():
@@ -155,7 +158,7 @@ class Collector:
                                  1000, raw=True)
         node.create_subscription(Float64MultiArray,
                                  "follower_controller/status",
-                                 self._on_status, 1000)
+                                 self._on_status, 1000, raw=True)
         if world == "mujoco":
             from ..io.bag import get_message_class as get_message
             for topic, type_name in WORLD_MESSAGES.items():
@@ -164,26 +167,37 @@ class Collector:
                     lambda msg, topic=topic: add_world_message(
                         self.data, topic, msg), 1000)
 
-    def _on_status(self, msg) -> None:
-        from ..control.status import decode_many
+    def _on_status(self, data: bytes) -> None:
+        from ..ros.convert import Rejected
         self.counts["/follower_controller/status"] += 1
-        label = msg.layout.dim[0].label if msg.layout.dim else ""
-        self.data.add_status(label, msg.data)
+        try:
+            label, values = self._status_dec.decode(data)
+        except Rejected:
+            return
+        if label != self._status_index[0]:
+            self._status_index = (label, {n: i for i, n in
+                                          enumerate(label.split(","))})
+        index = self._status_index[1]
+        if len(values) != len(index) or "stamp_s" not in index:
+            return
+        self.data.add_status(label, values)
         self.status_count += 1
-        row = decode_many(label, [msg.data])
-        stamp = int(round(row["stamp_s"][0] * 1e9))
+
+        def field(name, default=-1.0):
+            i = index.get(name)
+            return default if i is None else values[i]
+        stamp = int(round(field("stamp_s") * 1e9))
         self.last_stamp_ns = stamp
-        self.last_source = int(row["source"][0])
-        self.last_readiness = int(row["readiness"][0]) \
-            if "readiness" in row else -1
+        self.last_source = int(field("source"))
+        self.last_readiness = int(field("readiness"))
         if self.t0_ns is None:
             self.t0_ns = stamp
         if not self.quiet and stamp - self.t0_ns >= self.next_ns:
             self.next_ns += self.period_ns
-            d = row["distance"][0]
-            m = margin(d, row["d_min"][0], row["d_max"][0])
+            d = field("distance")
+            m = margin(d, field("d_min"), field("d_max"))
             print(f"  t={(stamp - self.t0_ns) * 1e-9:7.2f}s  D={d:.3f} m  "
-                  f"band margin={m:+.3f} m  level={int(row['level'][0])}",
+                  f"band margin={m:+.3f} m  level={int(field('level'))}",
                   file=sys.stderr, flush=True)
 
 
