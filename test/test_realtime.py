@@ -474,10 +474,30 @@ def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
              for n in (0, 7)]
     try:
         nices = [os.getpriority(os.PRIO_PROCESS, p.proc.pid) for p in procs]
+        groups = [_autogroup_nice(p.proc.pid) for p in procs]
     finally:
         for p in procs:
             p.stop()
     assert nices == [base, min(19, base + 7)]
+    if _autogroup_nice(os.getpid()) is not None:
+        # each in a session of its own: its autogroup carries the nice
+        # (this process's, and the 7 more)
+        assert groups == nices
+    else:
+        assert groups == [None, None]
+
+
+def _autogroup_nice(pid: int) -> int | None:
+    """The nice of the autogroup of ``pid`` ("/autogroup-N nice K"), None
+    where the kernel schedules without autogroups."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as fh:
+            text = fh.read()
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
+            enabled = fh.read().strip() == "1"
+    except OSError:
+        return None
+    return int(text.split()[-1]) if enabled else None
 
 
 def test_engaged_log_time_reads_rcutils_console_lines(tmp_path):

@@ -143,6 +143,30 @@ def resolve_executable(executable: str, env: dict,
     return path
 
 
+def lower_priority(pid: int, nice: int) -> None:
+    """Run the process ``pid`` (just started, in a session of its own) at
+    ``nice``: lower priority for what the control loop does not wait on
+    (raising it needs privileges; lowering never does).
+
+    Where Linux schedules by autogroup (``/proc/sys/kernel/
+    sched_autogroup_enabled``: on in Ubuntu's kernels and on the machines
+    this package was measured on), a session's processes share the CPU as
+    one group, and
+    the groups share it by the group's nice, not by their processes' own:
+    a node in a session of its own at nice +10 weighed as much against the
+    controller as at 0.  So the session's group gets the same nice."""
+    nice = min(19, int(nice))
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+    except OSError:
+        pass
+    try:
+        with open(f"/proc/{pid}/autogroup", "w") as fh:
+            fh.write(str(nice))
+    except OSError:
+        pass    # no autogroup scheduling here (or not ours to change)
+
+
 class NodeProcess:
     """One node in its own process, output to a log file."""
 
@@ -166,14 +190,11 @@ class NodeProcess:
         self.proc = subprocess.Popen(
             self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
             stderr=subprocess.STDOUT, start_new_session=True)
-        if nice:
-            # Lower priority for what the control loop does not wait on
-            # (raising it needs privileges; lowering never does).
-            try:
-                os.setpriority(os.PRIO_PROCESS, self.proc.pid,
-                               os.getpriority(os.PRIO_PROCESS, 0) + nice)
-            except OSError:
-                pass
+        target = os.getpriority(os.PRIO_PROCESS, 0) + nice
+        if target > 0:
+            # (this process's own nice too: a session of its own would
+            # otherwise shed it, :func:`lower_priority`)
+            lower_priority(self.proc.pid, target)
 
     @property
     def alive(self) -> bool:
