@@ -17,11 +17,17 @@ prints the summary's timing figures with the load average around each run:
 SCHED_FIFO (``--realtime-priority 50``).  ``--hog N`` runs N busy loops at
 normal priority beside every run (a machine that also does other work).
 
+Beside every run, the host's own figures (``host_probe.py``): the CPU time
+the hypervisor stole from the machine during the run and how late a
+1 kHz reference sleeper on SCHED_FIFO woke (``--probe-priority``; 0 runs
+it time-shared, ``--no-probe`` not at all).  A FIFO sleeper's wake-ups
+more than a few ms late are stalls no scheduling of the nodes can avoid.
+
 Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
         [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer]
-        [--hog N]
+        [--hog N] [--probe-priority 90 | --no-probe]
 """
 
 from __future__ import annotations
@@ -32,7 +38,10 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+
+import host_probe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,6 +69,9 @@ KEYS = ("steps", "violations", "d_min", "d_max", "controller_cpu_percent", "step
         "state_age_leader_p99_ms", "state_age_follower_p99_ms",
         "cycle_latency_p50_ms", "cycle_latency_p99_ms",
         "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
+#: the host's figures over each run (host_probe.py)
+HOST_KEYS = ("host_steal_percent", "probe_p99_ms", "probe_max_ms",
+             "probe_over_3ms", "probe_over_5ms")
 
 
 def loadavg() -> str:
@@ -76,6 +88,11 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="straight")
     ap.add_argument("--hog", type=int, default=0, metavar="N",
                     help="N busy loops at normal priority during each run")
+    ap.add_argument("--probe-priority", type=int, default=90,
+                    help="SCHED_FIFO priority of the host probe beside "
+                         "each run (0: time-shared)")
+    ap.add_argument("--no-probe", action="store_true",
+                    help="no host probe (the steal is still read)")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
     rows = []
@@ -93,6 +110,17 @@ def main(argv=None) -> int:
             hogs = [subprocess.Popen([sys.executable, "-c",
                                       "while True: pass"])
                     for _ in range(args.hog)]
+            host_out = work / f"{name}_{i}_host.json"
+            steal0 = host_probe.steal_seconds()
+            t0 = time.monotonic()
+            # the probe runs as long as run_scenario does (start-up and
+            # stop included)
+            probe = None if args.no_probe else subprocess.Popen(
+                [sys.executable, str(ROOT / "benchmarks" / "host_probe.py"),
+                 "--duration", str(args.duration + 600),
+                 "--priority", str(args.probe_priority),
+                 "--json", str(host_out)],
+                stdout=subprocess.DEVNULL)
             try:
                 res = subprocess.run(
                     [sys.executable, "-m",
@@ -106,12 +134,21 @@ def main(argv=None) -> int:
                 for h in hogs:
                     h.kill()
                     h.wait()
+                if probe is not None:
+                    probe.terminate()
+                    probe.wait()
+            wall = time.monotonic() - t0
             l1 = loadavg()
             if res.returncode != 0 or not out.is_file():
                 print(f"{name} run {i + 1} failed ({res.returncode}):\n"
                       f"{res.stderr[-2000:]}", file=sys.stderr)
                 continue
             s = json.loads(out.read_text())
+            s["host_steal_percent"] = 100.0 * (
+                host_probe.steal_seconds() - steal0) / (
+                wall * (os.cpu_count() or 1))
+            if host_out.is_file():
+                s.update(json.loads(host_out.read_text()))
             rows.append((name, i + 1, s, l0, l1))
             print(f"{name} run {i + 1} done, loadavg {l0} -> {l1}",
                   file=sys.stderr, flush=True)
@@ -122,7 +159,7 @@ def main(argv=None) -> int:
     w = max(len(k) for k in KEYS)
     print(f"{'':<{w}}  " + "  ".join(f"{n + ' ' + str(i):>12}"
                                      for n, i, *_ in rows))
-    for key in KEYS:
+    for key in KEYS + HOST_KEYS:
         cells = []
         for _, _, s, _, _ in rows:
             v = s.get(key, float("nan"))
