@@ -17,7 +17,11 @@ rows, QP vectors, checks, result).
 Every variant of one (mode, H_p) replays the same states, interleaved pass
 by pass, so a change in the machine's load hits them alike.  Fewer passes
 (and at H_p = 40 and 80 only the first part of the drive) keep the run
-short.  At the end, the lockstep real-time factor
+short.  The rate table's last columns replay the first steps of its
+drives one per T_s, sleeping between them as the controller node does
+(``--no-paced`` leaves them out): on a machine that shares its CPUs, such
+a step runs several times slower than back to back, and that is the step
+time the node reports.  At the end, the lockstep real-time factor
 with and without recording (``bench_lockstep.py``), unless ``--no-lockstep``.
 
 Prints figures, asserts nothing (timing is no pass/fail test)::
@@ -82,6 +86,8 @@ def variants(solvers, forms):
 #: (T_s, H_p) of the rate table: a 0.5 s look-ahead at 20, 50 and 100 Hz,
 #: with the band's rows every 20-25 ms (config/100hz.yaml at 100 Hz).
 RATES = ((0.05, 10), (0.02, 25), (0.01, 50))
+#: steps of the rate table's paced replay (20 s at T_s = 0.05)
+PACED_STEPS = 400
 
 
 def rate_overrides(ts: float, horizon: int) -> dict:
@@ -141,6 +147,28 @@ def one_pass(cfg, states, out=None):
     return fails
 
 
+def paced_pass(cfg, states, period_s: float) -> list:
+    """Replay ``states`` through a fresh controller one step per
+    ``period_s``, sleeping to each period's instant between steps as a
+    node does between its states; the step times [ns].  On a machine that
+    shares its CPUs (a virtual machine), a step that follows a pause runs
+    slower than one of a back-to-back replay: what was in the caches
+    before the pause is gone."""
+    ctrl = FollowerController.from_config(cfg)
+    step = ctrl.step
+    out = []
+    due = time.monotonic()
+    for lp, lt, fp, ft in states:
+        due += period_s
+        wait = due - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        t0 = ns()
+        step(lp, lt, fp, ft)
+        out.append(ns() - t0)
+    return out
+
+
 def passes_for(h: int, base: int) -> int:
     return max(1, base if h <= 10 else base // 2 if h <= 20 else 1)
 
@@ -156,12 +184,17 @@ def rate_table(args) -> None:
     """The default mode (predictive band, DAQP; blocked above H_p = 10) at
     each (T_s, H_p) of :data:`RATES`, on the tight band's hard drives: step
     and solve median / p99 in wall time, and the step's median CPU time
-    (the figure a loaded machine disturbs least)."""
+    (the figure a loaded machine disturbs least); then, unless
+    ``--no-paced``, the step median / p99 of the drive's first
+    :data:`PACED_STEPS` steps replayed one per T_s (:func:`paced_pass`),
+    the rhythm the controller node steps at."""
     print("rate table: default mode, 0.5 s look-ahead, band [0.45, 0.55], "
           "drives reverse + s_curve + stop")
     hdr = (f"{'T_s':>5s} {'H_p':>3s} {'blocks':>6s} {'rows':>4s} {'n':>5s} "
            f"{'step med':>9s} {'step p99':>9s} {'solve med':>9s} "
-           f"{'solve p99':>9s} {'cpu med':>8s} {'fails':>5s}")
+           f"{'solve p99':>9s} {'cpu med':>8s} {'fails':>5s}"
+           + ("" if args.no_paced else
+              f" {'paced med':>9s} {'paced p99':>9s} {'ratio':>8s}"))
     print(hdr + "   [us]")
     print("-" * len(hdr))
     for ts, h in RATES:
@@ -188,8 +221,24 @@ def rate_table(args) -> None:
         print(f"{ts:5.2f} {h:3d} {nb:6d} {ctrl.mode.position_rows:4d} "
               f"{len(st):5d} {np.median(st):9.1f} {np.percentile(st, 99):9.1f} "
               f"{np.median(so):9.1f} {np.percentile(so, 99):9.1f} "
-              f"{np.median(cp):8.1f} {fails:5d}", flush=True)
+              f"{np.median(cp):8.1f} {fails:5d}", end="", flush=True)
+        if not args.no_paced:
+            gc.disable()
+            try:
+                pc = np.asarray(paced_pass(cfg, states[:PACED_STEPS], ts),
+                                float) / 1e3
+            finally:
+                if gc_was:
+                    gc.enable()
+            same = st[:len(pc)]     # the same steps, back to back
+            print(f" {np.median(pc):9.1f} {np.percentile(pc, 99):9.1f} "
+                  f"{np.median(pc) / np.median(same):7.2f}x", end="")
+        print(flush=True)
     print(f"load      {loadavg()} at end of the rate table")
+    if not args.no_paced:
+        print(f"paced: the first {PACED_STEPS} of those steps, one per T_s "
+              f"(sleeping between, as the node does); ratio: its median "
+              f"to the same steps' back to back")
 
 
 def main(argv=None) -> int:
@@ -206,6 +255,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rates", action="store_true",
                     help="skip the rate table (T_s, H_p) = "
                          + ", ".join(f"({t}, {h})" for t, h in RATES))
+    ap.add_argument("--no-paced", action="store_true",
+                    help="no paced replay (one step per T_s) in the rate "
+                         "table")
     ap.add_argument("--passes", type=int, default=3,
                     help="timed passes over the run's states at H_p <= 10 "
                          "(half at 20, one above; default: %(default)s)")
