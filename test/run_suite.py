@@ -9,8 +9,13 @@
 
 Where the machine lets a process take a real-time policy (``chrt -r 10
 true`` succeeds), the two passes run side by side: the wall-clock pass on
-SCHED_RR priority 10, the parallel pass at nice 19 on the CPU it leaves,
-with their ROS domains split (1-80 and 81-100, ``test/domains.py``).
+SCHED_RR priority 10, which takes a core from any time-shared task, and
+the parallel pass time-shared at the caller's own nice on the CPU it
+leaves, with their ROS domains split (1-80 and 81-100,
+``test/domains.py``).  (Not at nice 19: a node process takes its
+caller's nice into its session's autogroup, so every node of the
+parallel pass would run at nice 19 and starve beside any other work on
+the machine.)
 ``--one-after-the-other`` runs them in turn instead (and is what happens
 without the policy); ``--fast`` runs the parallel pass alone.  Both passes
 share one colcon-built test workspace, in a directory removed at the end.
@@ -83,7 +88,7 @@ def main(argv=None) -> int:
                     env=dict(env, CARRY_FOLLOWER_TEST_DOMAINS=
                              WALLCLOCK_DOMAINS))
                 prc = subprocess.call(
-                    ["nice", "-n", "19", *parallel], cwd=ROOT,
+                    parallel, cwd=ROOT,
                     env=dict(env, CARRY_FOLLOWER_TEST_DOMAINS=
                              PARALLEL_DOMAINS))
                 wrc = wc.wait()
