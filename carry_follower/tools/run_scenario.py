@@ -510,12 +510,16 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     try:
         if args.record:
             topics = topics_for(False, args.stamped, args.world)
+            # At the control loop's nice, not --nice's: its session's
+            # group at nice +10 also yielded tenfold to every other session
+            # on the machine, and beside two busy loops it recorded nothing
+            # of a drive's first seconds.
             procs.append(NodeProcess(
                 "recorder", "recorder",
                 ["-p", f"output:={Path(args.record).resolve()}",
                  "-p", f"topics:=[{','.join(topics)}]",
                  "-p", f"types:=[{','.join(topics.values())}]"],
-                env, log_dir, nice=args.nice))
+                env, log_dir))
         if args.world == "plant":
             procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
                 "-p", f"initial_pose:={fmt(leader_start)}",
@@ -744,9 +748,9 @@ def build_parser():
                     help="(realtime) no profile: Fast DDS and rmw defaults "
                          "from the environment")
     ap.add_argument("--nice", type=int, default=10, metavar="N",
-                    help="(realtime) run the recorder, the Twist source and "
-                         "this process N nice levels below the simulators "
-                         "and the controller (0: all alike)")
+                    help="(realtime) run the Twist source and this process "
+                         "N nice levels below the simulators, the controller "
+                         "and the recorder (0: all alike)")
     ap.add_argument("--realtime-priority", type=int, default=0,
                     metavar="P",
                     help="(realtime) run the simulators, the controller, the "
