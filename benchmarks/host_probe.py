@@ -28,6 +28,8 @@ import signal
 import sys
 import time
 
+from carry_follower.ros.realtime import set_fifo_priority
+
 #: wake-up lateness thresholds counted [s]
 THRESHOLDS = (0.001, 0.003, 0.005, 0.010)
 
@@ -44,12 +46,13 @@ def steal_seconds() -> float:
 
 
 def set_priority(priority: int) -> str:
-    """SCHED_FIFO at ``priority`` when > 0 and allowed; the policy got."""
+    """SCHED_FIFO at ``priority`` when > 0 and allowed (the nodes' own
+    ``ros.realtime.set_fifo_priority``); the policy got."""
     if priority <= 0:
         return "time-shared"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError) as exc:
+        set_fifo_priority(priority)
+    except PermissionError as exc:
         print(f"host_probe: SCHED_FIFO {priority} refused ({exc}); "
               "time-shared", file=sys.stderr)
         return "time-shared"

@@ -36,7 +36,6 @@ node equals it.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 
@@ -84,17 +83,10 @@ class ControllerStatus:
 _NEEDED = ("stamp_s", "readiness", "source")
 
 
-@functools.lru_cache(maxsize=16)
-def _label_fields(label: str) -> tuple[str, ...]:
-    """The field names of ``label`` (a publisher keeps one label: split
-    once, not at every record)."""
-    return tuple(label.split(",")) if label else ()
-
-
 def parse_status(label: str, data) -> ControllerStatus:
     """A :class:`ControllerStatus` from a record published under ``label``
     (comma-separated field names); raises :class:`GuardInputError`."""
-    names = _label_fields(label)
+    names = st.label_fields(label)
     missing = [n for n in _NEEDED if n not in names]
     if missing:
         raise GuardInputError("bad_label", f"fields {missing} missing")

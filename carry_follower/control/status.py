@@ -9,7 +9,9 @@ Every value is finite (NaN is never published; a failed QP reports
 
 from __future__ import annotations
 
+import functools
 import math
+from types import MappingProxyType
 
 import numpy as np
 
@@ -66,6 +68,20 @@ def encode(values: dict) -> list[float]:
         v = float(values.get(f, 0.0))
         out.append(v if math.isfinite(v) else 0.0)
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def label_fields(label: str) -> tuple[str, ...]:
+    """The field names of records published under ``label`` (a publisher
+    keeps one label: the readers of every record split it once)."""
+    return tuple(label.split(",")) if label else ()
+
+
+@functools.lru_cache(maxsize=16)
+def label_index(label: str):
+    """``{field: position}`` of ``label``, read-only (cached as
+    :func:`label_fields`)."""
+    return MappingProxyType({n: i for i, n in enumerate(label_fields(label))})
 
 
 def decode_many(label: str, rows) -> dict[str, np.ndarray]:

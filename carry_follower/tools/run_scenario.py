@@ -135,7 +135,6 @@ class Collector:
         # The status as bytes too (cdr.Float64ArrayDecoder), a record
         # every control step.
         self._status_dec = Float64ArrayDecoder()
-        self._status_index: tuple[str, dict] = ("", {})
         if recorder is not None:
             from rclpy.serialization import deserialize_message
             recorder.add_listener("leader/odom", odom("leader"))
@@ -168,16 +167,14 @@ class Collector:
                         self.data, topic, msg), 1000)
 
     def _on_status(self, data: bytes) -> None:
+        from ..control.status import label_index
         from ..ros.convert import Rejected
         self.counts["/follower_controller/status"] += 1
         try:
             label, values = self._status_dec.decode(data)
         except Rejected:
             return
-        if label != self._status_index[0]:
-            self._status_index = (label, {n: i for i, n in
-                                          enumerate(label.split(","))})
-        index = self._status_index[1]
+        index = label_index(label)
         if len(values) != len(index) or "stamp_s" not in index:
             return
         self.data.add_status(label, values)
