@@ -479,25 +479,72 @@ def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
         for p in procs:
             p.stop()
     assert nices == [base, min(19, base + 7)]
-    if _autogroup_nice(os.getpid()) is not None:
-        # each in a session of its own: its autogroup carries the nice
-        # (this process's, and the 7 more)
-        assert groups == nices
+    if _autogroups_enabled():
+        # each in a session of its own, so in an autogroup of its own (this
+        # process may be in none: in init's session its file is empty); the
+        # group carries the node's nice where that is above 0 (a new group
+        # starts at 0, and raising priority is not ours to do)
+        assert groups == [max(0, n) for n in nices]
     else:
         assert groups == [None, None]
 
 
+def test_lower_priority_tries_the_autogroup_write_again_on_eagain(
+        monkeypatch):
+    """Without CAP_SYS_ADMIN the kernel takes one autogroup write per
+    100 ms machine-wide: a node started right after another still gets its
+    group's nice."""
+    import errno
+    from carry_follower.ros import processes
+    written, answers = [], [errno.EAGAIN, errno.EAGAIN, None]
+
+    class FakeFile:
+        def __init__(self, path, mode):
+            self.path = path
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def write(self, text):
+            err = answers.pop(0)
+            if err is not None:
+                raise OSError(err, os.strerror(err))
+            written.append((self.path, text))
+
+    monkeypatch.setattr(processes, "open", FakeFile, raising=False)
+    monkeypatch.setattr(processes.os, "setpriority", lambda *a: None)
+    slept = []
+    monkeypatch.setattr(processes.time, "sleep", slept.append)
+    processes.lower_priority(4242, 12)
+    assert written == [("/proc/4242/autogroup", "12")]
+    assert slept == [processes._AUTOGROUP_RETRY_S] * 2
+    # a refusal other than EAGAIN (no autogroups, not ours) ends the tries
+    answers[:] = [errno.EPERM, None]
+    processes.lower_priority(4242, 3)
+    assert len(answers) == 1 and len(written) == 1
+
+
+def _autogroups_enabled() -> bool:
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
+            return fh.read().strip() == "1"
+    except OSError:
+        return False
+
+
 def _autogroup_nice(pid: int) -> int | None:
     """The nice of the autogroup of ``pid`` ("/autogroup-N nice K"), None
-    where the kernel schedules without autogroups."""
+    where the kernel schedules without autogroups or ``pid`` is in the root
+    group (the file is empty then)."""
     try:
         with open(f"/proc/{pid}/autogroup") as fh:
-            text = fh.read()
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
-            enabled = fh.read().strip() == "1"
+            fields = fh.read().split()
     except OSError:
         return None
-    return int(text.split()[-1]) if enabled else None
+    return int(fields[-1]) if fields and _autogroups_enabled() else None
 
 
 def test_engaged_log_time_reads_rcutils_console_lines(tmp_path):
