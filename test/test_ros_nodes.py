@@ -27,7 +27,7 @@ from carry_follower.nodes.follower_sim import FollowerSim  # noqa: E402
 from carry_follower.nodes.leader_sim import LeaderSim  # noqa: E402
 from carry_follower.params import (ParameterError, load_config,  # noqa: E402
                                    overlay)
-from carry_follower.ros.convert import (ns_to_stamp,  # noqa: E402
+from carry_follower.ros.convert import (ns_to_stamp, stamp_to_ns,  # noqa: E402
                                         state_to_odometry)
 from carry_follower.ros.lockstep import LockstepRunner  # noqa: E402
 from carry_follower.ros.simbase import CLOCK_QOS  # noqa: E402
@@ -394,6 +394,43 @@ def _sim_harness(ctx, node):
     ex.add_node(node)
     ex.add_node(io)
     return io, clock, ex
+
+
+@pytest.mark.parametrize("executor", ["single", "events"])
+def test_free_running_simulators_publish_on_one_grid(ros_context, executor):
+    """Both simulators free-running on the wall clock: each moves its state
+    timer's phase onto the 5 ms grid (from wherever its one-shot start
+    woke) and keeps it there, so their states are stamped within their
+    timers' wake-ups of the same instants."""
+    from rclpy.experimental import EventsExecutor
+    sims = [LeaderSim(context=ros_context), FollowerSim(context=ros_context)]
+    io = Node("grid_io", context=ros_context)
+    stamps = {"leader": [], "follower": []}
+    for which in stamps:
+        io.create_subscription(
+            Odometry, f"{which}/odom",
+            lambda m, w=which: stamps[w].append(stamp_to_ns(m.header.stamp)),
+            1000)
+    ex = (EventsExecutor(context=ros_context) if executor == "events"
+          else SingleThreadedExecutor(context=ros_context))
+    for n in (*sims, io):
+        ex.add_node(n)
+    try:
+        assert wait_for(lambda: all(len(v) >= 150 for v in stamps.values()),
+                        ex, timeout_s=20.0)
+        for sim in sims:
+            a = sim._aligner
+            assert a.aligned, (sim.get_name(), a)
+            assert 0 <= a.attempts <= 3, (sim.get_name(), a)
+            assert sim._timer.timer_period_ns == a.period_ns
+        period = sims[0]._aligner.period_ns
+        for which, v in stamps.items():
+            # the last 100 states' offsets from the grid: the timer's wake-up
+            # (never early); the least of them a fraction of a millisecond
+            off = np.array(v[-100:]) % period
+            assert off.min() < 1_000_000, (which, off.min())
+    finally:
+        _close(ex, io, *sims)
 
 
 def test_follower_sim_rejects_bad_torques_and_times_out(ros_context):

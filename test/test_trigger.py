@@ -189,44 +189,70 @@ def test_bad_settings_are_refused():
         PhaseLockedTrigger(10, drift_divisor=0)
 
 
-def _aligned_firings(delays_ns, n=400, period_ns=5 * MS, seed=0):
-    """A periodic timer kept on the grid by GridAligner: each alignment's
-    one-shot wakes late by the next of ``delays_ns``, the timer's phase is
-    that instant, and each firing wakes a further 20-300 us late.  Returns
-    the firings' offsets from the grid and the aligner."""
+def _aligned_timer(start_delay_ns, n=400, period_ns=5 * MS, seed=0,
+                   late=(20_000, 300_000), loaded=0, loaded_late=None,
+                   steps=()):
+    """A periodic timer kept on the grid by GridAligner as the simulators
+    do, with rcl's arithmetic: its one-shot start wakes ``start_delay_ns``
+    late and the timer's first call is that instant; each call moves the
+    next one on by the period (by whole periods more if it is already
+    past); each firing wakes ``late`` ns after its call (the first
+    ``loaded`` firings ``loaded_late``); the firing observes the next call
+    and a phase move changes the period for one call.  ``steps``: (firing
+    index, ns) jumps of the timer's phase (a stepped clock).  Returns the
+    firings' offsets from the grid and the aligner."""
     from carry_follower.ros.simbase import GridAligner
     rng = np.random.default_rng(seed)
     a = GridAligner(period_ns)
-    delays = iter(delays_ns)
     now = 1_234_567
-    phase = now + a.wait_ns(now) + next(delays)
+    call = now + a.wait_ns(now) + start_delay_ns
+    period, shifted, jumps = period_ns, False, dict(steps)
     offsets = []
-    for _ in range(n):
-        now = phase + int(rng.integers(20_000, 300_000))
+    for k in range(n):
+        call += jumps.get(k, 0)
+        lo, hi = loaded_late if k < loaded else late
+        now = call + int(rng.integers(lo, hi))
         offsets.append(a.offset_ns(now))
-        phase += period_ns
-        if a.observe(now):
-            phase = now + a.wait_ns(now) + next(delays, 100_000)
+        call += period                      # rcl_timer_call, then ...
+        while call < now:
+            call += period
+        if shifted:                         # ... the callback
+            period, shifted = period_ns, False
+        if a.observe(call):
+            period, shifted = period_ns - a.shift_ns, True
     return np.array(offsets), a
 
 
 def test_grid_aligner_brings_a_late_timer_onto_the_grid():
-    """The first alignment woke 1.8 ms late (a busy start-up), the next
-    ones 0.1 ms: the firings end up within the wake-up of the grid."""
-    offsets, a = _aligned_firings([1_800_000, 100_000, 100_000])
-    assert offsets[:16].min() > 1_500_000       # off the grid at first
-    assert 1 <= a.attempts <= 3
-    assert np.all(np.abs(offsets[-200:]) <= 300_000)
+    """The start woke 1.8 ms late (a busy start-up): one phase move, and
+    the firings end up within their wake-up of the grid."""
+    offsets, a = _aligned_timer(1_800_000)
+    assert offsets[:1].min() > 1_500_000        # off the grid at first
+    assert a.attempts == 1 and a.aligned
+    assert np.all((offsets[3:] >= 0) & (offsets[3:] <= 300_000))
 
 
-def test_grid_aligner_gives_up_after_its_attempts():
-    """Alignments whose wake-up alternates between 3 and 0 ms late, so
-    that no lead fits the next: it stops trying after max_attempts and the
-    timer keeps the phase it has."""
-    offsets, a = _aligned_firings([3 * MS, 0] * 50, n=2000)
+def test_grid_aligner_is_not_led_off_the_grid_by_a_loaded_start_up():
+    """Every firing of the first 2 s 0.5-7 ms late (all the nodes starting
+    at once; past half a period a firing's own offset reads as early),
+    from a start 2.5 ms late: one phase move, and on the grid after."""
+    offsets, a = _aligned_timer(2_500_000, n=1200, loaded=400,
+                                loaded_late=(500_000, 7 * MS), seed=4)
+    assert a.attempts == 1 and a.aligned
+    assert np.all((offsets[400:] >= 0) & (offsets[400:] <= 300_000))
+
+
+def test_grid_aligner_follows_a_stepped_clock_and_gives_up_on_one_that_keeps_stepping():
+    """The phase jumps by 2 ms once (the clock stepped): moved back at the
+    next firing.  A clock that steps at every firing: left alone after
+    max_attempts."""
+    offsets, a = _aligned_timer(0, n=400, steps=[(200, 2 * MS)])
+    assert a.attempts == 1 and a.aligned
+    assert np.all((offsets[203:] >= 0) & (offsets[203:] <= 300_000))
+    offsets, a = _aligned_timer(0, n=400,
+                                steps=[(k, 2 * MS) for k in range(400)])
     assert a.attempts == a.max_attempts
-    tail = offsets[-500:]
-    assert np.ptp(tail) <= 300_000          # one phase, kept
+    assert np.abs(offsets[-100:]).max() > 1 * MS      # left where it is
 
 
 def test_grid_aligner_offsets_are_signed_from_the_nearest_instant():
@@ -270,47 +296,6 @@ def test_a_slow_loop_on_fast_states_steps_once_a_period():
     assert len(steps) == pytest.approx(60, abs=1)
     assert wd.late_cycles == 0
     assert ages.max() <= 1 * MS
-
-
-def test_grid_aligner_once_aligned_ignores_a_burst_of_late_firings():
-    """On the grid, then 150 ms in which every firing wakes 1-2 ms late
-    (load): no re-alignment.  Then the phase really moves by 2 ms (the
-    clock stepped): re-aligned after the confirming windows."""
-    from carry_follower.ros.simbase import GridAligner
-    a = GridAligner(5 * MS)
-    rng = np.random.default_rng(2)
-    t = 10 * 5 * MS
-    for k in range(64):                          # on the grid: aligned
-        assert not a.observe(t + k * 5 * MS + 50_000)
-    assert a.aligned and a.attempts == 0
-    t += 64 * 5 * MS
-    for k in range(30):                          # a burst of load
-        late = int(rng.integers(1 * MS, 2 * MS))
-        assert not a.observe(t + k * 5 * MS + late)
-    t += 30 * 5 * MS
-    for k in range(32):                          # back on the grid
-        assert not a.observe(t + k * 5 * MS + 50_000)
-    t += 32 * 5 * MS
-    fired = [a.observe(t + k * 5 * MS + 2 * MS + 50_000)
-             for k in range(16 * (a.confirm_windows + 1))]
-    assert fired.count(True) == 1 and not any(fired[:16 * 3])
-    assert a.lead_ns == 2 * MS + 50_000
-
-
-def test_grid_aligner_once_aligned_lets_a_small_offset_be():
-    """Aligned, then every firing 0.2-0.4 ms late for a long while (the
-    wake-up under load, above the 150 us tolerance): not worth a state and
-    a new phase, no re-alignment."""
-    from carry_follower.ros.simbase import GridAligner
-    a = GridAligner(5 * MS)
-    for k in range(32):
-        a.observe(k * 5 * MS + 30_000)
-    assert a.aligned
-    rng = np.random.default_rng(3)
-    assert not any(a.observe((32 + k) * 5 * MS
-                             + int(rng.integers(200_000, 400_000)))
-                   for k in range(400))
-    assert a.attempts == 0
 
 
 def test_a_lagging_grid_does_not_hold_pairs_back_to_the_next_state():

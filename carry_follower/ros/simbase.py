@@ -153,6 +153,7 @@ class SimNodeBase(Node):
             # controller locked to their states sees both fresh)
             self._aligner = GridAligner(int(round(period * 1e9)))
             self._timer = None
+            self._period_shifted = False
             self._align()
 
     def declare_body(self, child_frame_id: str, initial_pose) -> list:
@@ -235,119 +236,121 @@ class SimNodeBase(Node):
         self.destroy_timer(self._align_timer)
         self._align_timer = None
         self._timer = self.create_timer(self._state_period_s, self._on_timer)
-        self._on_timer()
+        self._on_timer(fired=False)
 
-    def _on_timer(self) -> None:
+    def _on_timer(self, fired: bool = True) -> None:
+        """``fired``: called by the timer (its next call is then set), not
+        at its creation."""
         now = self.get_clock().now().nanoseconds
         a = self._aligner
+        if self._period_shifted:
+            # the changed period ran once: the phase moved, back to it
+            self._timer.timer_period_ns = a.period_ns
+            self._period_shifted = False
         was_aligned = a.aligned
-        if a.observe(now):
-            # the firings drifted off the grid (the timer's phase is the
-            # instant it was created, late by the alignment's own wake-up):
-            # start it again, that much earlier
+        if fired and self._next_call_ns() is not None \
+                and a.observe(self._next_call):
+            # the timer's phase is off the grid (it is the instant the
+            # timer was created, late by the one-shot's wake-up): rcl's
+            # next call is the last one plus the period, so the period
+            # after the next call that much shorter (or longer) moves it
+            # onto the grid
             self.get_logger().info(
-                f"state timer {a.last_offset_ns * 1e-3:.0f} us off the "
-                f"{a.period_ns * 1e-6:g} ms grid: re-aligned "
+                f"state timer {a.shift_ns * 1e-3:.0f} us off the "
+                f"{a.period_ns * 1e-6:g} ms grid: phase moved "
                 f"(attempt {a.attempts} of {a.max_attempts})")
-            self.destroy_timer(self._timer)
-            self._timer = None
-            self._align()
+            self._timer.timer_period_ns = a.period_ns - a.shift_ns
+            self._period_shifted = True
         elif a.aligned and not was_aligned:
             self.get_logger().info(
                 f"state timer on the {a.period_ns * 1e-6:g} ms grid "
                 f"({a.last_offset_ns * 1e-3:+.0f} us) after {a.attempts} "
-                f"re-alignment(s)")
+                f"phase move(s)")
         self._advance_to(now, publish_each=False)
+
+    def _next_call_ns(self) -> int | None:
+        """The instant of the state timer's next call on its clock (rclpy
+        gives only the time until it), into ``self._next_call``; None when
+        the two clock readings around it are more than
+        ``_NEXT_CALL_WINDOW_NS`` apart (the process was preempted there:
+        the instant is not known well enough to move the phase by)."""
+        clock = self.get_clock()
+        t0 = clock.now().nanoseconds
+        until = self._timer.time_until_next_call()
+        t1 = clock.now().nanoseconds
+        if until is None or t1 - t0 > _NEXT_CALL_WINDOW_NS:
+            return None
+        self._next_call = (t0 + t1) // 2 + until
+        return self._next_call
+
+
+#: :meth:`SimNodeBase._next_call_ns`: the most the two clock readings around
+#: the timer's time-until-next-call may be apart [ns]
+_NEXT_CALL_WINDOW_NS = 20_000
 
 
 @dataclass
 class GridAligner:
-    """Keeps a periodic timer's firings on the clock's grid of its period
+    """Keeps a periodic timer's phase on the clock's grid of its period
     (ROS-free; integer nanoseconds on any clock).
 
     A timer's phase is the instant it was created; created from a one-shot
     timer aimed at a grid instant, it is late by that timer's wake-up
-    (0.1-1 ms seen here), and two simulators aligned so differ by as much.
-    :meth:`observe` takes each firing's time: once the smallest offset from
-    the nearest grid instant over ``window`` firings exceeds ``tolerance_ns``
-    it returns True, and the next :meth:`wait_ns` aims that much earlier
-    (``lead_ns``), at most ``max_attempts`` times.  The offset taken is the
-    window's smallest: a firing comes late by its wake-up, never early, so
-    a loaded start-up (every node starting at once) does not skew it.
-    Once a window was within the tolerance, it takes ``confirm_windows``
-    windows in a row off the grid by the same offset, more than
-    ``realign_ns``, to re-align: a burst of load makes every firing of a
-    window late, and re-creating the timer then would cost a state and
-    move the phase off the grid."""
+    (0.1-1 ms seen here, several ms in a loaded start-up), and two
+    simulators started so differ by as much.  :meth:`observe` takes, at
+    each firing, the instant of the timer's next call (rcl's: the last one
+    plus the period, whatever the wake-ups, so it is the phase exactly,
+    also under load): off the nearest grid instant by more than
+    ``tolerance_ns``, it returns True and :attr:`shift_ns` says how far to
+    move the phase earlier.  The node gives the timer's next period that
+    much less, and the one after it the period again (at most
+    ``max_attempts`` times: a clock that keeps stepping is left alone).
+
+    (This replaced re-creating the timer from a new one-shot, judged on the
+    firings' own times, which a loaded start-up led astray: firings late
+    by more than half a period read as early.  Once, one simulator kept a
+    phase 1.4 ms off the other's for a whole drive.)"""
 
     period_ns: int
-    tolerance_ns: int = 150_000
-    window: int = 16
-    max_attempts: int = 20
+    tolerance_ns: int = 20_000
+    max_attempts: int = 50
+    #: the phase moved earlier so far, by all the shifts [ns]
     lead_ns: int = 0
     attempts: int = 0
-    #: once aligned: windows in a row off by more than realign_ns before
-    #: a re-alignment
-    confirm_windows: int = 4
-    realign_ns: int = 500_000
-    #: the smallest offset of the last full window [ns]
+    #: the shift asked for by the last True of :meth:`observe` [ns]
+    shift_ns: int = 0
+    #: the next call's offset from the grid at the last :meth:`observe`
     last_offset_ns: int = 0
-    #: a window has been within the tolerance (since the last re-alignment)
+    #: the last observed phase was within the tolerance
     aligned: bool = False
-    offsets: list = field(default_factory=list)
-    pending: list = field(default_factory=list)
 
     def __post_init__(self):
         if self.period_ns <= 0:
             raise ValueError(f"period_ns = {self.period_ns}: must be > 0")
 
-    def offset_ns(self, now_ns: int) -> int:
-        """Signed offset of ``now_ns`` from the nearest grid instant."""
+    def offset_ns(self, t_ns: int) -> int:
+        """Signed offset of ``t_ns`` from the nearest grid instant."""
         half = self.period_ns // 2
-        return (now_ns + half) % self.period_ns - half
+        return (t_ns + half) % self.period_ns - half
 
     def wait_ns(self, now_ns: int) -> int:
-        """Time from ``now_ns`` to the next grid instant, less the lead
-        (at least a quarter period, so the aim is never in the past)."""
-        wait = self.period_ns - now_ns % self.period_ns - self.lead_ns
+        """Time from ``now_ns`` to the next grid instant (at least a
+        quarter period, so the aim is never in the past): the one-shot that
+        starts the timer."""
+        wait = self.period_ns - now_ns % self.period_ns
         while wait < self.period_ns // 4:
             wait += self.period_ns
         return wait
 
-    def observe(self, now_ns: int) -> bool:
-        """Record a firing at ``now_ns``; True: re-align now."""
-        if self.attempts >= self.max_attempts:
-            return False
-        self.offsets.append(self.offset_ns(now_ns))
-        if len(self.offsets) < self.window:
-            return False
-        # a firing is late by the wake-up, never early: the earliest of
-        # the window is the timer's phase
-        off = min(self.offsets)
-        self.offsets.clear()
+    def observe(self, next_call_ns: int) -> bool:
+        """The timer's next call is at ``next_call_ns``; True: move the
+        phase earlier by :attr:`shift_ns` now."""
+        off = self.offset_ns(next_call_ns)
         self.last_offset_ns = off
-        if abs(off) <= self.tolerance_ns:
-            self.aligned = True
-            self.pending.clear()
+        self.aligned = abs(off) <= self.tolerance_ns
+        if self.aligned or self.attempts >= self.max_attempts:
             return False
-        if self.aligned:
-            # Once on the grid, a timer's phase does not drift on its own
-            # clock: a window off it is load (every firing of it late)
-            # far more often than a phase that moved.  Re-align only on
-            # ``confirm_windows`` windows in a row, off by more than
-            # ``realign_ns``, that agree.
-            if abs(off) <= self.realign_ns:
-                self.pending.clear()
-                return False
-            self.pending.append(off)
-            if len(self.pending) < self.confirm_windows:
-                return False
-            if max(self.pending) - min(self.pending) > 2 * self.tolerance_ns:
-                self.pending.pop(0)
-                return False
-            off = min(self.pending, key=abs)
-            self.pending.clear()
-            self.aligned = False
+        self.shift_ns = off
         self.lead_ns += off
         self.attempts += 1
         return True
