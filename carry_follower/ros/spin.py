@@ -173,13 +173,13 @@ def run_node(factory, name: str, args=None,
 #: context's shutdown) may take before the process exits without the rest
 #: [s]; a node whose ``destroy_node`` is work that must finish (the
 #: recorder closes its bag) sets ``teardown_timeout_s = None``.  Below
-#: ``stop_all``'s 5 s with a second to spare for the backstop's exit on a
-#: loaded machine (at 3.5 s, a held interpreter's exit came 5.3 s after the
-#: SIGINT on one), with the controller's wait for its zero torque to be
-#: acknowledged (at most 2 s) inside it.
+#: ``stop_all``'s 5 s, the backstop below included, with 1.5 s to spare for
+#: a loaded machine (at 3.5 + 1 s, a held interpreter's exit came 5.3 s
+#: after the SIGINT on one), with the controller's wait for its zero torque
+#: to be acknowledged (at most 2 s) inside it.
 TEARDOWN_TIMEOUT_S = 3.0
 #: ``faulthandler``'s exit after a bound passed with the interpreter held [s]
-TEARDOWN_BACKSTOP_S = 1.0
+TEARDOWN_BACKSTOP_S = 0.5
 
 
 def _bounded(call, timeout_s: float) -> bool:
