@@ -86,6 +86,8 @@ def label_index(label: str):
 
 def decode_many(label: str, rows) -> dict[str, np.ndarray]:
     """Column arrays from records published under ``label``."""
-    names = label.split(",")
+    names = label_fields(label)
+    if not names:
+        return {}
     a = np.asarray(rows, dtype=float).reshape(-1, len(names))
     return {n: a[:, i] for i, n in enumerate(names)}
