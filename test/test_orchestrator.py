@@ -480,6 +480,19 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
             read_until(proc, "driving the leader")
             assert _await_driving_torque(ros_context), \
                 "no torque other than zero within 60 s of the drive's start"
+            # the recorder at the control loop's nice (beside other load a
+            # niced recorder lost a drive's first seconds), the Twist
+            # source --nice's 10 below it; each in a session of its own,
+            # so its autogroup carries the same nice
+            nodes = _node_children(proc.pid)
+            base = os.getpriority(os.PRIO_PROCESS, 0)
+            for name, want in (("recorder", base),
+                               ("twist_player", min(19, base + 10))):
+                assert name in nodes, sorted(nodes)
+                nice, group = nodes[name]
+                assert nice == want, (name, nice, want)
+                if group is not None:
+                    assert group == max(0, want), (name, group, want)
             for _ in range(3):
                 read_until(proc, "  t=")
         else:
@@ -502,6 +515,33 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
     assert len(torques) > 10
     assert any(abs(x) > 0 for d in torques for x in d)
     assert torques[-1] == [0.0, 0.0]
+
+
+def _node_children(pid: int) -> dict:
+    """``{node name: (nice, autogroup nice or None)}`` of the node
+    processes whose parent is ``pid`` (``__node:=NAME`` on their command
+    line); the autogroup's nice is None where there are no autogroups."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            group = (d / "autogroup").read_text().split()
+        except OSError:
+            continue
+        # "pid (comm) state ppid ...": comm may hold spaces
+        if int(stat.rsplit(")", 1)[1].split()[1]) != pid:
+            continue
+        names = [a[len(b"__node:="):].decode() for a in argv
+                 if a.startswith(b"__node:=")]
+        if names:
+            with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
+                on = fh.read().strip() == "1"
+            out[names[0]] = (os.getpriority(os.PRIO_PROCESS, int(d.name)),
+                             int(group[-1]) if on and group else None)
+    return out
 
 
 class _Child:
