@@ -44,9 +44,26 @@ def start_tool(tool, args, env):
 
 
 def reap(proc):
-    """Kill if still running and close the pipes."""
+    """Stop if still running and close the pipes: SIGINT first (a tool's
+    own clean stop, its nodes' too), SIGKILL after 20 s, and then the node
+    processes it started, which are in sessions of their own and would
+    otherwise run on, loading the machine for every later test."""
     if proc.poll() is None:
-        proc.kill()
+        children = _child_pids(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        except ValueError:  # already communicated: pipes closed
+            proc.wait(timeout=20)
+        for pid in children:
+            try:
+                if b"carry_follower" in Path(
+                        f"/proc/{pid}/cmdline").read_bytes():
+                    os.kill(pid, signal.SIGKILL)
+            except (OSError, ProcessLookupError):
+                pass    # gone (stopped by the tool's own SIGINT)
     try:
         proc.communicate(timeout=30)
     except ValueError:  # already communicated: pipes closed
@@ -517,29 +534,39 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
     assert torques[-1] == [0.0, 0.0]
 
 
+def _child_pids(pid: int) -> list[int]:
+    """The processes whose parent is ``pid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            # "pid (comm) state ppid ...": comm may hold spaces
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
 def _node_children(pid: int) -> dict:
     """``{node name: (nice, autogroup nice or None)}`` of the node
     processes whose parent is ``pid`` (``__node:=NAME`` on their command
     line); the autogroup's nice is None where there are no autogroups."""
     out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
+    for child in _child_pids(pid):
+        d = Path(f"/proc/{child}")
         try:
-            stat = (d / "stat").read_text()
             argv = (d / "cmdline").read_bytes().split(b"\0")
             group = (d / "autogroup").read_text().split()
         except OSError:
-            continue
-        # "pid (comm) state ppid ...": comm may hold spaces
-        if int(stat.rsplit(")", 1)[1].split()[1]) != pid:
             continue
         names = [a[len(b"__node:="):].decode() for a in argv
                  if a.startswith(b"__node:=")]
         if names:
             with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
                 on = fh.read().strip() == "1"
-            out[names[0]] = (os.getpriority(os.PRIO_PROCESS, int(d.name)),
+            out[names[0]] = (os.getpriority(os.PRIO_PROCESS, child),
                              int(group[-1]) if on and group else None)
     return out
 
