@@ -4,8 +4,6 @@ core simulator, in real time, and run_scenario --faults in both modes."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -27,6 +25,7 @@ from carry_follower.simulation.scenarios import load_scenario  # noqa: E402
 from carry_follower.simulation.sim import simulate  # noqa: E402
 
 from conftest import lockstep_run, wait_for  # noqa: E402
+from test_orchestrator import run_tool  # noqa: E402
 
 #: Every fault at once, torques included.
 EVERYTHING = {
@@ -146,10 +145,7 @@ def test_relay_in_real_time_delays_drops_and_perturbs(ros_context):
 
 
 def _run_tool(args, env, timeout):
-    return subprocess.run(
-        [sys.executable, "-m", "carry_follower.tools.run_scenario",
-         *map(str, args)], env=env, capture_output=True, text=True,
-        timeout=timeout)
+    return run_tool("run_scenario", args, env, timeout)
 
 
 def _status_of(bag):

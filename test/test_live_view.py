@@ -27,7 +27,7 @@ from carry_follower.tools.run_scenario import TOPICS
 
 from domains import next_domain_id
 from foxglove_client import collect
-from test_orchestrator import rosbags_messages, run_tool
+from test_orchestrator import reap, rosbags_messages, run_tool
 
 pytestmark = pytest.mark.ros
 
@@ -67,8 +67,7 @@ def live_run(tmp_path_factory):
         out, _ = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+            reap(proc)
     assert proc.returncode == 0, err_path.read_text()
     return {"dir": d, "info": info, "channels": channels, "got": got,
             "proto": proto, "stdout": out}

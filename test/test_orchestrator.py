@@ -31,9 +31,22 @@ METRIC_KEYS = ("d_min", "d_max", "violations", "time_outside_band_s",
 
 
 def run_tool(tool, args, env=None, timeout=300):
-    return subprocess.run([sys.executable, "-m", f"carry_follower.tools.{tool}",
-                           *map(str, args)], env=env or os.environ.copy(),
-                          capture_output=True, text=True, timeout=timeout)
+    """``python -m carry_follower.tools.TOOL ARGS`` to its end, as
+    ``subprocess.run`` with output captured; past ``timeout`` it is stopped
+    as :func:`reap` stops it (its nodes too) and TimeoutExpired raised."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", f"carry_follower.tools.{tool}",
+         *map(str, args)], env=env or os.environ.copy(),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        reap(proc)
+        raise
+    finally:
+        if proc.poll() is None:     # interrupted otherwise (e.g. Ctrl-C)
+            reap(proc)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def start_tool(tool, args, env):
@@ -68,8 +81,9 @@ def reap(proc):
         proc.communicate(timeout=30)
     except ValueError:  # already communicated: pipes closed
         pass
-    if proc.stdout is not None and not proc.stdout.closed:
-        proc.stdout.close()
+    for pipe in (proc.stdout, proc.stderr):
+        if pipe is not None and not pipe.closed:
+            pipe.close()
 
 
 def read_until(proc, needle, timeout=60.0):

@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
-import sys
 
 import pytest
 
@@ -19,6 +17,7 @@ pytestmark = pytest.mark.ros
 
 from conftest import wait_for  # noqa: E402
 from test_ros_nodes import Harness  # noqa: E402
+from test_orchestrator import run_tool  # noqa: E402
 
 
 def _diag_messages(h):
@@ -104,12 +103,6 @@ def test_readiness_of():
 
 
 # -- run_scenario waits for the controller --------------------------------------
-
-def run_tool(tool, args, env, timeout=300):
-    return subprocess.run([sys.executable, "-m", f"carry_follower.tools.{tool}",
-                           *map(str, args)], env=env, capture_output=True,
-                          text=True, timeout=timeout)
-
 
 @pytest.mark.slow
 def test_run_scenario_does_not_drive_before_the_controller_engages(
