@@ -164,7 +164,7 @@ def lower_priority(pid: int, nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, pid, nice)
     except OSError:
         pass
-    for attempt in range(_AUTOGROUP_TRIES):
+    for _ in range(_AUTOGROUP_TRIES):
         try:
             with open(f"/proc/{pid}/autogroup", "w") as fh:
                 fh.write(str(nice))

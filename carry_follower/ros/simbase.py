@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -248,8 +248,8 @@ class SimNodeBase(Node):
             self._timer.timer_period_ns = a.period_ns
             self._period_shifted = False
         was_aligned = a.aligned
-        if fired and self._next_call_ns() is not None \
-                and a.observe(self._next_call):
+        next_call = self._next_call_ns() if fired else None
+        if next_call is not None and a.observe(next_call):
             # the timer's phase is off the grid (it is the instant the
             # timer was created, late by the one-shot's wake-up): rcl's
             # next call is the last one plus the period, so the period
@@ -270,18 +270,17 @@ class SimNodeBase(Node):
 
     def _next_call_ns(self) -> int | None:
         """The instant of the state timer's next call on its clock (rclpy
-        gives only the time until it), into ``self._next_call``; None when
-        the two clock readings around it are more than
-        ``_NEXT_CALL_WINDOW_NS`` apart (the process was preempted there:
-        the instant is not known well enough to move the phase by)."""
+        gives only the time until it); None when the two clock readings
+        around it are more than ``_NEXT_CALL_WINDOW_NS`` apart (the process
+        was preempted there: the instant is not known well enough to move
+        the phase by)."""
         clock = self.get_clock()
         t0 = clock.now().nanoseconds
         until = self._timer.time_until_next_call()
         t1 = clock.now().nanoseconds
         if until is None or t1 - t0 > _NEXT_CALL_WINDOW_NS:
             return None
-        self._next_call = (t0 + t1) // 2 + until
-        return self._next_call
+        return (t0 + t1) // 2 + until
 
 
 #: :meth:`SimNodeBase._next_call_ns`: the most the two clock readings around
@@ -314,8 +313,6 @@ class GridAligner:
     period_ns: int
     tolerance_ns: int = 20_000
     max_attempts: int = 50
-    #: the phase moved earlier so far, by all the shifts [ns]
-    lead_ns: int = 0
     attempts: int = 0
     #: the shift asked for by the last True of :meth:`observe` [ns]
     shift_ns: int = 0
@@ -351,7 +348,6 @@ class GridAligner:
         if self.aligned or self.attempts >= self.max_attempts:
             return False
         self.shift_ns = off
-        self.lead_ns += off
         self.attempts += 1
         return True
 
