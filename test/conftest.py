@@ -72,6 +72,27 @@ def wait_for(cond, executor, timeout_s: float = 5.0) -> bool:
     return True
 
 
+def autogroups_enabled() -> bool:
+    """The kernel shares the CPU between sessions' autogroups."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
+            return fh.read().strip() == "1"
+    except OSError:
+        return False
+
+
+def autogroup_nice(pid: int) -> int | None:
+    """The nice of the autogroup of ``pid`` ("/autogroup-N nice K"), None
+    where the kernel schedules without autogroups or ``pid`` is in the root
+    group (the file is empty then)."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as fh:
+            fields = fh.read().split()
+    except OSError:
+        return None
+    return int(fields[-1]) if fields and autogroups_enabled() else None
+
+
 def lockstep_run(ctx, cfg, scenario, duration=None, sim_params=None,
                  odom_stamps=None, world="plant", faults=None, inspect=None):
     """The nodes in lockstep (:class:`LockstepRunner`, with the fault relay

@@ -20,7 +20,7 @@ from carry_follower.params import load_config
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
 
-from conftest import REALTIME_STRAIGHT_S
+from conftest import REALTIME_STRAIGHT_S, autogroup_nice
 from domains import next_domain_id
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -40,11 +40,8 @@ def run_tool(tool, args, env=None, timeout=300):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        reap(proc)
-        raise
     finally:
-        if proc.poll() is None:     # interrupted otherwise (e.g. Ctrl-C)
+        if proc.poll() is None:     # timed out, or interrupted (Ctrl-C)
             reap(proc)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
@@ -65,11 +62,12 @@ def reap(proc):
         children = _child_pids(proc.pid)
         proc.send_signal(signal.SIGINT)
         try:
-            proc.communicate(timeout=20)
+            try:
+                proc.communicate(timeout=20)
+            except ValueError:  # already communicated: pipes closed
+                proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
-        except ValueError:  # already communicated: pipes closed
-            proc.wait(timeout=20)
         for pid in children:
             try:
                 if b"carry_follower" in Path(
@@ -566,22 +564,18 @@ def _child_pids(pid: int) -> list[int]:
 def _node_children(pid: int) -> dict:
     """``{node name: (nice, autogroup nice or None)}`` of the node
     processes whose parent is ``pid`` (``__node:=NAME`` on their command
-    line); the autogroup's nice is None where there are no autogroups."""
+    line); the autogroup's nice as :func:`conftest.autogroup_nice`."""
     out = {}
     for child in _child_pids(pid):
-        d = Path(f"/proc/{child}")
         try:
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-            group = (d / "autogroup").read_text().split()
+            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
         names = [a[len(b"__node:="):].decode() for a in argv
                  if a.startswith(b"__node:=")]
         if names:
-            with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
-                on = fh.read().strip() == "1"
             out[names[0]] = (os.getpriority(os.PRIO_PROCESS, child),
-                             int(group[-1]) if on and group else None)
+                             autogroup_nice(child))
     return out
 
 

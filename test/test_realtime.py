@@ -15,7 +15,7 @@ from carry_follower.ros.processes import engaged_log_ns
 
 pytestmark = pytest.mark.ros
 
-from conftest import wait_for  # noqa: E402
+from conftest import autogroup_nice, autogroups_enabled, wait_for  # noqa: E402
 from test_ros_nodes import Harness  # noqa: E402
 from test_orchestrator import run_tool  # noqa: E402
 
@@ -467,12 +467,12 @@ def test_node_process_can_run_at_lower_priority(workspace, tmp_path):
              for n in (0, 7)]
     try:
         nices = [os.getpriority(os.PRIO_PROCESS, p.proc.pid) for p in procs]
-        groups = [_autogroup_nice(p.proc.pid) for p in procs]
+        groups = [autogroup_nice(p.proc.pid) for p in procs]
     finally:
         for p in procs:
             p.stop()
     assert nices == [base, min(19, base + 7)]
-    if _autogroups_enabled():
+    if autogroups_enabled():
         # each in a session of its own, so in an autogroup of its own (this
         # process may be in none: in init's session its file is empty); the
         # group carries the node's nice where that is above 0 (a new group
@@ -518,26 +518,6 @@ def test_lower_priority_tries_the_autogroup_write_again_on_eagain(
     answers[:] = [errno.EPERM, None]
     processes.lower_priority(4242, 3)
     assert len(answers) == 1 and len(written) == 1
-
-
-def _autogroups_enabled() -> bool:
-    try:
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as fh:
-            return fh.read().strip() == "1"
-    except OSError:
-        return False
-
-
-def _autogroup_nice(pid: int) -> int | None:
-    """The nice of the autogroup of ``pid`` ("/autogroup-N nice K"), None
-    where the kernel schedules without autogroups or ``pid`` is in the root
-    group (the file is empty then)."""
-    try:
-        with open(f"/proc/{pid}/autogroup") as fh:
-            fields = fh.read().split()
-    except OSError:
-        return None
-    return int(fields[-1]) if fields and _autogroups_enabled() else None
 
 
 def test_engaged_log_time_reads_rcutils_console_lines(tmp_path):
