@@ -334,3 +334,38 @@ def test_the_pair_keeps_its_offset_when_one_source_s_stamps_wobble():
     lock.stepped(50_300_000, 50 * MS, 47_600_000)
     assert not lock.ready(100_300_000, 100 * MS, 95_100_000)
     assert lock.ready(100_400_000, 100 * MS, 100_100_000)
+
+def _late_stamps(late):
+    """200 Hz states of both robots, 0.5 ms in transit; ``late``: {(robot,
+    k): ns} states of the 5 ms instant k whose timer fired that much late
+    (stamped, and sent, that much after the instant)."""
+    arr = []
+    for k in range(400):
+        for which, ph in (("leader", 0), ("follower", 30_000)):
+            stamp = k * 5 * MS + ph + late.get((which, k), 0)
+            arr.append((stamp + 500_000, which, stamp))
+    return sorted(arr)
+
+
+@pytest.mark.parametrize("late", [
+    {("follower", 100): 2_850_000},
+    {("leader", 100): 3_900_000},
+    {("follower", 100): 2_850_000, ("leader", 202): 2_600_000,
+     ("follower", 302): 4_500_000}])
+def test_a_state_stamped_late_is_its_instant_s_state(late):
+    """A simulator's timer that fired 2.6-4.5 ms late stamps its state so
+    (as realtime runs showed, three late cycles of four in one 30 s run):
+    past the slack of 2 ms from its robot's grid, yet the state of that
+    instant, not of the next (due 5 ms after it).  The loop steps on it at
+    its arrival and stays on its grid: no period without a torque, every
+    other step at its usual time."""
+    steps, ages, _ = _run(_late_stamps(late))
+    d = np.diff(steps)
+    assert d.max() < 15 * MS              # no empty period
+    assert len(steps) == 200
+    for (which, k), ns in late.items():
+        if k % 2 == 0:                    # an instant the loop steps on
+            t = k * 5 * MS + (30_000 if which == "follower" else 0) + ns
+            assert t + 500_000 in steps
+    usual = [s for s in steps if (s - 530_000) % (10 * MS) == 0]
+    assert len(usual) == 200 - sum(k % 2 == 0 for _, k in late)

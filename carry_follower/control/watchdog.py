@@ -122,7 +122,13 @@ class PhaseLockedTrigger:
     used, a pair stamped within the slack of each other starts the lock;
     from then on the two stamps must keep their offset (followed slowly,
     within the slack), so the lock never drifts onto one robot's state a
-    state interval older than the other's.
+    state interval older than the other's.  The offset is judged with a
+    state stamped after its instant taken at the instant
+    (:meth:`_pair_stamps`): one stamped late past the slack (its source's
+    timer fired late, as a simulator's does now and then by 2.5-4.5 ms)
+    is that instant's state and is stepped on at its arrival, not taken
+    for another instant's and waited past; one stamped early is judged as
+    it is.
     So the step follows the states' arrival by its own computing time, not
     by a free-running timer's phase against them, and each robot is judged
     on its own stamps: a source whose stamps lag its arrival (a remote
@@ -217,13 +223,15 @@ class PhaseLockedTrigger:
         elif not (self._next_period(0, leader_stamp, ul)
                   and self._next_period(1, follower_stamp, uf)):
             return False
-        elif self.pair_offset_ns is not None and \
-                abs(leader_stamp - follower_stamp - self.pair_offset_ns) > \
-                self._pair_slack_ns():
-            # both are of the next period, but one robot's is a state
-            # older (or newer) against the other's than the lock's pair:
-            # its state of the instant is still to come
-            return False
+        elif self.pair_offset_ns is not None:
+            # a state stamped late (its source's timer fired late) is its
+            # instant's state and pairs with the other robot's
+            gl, gf = self._pair_stamps(leader_stamp, follower_stamp)
+            if abs(gl - gf - self.pair_offset_ns) > self._pair_slack_ns():
+                # both are of the next period, but one robot's is a state
+                # older (or newer) against the other's than the lock's
+                # pair: its state of the instant is still to come
+                return False
         # a burst of queued states is one step: half a period at least
         # since the last step.  No more than that, and not a gate on the
         # grid of due instants: a pair held back after a late step waits
@@ -244,7 +252,8 @@ class PhaseLockedTrigger:
             shift = late if late < 0 else late // self.drift_divisor
             self.next_due_ns = due + self.period_ns + shift
         if leader_stamp is not None and follower_stamp is not None:
-            d = leader_stamp - follower_stamp
+            pl, pf = self._pair_stamps(leader_stamp, follower_stamp)
+            d = pl - pf
             ref = self.pair_offset_ns
             if ref is None or abs(d - ref) > self._pair_slack_ns():
                 self.pair_offset_ns = d     # a new lock (or a deadline's)
@@ -256,6 +265,22 @@ class PhaseLockedTrigger:
                               enumerate(zip((leader_stamp, follower_stamp),
                                             self.used)))
         return due
+
+    def _pair_stamps(self, leader_stamp: int, follower_stamp: int) -> tuple:
+        """The stamps the pair's offset is judged on: a stamp up to half a
+        period after the nearest instant of its robot's grid of periods
+        from the one it used is taken at that instant (a late state is its
+        instant's state), an earlier one as it is (a state before the
+        instant is a state older than the other robot's)."""
+        out = []
+        for stamp, used in zip((leader_stamp, follower_stamp), self.used):
+            if used is not None and stamp > used:
+                nominal = used + self.period_ns * round(
+                    (stamp - used) / self.period_ns)
+                if nominal > used:
+                    stamp = min(stamp, nominal)
+            out.append(stamp)
+        return tuple(out)
 
     def _on_grid(self, i: int, stamp: int | None,
                  used: int | None) -> int | None:
