@@ -369,3 +369,42 @@ def test_a_state_stamped_late_is_its_instant_s_state(late):
             assert t + 500_000 in steps
     usual = [s for s in steps if (s - 530_000) % (10 * MS) == 0]
     assert len(usual) == 200 - sum(k % 2 == 0 for _, k in late)
+
+
+@pytest.mark.parametrize("late_robot", ["leader", "follower"])
+def test_a_lock_on_pairs_a_state_apart_heals(late_robot):
+    """20 Hz on 200 Hz states, the other robot's states 0.3 ms after
+    ``late_robot``'s.  The first step is the deadline's, on the held
+    states: one robot's newest is a state (5 ms) older than the other's,
+    and that offset became the lock's, kept for good (a realtime 20 Hz
+    run's odometry-to-torque median was 6.4-6.7 ms in two of four).  A
+    pair nearer the same instant than the lock's offset by more than the
+    slack re-locks on it: from the second period on, the loop steps on
+    states of one instant, at most 0.3 ms apart."""
+    lock = PhaseLockedTrigger(50 * MS)
+    other = "follower" if late_robot == "leader" else "leader"
+    newest = {}
+    arr = []
+    for k in range(-4, 200):
+        arr.append((k * 5 * MS + 500_000, late_robot, k * 5 * MS))
+        arr.append((k * 5 * MS + 800_000, other, k * 5 * MS + 300_000))
+    arr.sort()
+    steps, pairs = [], []
+    for t, which, stamp in arr:
+        newest[which] = stamp
+        if len(newest) < 2:
+            continue
+        if not steps and t >= 20 * MS + 500_000:
+            # the deadline's step: the other robot's state of 20 ms is
+            # still to come, its newest is 5 ms older
+            lock.stepped(t, newest["leader"], newest["follower"])
+            steps.append(t)
+            pairs.append(newest["leader"] - newest["follower"])
+            continue
+        if steps and lock.ready(t, newest["leader"], newest["follower"]):
+            lock.stepped(t, newest["leader"], newest["follower"])
+            steps.append(t)
+            pairs.append(newest["leader"] - newest["follower"])
+    assert abs(pairs[0]) > 4 * MS           # the deadline's pair
+    assert np.all(np.abs(pairs[2:]) <= 300_000)
+    assert np.all(np.abs(np.diff(steps[2:]) - 50 * MS) <= 1_000)

@@ -213,6 +213,7 @@ class PhaseLockedTrigger:
                 self._see(i, stamp)
         if leader_stamp is None or follower_stamp is None:
             return False
+        self._relock_nearer(leader_stamp, follower_stamp)
         ul, uf = self.used
         if ul is None or uf is None:
             # nothing used yet: a pair of the same instant (a deadline
@@ -265,6 +266,27 @@ class PhaseLockedTrigger:
                               enumerate(zip((leader_stamp, follower_stamp),
                                             self.used)))
         return due
+
+    def _relock_nearer(self, leader_stamp: int, follower_stamp: int) -> None:
+        """After a step on a pair a state apart (a deadline's step on the
+        held states, one robot's newest a state older than the other's),
+        the other robot's state of the same instant comes within the same
+        period: a pair nearer one instant than the lock's offset by more
+        than the slack, neither of the next period, becomes the lock's
+        (offset and used stamps), so the next step is on states of one
+        instant.  A lock a source's delay set (its stamps lag the other's
+        by the delay) is never nearer: it stays."""
+        ul, uf = self.used
+        ref = self.pair_offset_ns
+        if ul is None or uf is None or ref is None \
+                or leader_stamp < ul or follower_stamp < uf \
+                or self._next_period(0, leader_stamp, ul) \
+                or self._next_period(1, follower_stamp, uf):
+            return
+        d = leader_stamp - follower_stamp
+        if abs(d) < abs(ref) - self._pair_slack_ns():
+            self.pair_offset_ns = d
+            self.used = (leader_stamp, follower_stamp)
 
     def _pair_stamps(self, leader_stamp: int, follower_stamp: int) -> tuple:
         """The stamps the pair's offset is judged on: a stamp up to half a
