@@ -26,7 +26,8 @@ more than a few ms late are stalls no scheduling of the nodes can avoid.
 Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
-        [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer]
+        [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer,
+                   100hz-s100]
         [--hog N] [--probe-priority 90 | --no-probe]
 """
 
@@ -60,6 +61,9 @@ CONFIGS = {
                    "--realtime-priority", "50"], {}),
     # 100 Hz with the free-running timer instead of the phase lock
     "100hz-timer": (["--controller-param", "realtime_trigger:=timer"], {}),
+    # the default with the simulators' states at 100 Hz, one per control
+    # period, instead of 200 Hz (docs/rate.md: tried, not kept)
+    "100hz-s100": (["--state-rate", "100"], {}),
 }
 #: the targets at the default (a 60 s drive, time-shared)
 TARGETS = {"late_cycles": 0, "step_time_p99_us": 2000.0,

@@ -8,9 +8,11 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 
 from carry_follower.control import status as st
+from carry_follower.ros.convert import stamp_to_ns
 from carry_follower.ros.processes import engaged_log_ns
 
 pytestmark = pytest.mark.ros
@@ -152,7 +154,7 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
         res = run_tool("run_scenario", [
             "--mode", "realtime", "--scenario", "straight", "--duration", 3,
             "--record", bag, "--summary-json", out, "--quiet",
-            "--log-dir", logs, "--no-dds-profile"], env)
+            "--log-dir", logs, "--no-dds-profile", "--state-rate", 50], env)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "controller engaged" in res.stderr
     assert ("Fast DDS profile" in res.stderr) == profile
@@ -169,6 +171,17 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
              if deserialize(type_name, cdr).linear.x != 0.0]
     assert drive, "the leader was never driven"
     assert min(drive) > engaged_at
+    # The simulators' states: at their state_rate (200 Hz), or at
+    # --state-rate (50 Hz here), stamped at their timer's firings on the
+    # grid of that period.
+    period_ns = 5_000_000 if profile else 20_000_000
+    for topic in ("/leader/odom", "/follower/odom"):
+        stamps = np.array([stamp_to_ns(deserialize(t, cdr).header.stamp)
+                           for _, t, _, cdr in BagReader(bag).messages(
+                               [topic])])
+        assert len(stamps) > 100, topic
+        gaps = np.diff(stamps)
+        assert abs(np.median(gaps) - period_ns) < 1_000_000, (topic, gaps)
     s = json.loads(out.read_text())
     assert s["steps"] > 0
     # The latency budget is in the summary, and it is a real run's: the
@@ -532,3 +545,19 @@ def test_engaged_log_time_reads_rcutils_console_lines(tmp_path):
     log.write_text("[INFO] [1797545052.5] [x]: not engaged yet\n")
     assert engaged_log_ns(log) is None
     assert engaged_log_ns(tmp_path / "missing.log") is None
+
+
+def test_state_rate_is_a_realtime_rate_of_hz(capsys):
+    """``run_scenario --state-rate``: a finite rate >= 0, and only for the
+    free-running simulators (lockstep publishes every sub-step)."""
+    from carry_follower.tools import run_scenario
+    parser = run_scenario.build_parser()
+    assert parser.parse_args(["--state-rate", "200"]).state_rate == 200.0
+    assert parser.parse_args([]).state_rate is None
+    for bad in ("-1", "nan", "inf", "fast"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--state-rate", bad])
+        assert "a state rate is" in capsys.readouterr().err
+    assert run_scenario.main(["--mode", "lockstep", "--scenario", "straight",
+                              "--state-rate", "200"]) == 2
+    assert "--mode realtime" in capsys.readouterr().err

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -453,6 +454,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             cfg.with_overrides({f"robot.{k}": v for k, v in
                                 plant.to_mapping().items()}),
             work / "plant_params.yaml"))]
+    sim_args = ([] if args.state_rate is None
+                else ["-p", f"state_rate:={args.state_rate!r}"])
     ros_args = []
     if args.params_file:
         ros_args += ["--params-file", str(Path(args.params_file).resolve())]
@@ -518,7 +521,8 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                  "-p", f"types:=[{','.join(topics.values())}]"],
                 env, log_dir))
         if args.world == "plant":
-            procs.append(NodeProcess("leader_sim", "leader_sim", ros_args + [
+            procs.append(NodeProcess("leader_sim", "leader_sim",
+                                     ros_args + sim_args + [
                 "-p", f"initial_pose:={fmt(leader_start)}",
                 "-p", f"stamped:={'true' if args.stamped else 'false'}"],
                 env, log_dir))
@@ -543,12 +547,13 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
             ctrl_remaps = ["-p", "intent_stamped:=true"]
         if args.world == "plant":
             procs.append(NodeProcess("follower_sim", "follower_sim",
-                                     ros_args + plant_args + plant_remaps + [
+                                     ros_args + plant_args + plant_remaps
+                                     + sim_args + [
                 "-p", f"initial_pose:={fmt(follower_start)}"], env, log_dir))
         else:
             # both robots and the load, behind the simulators' topics
             procs.append(NodeProcess("carry_world", "carry_world",
-                                     ros_args + plant_remaps + [
+                                     ros_args + plant_remaps + sim_args + [
                 "-p", f"leader_initial_pose:={fmt(leader_start)}",
                 "-p", f"follower_initial_pose:={fmt(follower_start)}",
                 "-p", f"stamped:={'true' if args.stamped else 'false'}"],
@@ -714,6 +719,17 @@ def _ros_param_arg(text: str) -> str:
     return text
 
 
+def _state_rate_arg(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = math.nan
+    if not (math.isfinite(rate) and rate >= 0.0):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a state rate is a finite number of Hz >= 0")
+    return rate
+
+
 def build_parser():
     ap = build_arg_parser(
         "run_scenario", "Run the leader, follower plant and RHC controller "
@@ -756,6 +772,11 @@ def build_parser():
                          "parameter); needs CAP_SYS_NICE, else each warns "
                          "and runs at normal priority (default 0: normal "
                          "scheduling)")
+    ap.add_argument("--state-rate", type=_state_rate_arg, metavar="HZ",
+                    help="(realtime) the simulators publish their states at "
+                         "HZ (their state_rate parameter, default 200; 0: "
+                         "every integration sub-step): the odometry rate "
+                         "the controller gets, and D is sampled at it")
     ap.add_argument("--startup-timeout", type=float,
                     default=STARTUP_TIMEOUT_S, metavar="S",
                     help="(realtime) give up when the controller is not "
@@ -801,6 +822,11 @@ def main(argv=None) -> int:
                              "states of every sub-step (not "
                              "--leader-from-bag, --control-rate-states)")
         plant_from_args(args, cfg)  # a bad --plant-params fails here
+        if args.state_rate is not None and args.mode != "realtime":
+            raise ValueError("--state-rate is the free-running simulators' "
+                             "rate (--mode realtime); lockstep publishes "
+                             "every sub-step (or, with "
+                             "--control-rate-states, every T_s)")
         if args.world == "mujoco":
             if args.plant_params:
                 raise ValueError("--plant-params: the MuJoCo world builds "
