@@ -335,6 +335,7 @@ def test_the_pair_keeps_its_offset_when_one_source_s_stamps_wobble():
     assert not lock.ready(100_300_000, 100 * MS, 95_100_000)
     assert lock.ready(100_400_000, 100 * MS, 100_100_000)
 
+
 def _late_stamps(late):
     """200 Hz states of both robots, 0.5 ms in transit; ``late``: {(robot,
     k): ns} states of the 5 ms instant k whose timer fired that much late
