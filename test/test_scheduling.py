@@ -1,9 +1,12 @@
 """Real-time scheduling of the control-loop nodes (``realtime_priority``,
 ``run_scenario --realtime-priority``): every thread on SCHED_FIFO, threads
-started later too, the refusal without CAP_SYS_NICE, the range checks."""
+started later too, the refusal without CAP_SYS_NICE, the range checks; and
+their time-shared priority (``nice``, ``run_scenario --loop-nice``): every
+thread and the session's autogroup at that nice."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -15,8 +18,9 @@ from pathlib import Path
 import pytest
 
 from carry_follower.params import ParameterError
-from carry_follower.ros.realtime import set_fifo_priority
+from carry_follower.ros.realtime import set_fifo_priority, set_nice
 
+from conftest import autogroups_enabled
 from test_orchestrator import read_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,24 +68,31 @@ def test_refused_without_cap_sys_nice():
     assert got == {"refused": "Operation not permitted"}
 
 
-@pytest.mark.parametrize("prio", [0, 100, -1])
-def test_priority_out_of_range_is_refused(prio):
-    with pytest.raises(ValueError, match="must be in 1..99"):
-        set_fifo_priority(prio)
+@pytest.mark.parametrize("setter, value, msg", [
+    (set_fifo_priority, 0, "must be in 1..99"),
+    (set_fifo_priority, 100, "must be in 1..99"),
+    (set_fifo_priority, -1, "must be in 1..99"),
+    (set_nice, 20, "must be in -20..19"),
+    (set_nice, -21, "must be in -20..19")])
+def test_priority_out_of_range_is_refused(setter, value, msg):
+    with pytest.raises(ValueError, match=msg):
+        setter(value)
 
 
 @pytest.mark.ros
-def test_node_parameter_range(ros_context):
+@pytest.mark.parametrize("name, bad, good", [("realtime_priority", 100, 30),
+                                             ("nice", 20, -5)])
+def test_node_parameter_range(ros_context, name, bad, good):
     from rclpy.parameter import Parameter
     from carry_follower.nodes.follower_controller import \
         FollowerControllerNode
-    with pytest.raises(ParameterError, match="realtime_priority"):
+    with pytest.raises(ParameterError, match=name):
         FollowerControllerNode(context=ros_context, parameter_overrides=[
-            Parameter("realtime_priority", value=100)])
+            Parameter(name, value=bad)])
     node = FollowerControllerNode(context=ros_context, parameter_overrides=[
-        Parameter("realtime_priority", value=30)])
+        Parameter(name, value=good)])
     try:
-        assert node.realtime_priority == 30
+        assert getattr(node, name) == good
     finally:
         node.destroy_node()
 
@@ -97,18 +108,38 @@ def _policies(pid: int) -> set:
     return out
 
 
-@pytest.mark.ros
-@pytest.mark.parametrize("refused", [False, True])
-def test_node_process_runs_its_threads_on_fifo_or_says_it_cannot(
-        domain_id, refused):
+@contextlib.contextmanager
+def _node_process(domain_id: int, refused: bool, node: str, param: str):
+    """The package's ``node`` in a process (and a session) of its own with
+    ``-p param``, without CAP_SYS_NICE where ``refused``; stopped by SIGINT
+    at the end, which it must exit from with 0."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
                PYTHONUNBUFFERED="1")
     prefix = NO_SYS_NICE if refused else ()
     proc = subprocess.Popen(
-        [*prefix, sys.executable, "-m", "carry_follower.nodes.leader_sim",
-         "--ros-args", "-p", "realtime_priority:=23"], env=env, cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [*prefix, sys.executable, "-m", f"carry_follower.nodes.{node}",
+         "--ros-args", "-p", param], env=env, cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
     try:
+        yield proc
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+    assert proc.returncode == 0
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("refused", [False, True])
+def test_node_process_runs_its_threads_on_fifo_or_says_it_cannot(
+        domain_id, refused):
+    with _node_process(domain_id, refused, "leader_sim",
+                       "realtime_priority:=23") as proc:
         if refused:
             out = read_until(proc, "SCHED_FIFO refused", timeout=30.0)
             assert "running at normal priority" in out
@@ -121,22 +152,17 @@ def test_node_process_runs_its_threads_on_fifo_or_says_it_cannot(
             pol = _policies(proc.pid)
             assert pol == {(os.SCHED_FIFO, 23)}, pol
             assert len(os.listdir(f"/proc/{proc.pid}/task")) > 1
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-    assert proc.returncode == 0
 
 
 def test_run_scenario_refuses_a_bad_priority():
     for args, msg in ((["--mode", "realtime", "--realtime-priority", "100"],
                        "must be in 0..99"),
                       (["--mode", "lockstep", "--realtime-priority", "5"],
-                       "needs --mode realtime")):
+                       "needs --mode realtime"),
+                      (["--mode", "realtime", "--loop-nice", "-21"],
+                       "--loop-nice -21: must be in -20..19"),
+                      (["--mode", "lockstep", "--loop-nice", "-5"],
+                       "--loop-nice needs --mode realtime")):
         res = subprocess.run([sys.executable, "-m",
                               "carry_follower.tools.run_scenario",
                               "--scenario", "straight", *args],
@@ -144,6 +170,97 @@ def test_run_scenario_refuses_a_bad_priority():
                              cwd=ROOT)
         assert res.returncode == 2, res.stderr
         assert msg in res.stderr
+
+
+# -- nice ------------------------------------------------------------------
+
+#: Runs in a child: a thread before, the nice, a thread after; prints every
+#: thread's nice, what set_nice returned and the autogroup file.
+_NICE_CHILD = """
+import json, os, threading
+from carry_follower.ros.realtime import set_nice
+stop = threading.Event()
+threading.Thread(target=stop.wait).start()
+try:
+    n, group = set_nice({nice})
+    threading.Thread(target=stop.wait).start()
+    out = [os.getpriority(os.PRIO_PROCESS, int(t))
+           for t in os.listdir("/proc/self/task")]
+    with open("/proc/self/autogroup") as fh:
+        ag = fh.read().split()
+    print(json.dumps({{"set": n, "group": group, "threads": out,
+                      "autogroup": ag}}))
+except PermissionError as exc:
+    print(json.dumps({{"refused": exc.strerror}}))
+finally:
+    stop.set()
+"""
+
+
+def _nice_child(nice: int, prefix=(), session: bool = True) -> dict:
+    res = subprocess.run([*prefix, sys.executable, "-c",
+                          _NICE_CHILD.format(nice=nice)],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT,
+                         start_new_session=session)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def test_nice_on_every_thread_and_the_session_s_group():
+    got = _nice_child(-4)
+    assert got["set"] == 2          # this thread and the one before
+    assert got["threads"] == [-4, -4, -4]
+    # a session of its own: its own autogroup, which takes the nice
+    assert got["group"] is autogroups_enabled()
+    if autogroups_enabled():
+        assert got["autogroup"][-2:] == ["nice", "-4"]
+
+
+def test_nice_leaves_a_shared_session_s_group_alone():
+    """A process that does not lead its session (a node started from a
+    shell) leaves the group, which it shares with the shell, as it is."""
+    got = _nice_child(3, session=False)
+    assert got["threads"] == [3, 3, 3]
+    assert got["group"] is False
+    mine = Path("/proc/self/autogroup").read_text().split()
+    assert got["autogroup"] == mine
+
+
+def test_nice_below_zero_refused_without_cap_sys_nice():
+    got = _nice_child(-4, prefix=NO_SYS_NICE)
+    assert got == {"refused": "Permission denied"} or \
+        got == {"refused": "Operation not permitted"}, got
+
+
+def _nices(pid: int) -> set:
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.add(os.getpriority(os.PRIO_PROCESS, int(tid)))
+        except ProcessLookupError:
+            pass
+    return out
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("refused", [False, True])
+def test_node_process_runs_at_its_nice_or_says_it_cannot(domain_id, refused):
+    with _node_process(domain_id, refused, "follower_sim",
+                       "nice:=-3") as proc:
+        if refused:
+            base = os.getpriority(os.PRIO_PROCESS, 0)
+            out = read_until(proc, "nice -3: refused", timeout=30.0)
+            assert f"running at nice {base}" in out
+            time.sleep(0.3)
+            assert proc.poll() is None
+            assert _nices(proc.pid) == {base}
+        else:
+            read_until(proc, "nice -3 on", timeout=30.0)
+            assert _nices(proc.pid) == {-3}
+            assert len(os.listdir(f"/proc/{proc.pid}/task")) > 1
+            if autogroups_enabled():
+                ag = Path(f"/proc/{proc.pid}/autogroup").read_text().split()
+                assert ag[-2:] == ["nice", "-3"]
 
 
 # -- numpy's BLAS threads in the node processes ---------------------------------

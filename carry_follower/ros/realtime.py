@@ -1,4 +1,5 @@
-"""Real-time scheduling of a node process (``realtime_priority``).
+"""Real-time scheduling of a node process (``realtime_priority``), and its
+time-shared priority (``nice``).
 
 A control-loop node (the simulators, the controller, the carry guard, the
 fault relay) declares ``realtime_priority``: 0 keeps the normal
@@ -12,19 +13,84 @@ priority.  Linux keeps 5 % of every second for other tasks
 (``/proc/sys/kernel/sched_rt_runtime_us``), so a looping node cannot lock
 the machine up.
 
-:func:`set_fifo_priority` is ROS-free.
+A node that stays time-shared can still take the CPU before the
+machine's other tasks: ``nice`` (-20..19; 0 leaves it as it is) sets every
+thread of its process to that nice, and, where Linux schedules by
+autogroup and the process leads its session (as every node
+``run_scenario`` starts does), the session's group too: the groups share
+the CPU by the group's nice, not by their processes' own.  Below 0 it
+needs ``CAP_SYS_NICE`` (root, or a ``nice`` limit in
+``/etc/security/limits.conf``); refused, the node says so and runs on.
+
+:func:`set_fifo_priority` and :func:`set_nice` are ROS-free.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 
 #: ``realtime_priority``'s range (SCHED_FIFO priorities; 0: off).
 PRIORITY_MAX = 99
 DESCRIPTION = ("SCHED_FIFO priority of every thread of this node's process, "
                "set once it is built (0: normal scheduling); needs "
                "CAP_SYS_NICE, else a warning and normal scheduling")
+
+
+#: ``nice``'s range (0: the process's nice left as it is).
+NICE_MIN, NICE_MAX = -20, 19
+NICE_DESCRIPTION = ("nice of every thread of this node's process and, when "
+                    "the process leads its session, of the session's "
+                    "autogroup, set once it is built (0: left as it is); "
+                    "below 0 needs CAP_SYS_NICE, else a warning; unused on "
+                    "SCHED_FIFO")
+
+
+def set_nice(nice: int, tasks: str = "/proc/self/task",
+             autogroup: str = "/proc/self/autogroup") -> tuple[int, bool]:
+    """Set every thread of this process to ``nice`` and, when the process
+    leads its session, the session's autogroup (where there is one);
+    returns ``(threads set, autogroup set)``.  Raises ``PermissionError``
+    when the kernel refuses (a nice below the process's needs
+    CAP_SYS_NICE), ``ValueError`` for a nice out of -20..19."""
+    nice = int(nice)
+    if not NICE_MIN <= nice <= NICE_MAX:
+        raise ValueError(f"nice {nice}: must be in {NICE_MIN}..{NICE_MAX}")
+    # This thread first (on Linux a nice is a thread's, and a thread
+    # started meanwhile inherits it from the one that starts it).
+    own = threading.get_native_id()
+    os.setpriority(os.PRIO_PROCESS, own, nice)
+    done = 1
+    try:
+        tids = os.listdir(tasks)
+    except FileNotFoundError:
+        tids = []
+    for tid in tids:
+        if int(tid) == own:
+            continue
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except ProcessLookupError:
+            continue        # the thread ended meanwhile
+        done += 1
+    group = False
+    # Without CAP_SYS_ADMIN the kernel takes one autogroup write per 100 ms
+    # machine-wide (EAGAIN to the rest): tried again, as
+    # ``processes.lower_priority`` does.
+    for _ in range(4 if os.getsid(0) == os.getpid() else 0):
+        try:
+            with open(autogroup, "w") as fh:
+                fh.write(str(nice))
+            group = True
+            break
+        except BlockingIOError:
+            time.sleep(0.11)
+        except PermissionError:
+            raise
+        except OSError:
+            break           # no autogroup scheduling here
+    return done, group
 
 
 def set_fifo_priority(priority: int, tasks: str = "/proc/self/task") -> int:
@@ -56,20 +122,25 @@ def set_fifo_priority(priority: int, tasks: str = "/proc/self/task") -> int:
 
 
 def declare_realtime_priority(node) -> int:
-    """Declare ``realtime_priority`` on ``node`` and keep it as
-    ``node.realtime_priority`` (applied by :func:`apply_realtime_priority`
-    when the node's process spins it)."""
+    """Declare ``realtime_priority`` and ``nice`` on ``node`` and keep them
+    as ``node.realtime_priority`` and ``node.nice`` (applied by
+    :func:`apply_realtime_priority` when the node's process spins it)."""
     from .params import declare_plain
     node.realtime_priority = int(declare_plain(
         node, "realtime_priority", 0, DESCRIPTION, lo=0, hi=PRIORITY_MAX))
+    node.nice = int(declare_plain(node, "nice", 0, NICE_DESCRIPTION,
+                                  lo=NICE_MIN, hi=NICE_MAX))
     return node.realtime_priority
 
 
 def apply_realtime_priority(node) -> bool:
-    """Apply ``node.realtime_priority`` (if the node declared it) to this
-    process; logs the outcome.  Returns True when SCHED_FIFO was set."""
+    """Apply ``node.realtime_priority`` and ``node.nice`` (if the node
+    declared them) to this process; logs the outcome.  Returns True when
+    SCHED_FIFO was set (the nice is then not applied: FIFO threads do not
+    use it)."""
     priority = getattr(node, "realtime_priority", 0)
     if not priority:
+        _apply_nice(node)
         return False
     log = node.get_logger()
     try:
@@ -78,6 +149,26 @@ def apply_realtime_priority(node) -> bool:
         log.warning(f"realtime_priority {priority}: SCHED_FIFO refused "
                     f"({exc.strerror}); running at normal priority (needs "
                     f"CAP_SYS_NICE or an rtprio limit)")
+        _apply_nice(node)
         return False
     log.info(f"SCHED_FIFO priority {priority} on {n} thread(s)")
+    return True
+
+
+def _apply_nice(node) -> bool:
+    nice = getattr(node, "nice", 0)
+    if not nice:
+        return False
+    log = node.get_logger()
+    try:
+        n, group = set_nice(nice)
+    except PermissionError as exc:
+        log.warning(f"nice {nice}: refused ({exc.strerror}); running at "
+                    f"nice {os.getpriority(os.PRIO_PROCESS, 0)} (below 0 "
+                    f"needs CAP_SYS_NICE or a nice limit)")
+        return False
+    where = ("and its session's autogroup" if group else
+             "(its session's autogroup, which it does not lead or which "
+             "this kernel lacks, left as it is)")
+    log.info(f"nice {nice} on {n} thread(s) {where}")
     return True
