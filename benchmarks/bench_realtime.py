@@ -27,7 +27,7 @@ Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
         [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer,
-                   100hz-s100]
+                   100hz-s100,100hz-nice]
         [--hog N] [--probe-priority 90 | --no-probe]
 """
 
@@ -64,6 +64,9 @@ CONFIGS = {
     # the default with the simulators' states at 100 Hz, one per control
     # period, instead of 200 Hz (docs/rate.md: tried, not kept)
     "100hz-s100": (["--state-rate", "100"], {}),
+    # the default with the control loop time-shared at nice -10 (the
+    # machine's own management agent's), its session groups too
+    "100hz-nice": (["--loop-nice", "-10"], {}),
 }
 #: the targets at the default (a 60 s drive, time-shared)
 TARGETS = {"late_cycles": 0, "step_time_p99_us": 2000.0,

@@ -495,9 +495,12 @@ def _await_driving_torque(context, timeout_s: float = 60.0) -> bool:
 def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
                                                 ros_context):
     bag = tmp_path / "stopped"
+    # realtime: the control loop at nice -2 (--loop-nice), time-shared
+    loop_nice = ["--loop-nice", -2] if mode == "realtime" else []
     proc = start_tool("run_scenario", ["--mode", mode, "--scenario",
                                        "circle", *HZ20, "--record", bag,
-                                       "--progress-period", 0.5], ws_env)
+                                       "--progress-period", 0.5, *loop_nice],
+                      ws_env)
     try:
         if mode == "realtime":
             # Mid-drive: once the drive began, the controller seen driving
@@ -509,19 +512,27 @@ def test_ctrl_c_finishes_the_bag_and_exits_zero(tmp_path, ws_env, mode,
             read_until(proc, "driving the leader")
             assert _await_driving_torque(ros_context), \
                 "no torque other than zero within 60 s of the drive's start"
-            # the recorder at the control loop's nice (beside other load a
+            # the recorder at this process's nice (beside other load a
             # niced recorder lost a drive's first seconds), the Twist
-            # source --nice's 10 below it; each in a session of its own,
-            # so its autogroup carries the same nice
+            # source --nice's 10 below it, the control loop at
+            # --loop-nice's -2; each in a session of its own, so its
+            # autogroup carries the same nice
             nodes = _node_children(proc.pid)
             base = os.getpriority(os.PRIO_PROCESS, 0)
-            for name, want in (("recorder", base),
-                               ("twist_player", min(19, base + 10))):
+            # (a new group starts at 0: run_scenario raises no group but
+            # the loop's)
+            loop = [(n, -2, -2) for n in ("leader_sim", "follower_sim",
+                                          "follower_controller",
+                                          "carry_guard")]
+            twist = min(19, base + 10)
+            for name, want, want_group in (
+                    ("recorder", base, max(0, base)),
+                    ("twist_player", twist, max(0, twist)), *loop):
                 assert name in nodes, sorted(nodes)
                 nice, group = nodes[name]
                 assert nice == want, (name, nice, want)
                 if group is not None:
-                    assert group == max(0, want), (name, group, want)
+                    assert group == want_group, (name, group, want_group)
             for _ in range(3):
                 read_until(proc, "  t=")
         else:

@@ -464,7 +464,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     if args.realtime_priority:
         # the control loop: simulators, controller, guard, fault relay
         rt_args = ["-p", f"realtime_priority:={args.realtime_priority}"]
-        ros_args += rt_args
+    if args.loop_nice:
+        rt_args += ["-p", f"nice:={args.loop_nice}"]
+    ros_args += rt_args
     if scenario is not None:
         leader_start = scenario.leader_start
         follower_start = scenario.follower_start
@@ -772,6 +774,14 @@ def build_parser():
                          "parameter); needs CAP_SYS_NICE, else each warns "
                          "and runs at normal priority (default 0: normal "
                          "scheduling)")
+    ap.add_argument("--loop-nice", type=int, default=0, metavar="N",
+                    help="(realtime) run the simulators, the controller, the "
+                         "carry guard and the fault relay, and their "
+                         "session's groups, at nice N, time-shared (-20..19; "
+                         "their nice parameter); below 0 needs CAP_SYS_NICE, "
+                         "else each warns and runs at its nice (default 0: "
+                         "left as it is).  --nice still counts from this "
+                         "process")
     ap.add_argument("--state-rate", type=_state_rate_arg, metavar="HZ",
                     help="(realtime) the simulators publish their states at "
                          "HZ (their state_rate parameter, default 200; 0: "
@@ -850,6 +860,12 @@ def main(argv=None) -> int:
                              f": must be in 0..{PRIORITY_MAX}")
         if args.realtime_priority and args.mode != "realtime":
             raise ValueError("--realtime-priority needs --mode realtime")
+        from ..ros.realtime import NICE_MAX, NICE_MIN
+        if not NICE_MIN <= args.loop_nice <= NICE_MAX:
+            raise ValueError(f"--loop-nice {args.loop_nice}: must be in "
+                             f"{NICE_MIN}..{NICE_MAX}")
+        if args.loop_nice and args.mode != "realtime":
+            raise ValueError("--loop-nice needs --mode realtime")
         if args.scenario == "teleop":
             if args.mode != "realtime":
                 raise ValueError("--scenario teleop needs --mode realtime")
