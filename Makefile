@@ -70,8 +70,8 @@ evaluate: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_step.py
-	$(PY) benchmarks/bench_realtime.py --configs 100hz,20hz,100hz-fifo --duration 60
-	$(PY) benchmarks/bench_realtime.py --configs 100hz --duration 60 --hog 2
+	$(PY) benchmarks/bench_realtime.py --configs 100hz,100hz-nice,20hz,100hz-fifo --duration 60
+	$(PY) benchmarks/bench_realtime.py --configs 100hz,100hz-nice --duration 60 --hog 2
 
 process-faults: $(STAMP)
 	$(PY) -m carry_follower.tools.process_faults --runs 6 --compare
