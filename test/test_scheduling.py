@@ -263,6 +263,52 @@ def test_node_process_runs_at_its_nice_or_says_it_cannot(domain_id, refused):
                 assert ag[-2:] == ["nice", "-3"]
 
 
+def test_scheduling_refusals_read_from_the_node_logs(tmp_path):
+    from types import SimpleNamespace
+    from carry_follower.ros.processes import scheduling_refusals
+    logs = {
+        "leader_sim": "[WARN] [1798178165.84] [leader_sim]: nice -10: "
+                      "refused (Permission denied); running at nice 0\n"
+                      "[WARN] [1798178165.90] [leader_sim]: nice -10: "
+                      "refused (again)\n",
+        "follower_controller":
+            "[INFO] [1.0] [follower_controller]: engaged\n"
+            "[WARN] [1798178166.06] [follower_controller]: "
+            "realtime_priority 50: SCHED_FIFO refused (Operation not "
+            "permitted); running at normal priority\n"
+            "[WARN] [1798178166.07] [follower_controller]: nice -10: "
+            "refused (Permission denied)\n",
+        "carry_guard": "[INFO] [1.0] [carry_guard]: nice -10 on 9 "
+                       "thread(s) and its session's autogroup\n"}
+    procs = []
+    for name, text in logs.items():
+        (tmp_path / f"{name}.log").write_text(text)
+        procs.append(SimpleNamespace(name=name,
+                                     log_path=tmp_path / f"{name}.log"))
+    procs.append(SimpleNamespace(name="gone", log_path=tmp_path / "no.log"))
+    assert scheduling_refusals(procs) == {
+        "nice -10": ["leader_sim", "follower_controller"],
+        "realtime_priority 50": ["follower_controller"]}
+    assert scheduling_refusals(procs[2:]) == {}
+
+
+@pytest.mark.slow
+def test_run_scenario_says_when_the_loop_s_nice_is_refused():
+    """Without CAP_SYS_NICE the drive goes on, time-shared, and
+    run_scenario says which nodes were refused."""
+    res = subprocess.run(
+        [*NO_SYS_NICE, sys.executable, "-m",
+         "carry_follower.tools.run_scenario", "--mode", "realtime",
+         "--scenario", "straight", "--duration", "1", "--loop-nice", "-4"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    line = [ln for ln in res.stderr.splitlines() if "refused in" in ln]
+    assert line == ["realtime: nice -4 refused in leader_sim, follower_sim, "
+                    "follower_controller, carry_guard (needs CAP_SYS_NICE): "
+                    "they run time-shared at this process's nice"], \
+        res.stderr[-3000:]
+
+
 # -- numpy's BLAS threads in the node processes ---------------------------------
 
 #: Prints the node module's OPENBLAS_NUM_THREADS and the thread count of

@@ -354,3 +354,28 @@ def engaged_log_ns(log_path: str | Path) -> int | None:
             frac = m.group(2).decode()
             return int(m.group(1)) * 10**9 + int(frac.ljust(9, "0")[:9])
     return None
+
+
+#: A node's refusal of its scheduling (``ros/realtime.py``'s warnings).
+_REFUSED_LINE = re.compile(
+    rb"^\[WARN\] \[[\d.]+\] \[[^\]]*\]: "
+    rb"((?:realtime_priority|nice) -?\d+): (?:SCHED_FIFO )?refused")
+
+
+def scheduling_refusals(procs) -> dict[str, list[str]]:
+    """``{what was refused ("nice -10", "realtime_priority 50"): [node
+    names]}`` from the logs of ``procs`` (:class:`NodeProcess`), each
+    node's first refusal of each; empty when none was."""
+    out: dict[str, list[str]] = {}
+    for proc in procs:
+        try:
+            data = Path(proc.log_path).read_bytes()
+        except OSError:
+            continue
+        for line in data.splitlines():
+            m = _REFUSED_LINE.match(line)
+            if m:
+                names = out.setdefault(m.group(1).decode(), [])
+                if proc.name not in names:
+                    names.append(proc.name)
+    return out

@@ -419,8 +419,9 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
     from ..ros.spin import make_executor, spin_until_quiet, stop_on_signals
     from ..ros.processes import (NodeFailed, NodeProcess, check_alive,
                                  dds_profile_path, default_prefix,
-                                 set_parameters_of, stop_all, wait_until,
-                                 with_dds_profile, workspace_env)
+                                 scheduling_refusals, set_parameters_of,
+                                 stop_all, wait_until, with_dds_profile,
+                                 workspace_env)
     prefix = default_prefix()
     if prefix is None:
         print("error: carry_follower is not built into an ament prefix; run "
@@ -629,6 +630,12 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
         print(f"realtime: controller engaged, all nodes up "
               f"{time.monotonic() - t_start:.2f} s after start",
               file=sys.stderr)
+        # Each node applied its scheduling before it spun; a refusal is
+        # in its log, and said here (the run goes on, time-shared).
+        for what, names in scheduling_refusals(procs).items():
+            print(f"realtime: {what} refused in {', '.join(names)} (needs "
+                  f"CAP_SYS_NICE): they run time-shared at this process's "
+                  f"nice", file=sys.stderr)
         if scenario is not None:
             set_parameters_of(node, "twist_player", {"enabled": True}, spin)
             duration = args.duration or scenario.duration
