@@ -771,24 +771,25 @@ def build_parser():
                          "from the environment")
     ap.add_argument("--nice", type=int, default=10, metavar="N",
                     help="(realtime) run the Twist source and this process "
-                         "N nice levels below the simulators, the controller "
-                         "and the recorder (0: all alike)")
+                         "N nice levels below this process's nice at start, "
+                         "where the recorder, the simulators and the "
+                         "controller run unless --loop-nice moves them (0: "
+                         "all alike)")
     ap.add_argument("--realtime-priority", type=int, default=0,
                     metavar="P",
                     help="(realtime) run the simulators, the controller, the "
                          "carry guard and the fault relay on SCHED_FIFO at "
                          "priority P (1-99; their realtime_priority "
-                         "parameter); needs CAP_SYS_NICE, else each warns "
-                         "and runs at normal priority (default 0: normal "
-                         "scheduling)")
+                         "parameter); needs CAP_SYS_NICE, else each warns, "
+                         "this tool says so, and they run at normal priority "
+                         "(default 0: normal scheduling)")
     ap.add_argument("--loop-nice", type=int, default=0, metavar="N",
                     help="(realtime) run the simulators, the controller, the "
                          "carry guard and the fault relay, and their "
                          "session's groups, at nice N, time-shared (-20..19; "
                          "their nice parameter); below 0 needs CAP_SYS_NICE, "
-                         "else each warns and runs at its nice (default 0: "
-                         "left as it is).  --nice still counts from this "
-                         "process")
+                         "else each warns, this tool says so, and they run "
+                         "at this process's nice (default 0: left as it is)")
     ap.add_argument("--state-rate", type=_state_rate_arg, metavar="HZ",
                     help="(realtime) the simulators publish their states at "
                          "HZ (their state_rate parameter, default 200; 0: "
