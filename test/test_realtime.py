@@ -501,7 +501,7 @@ def test_lower_priority_tries_the_autogroup_write_again_on_eagain(
     100 ms machine-wide: a node started right after another still gets its
     group's nice."""
     import errno
-    from carry_follower.ros import processes
+    from carry_follower.ros import processes, realtime
     written, answers = [], [errno.EAGAIN, errno.EAGAIN, None]
 
     class FakeFile:
@@ -520,13 +520,14 @@ def test_lower_priority_tries_the_autogroup_write_again_on_eagain(
                 raise OSError(err, os.strerror(err))
             written.append((self.path, text))
 
-    monkeypatch.setattr(processes, "open", FakeFile, raising=False)
+    # the write is realtime.write_autogroup_nice's, which set_nice uses too
+    monkeypatch.setattr(realtime, "open", FakeFile, raising=False)
     monkeypatch.setattr(processes.os, "setpriority", lambda *a: None)
     slept = []
-    monkeypatch.setattr(processes.time, "sleep", slept.append)
+    monkeypatch.setattr(realtime.time, "sleep", slept.append)
     processes.lower_priority(4242, 12)
     assert written == [("/proc/4242/autogroup", "12")]
-    assert slept == [processes._AUTOGROUP_RETRY_S] * 2
+    assert slept == [realtime.AUTOGROUP_RETRY_S] * 2
     # a refusal other than EAGAIN (no autogroups, not ours) ends the tries
     answers[:] = [errno.EPERM, None]
     processes.lower_priority(4242, 3)

@@ -14,6 +14,8 @@ from collections import deque
 from contextlib import contextmanager
 from pathlib import Path
 
+from .realtime import write_autogroup_nice
+
 PACKAGE = "carry_follower"
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 
@@ -154,31 +156,18 @@ def lower_priority(pid: int, nice: int) -> None:
     one group, and
     the groups share it by the group's nice, not by their processes' own:
     a node in a session of its own at nice +10 weighed as much against the
-    controller as at 0.  So the session's group gets the same nice.
-
-    Without CAP_SYS_ADMIN the kernel takes one such write per 100 ms from
-    the whole machine and answers EAGAIN to the rest; the write is tried
-    again, up to ``_AUTOGROUP_TRIES`` times."""
+    controller as at 0.  So the session's group gets the same nice
+    (:func:`~carry_follower.ros.realtime.write_autogroup_nice`, which tries
+    again while the kernel's rate limit answers EAGAIN)."""
     nice = min(19, int(nice))
     try:
         os.setpriority(os.PRIO_PROCESS, pid, nice)
     except OSError:
         pass
-    for _ in range(_AUTOGROUP_TRIES):
-        try:
-            with open(f"/proc/{pid}/autogroup", "w") as fh:
-                fh.write(str(nice))
-            return
-        except BlockingIOError:     # EAGAIN: another write in the last 100 ms
-            time.sleep(_AUTOGROUP_RETRY_S)
-        except OSError:
-            return  # no autogroup scheduling here (or not ours to change)
-
-
-#: :func:`lower_priority`'s tries at the autogroup write, and the wait
-#: between them (the kernel's rate limit is HZ / 10)
-_AUTOGROUP_TRIES = 4
-_AUTOGROUP_RETRY_S = 0.11
+    try:
+        write_autogroup_nice(f"/proc/{pid}/autogroup", nice)
+    except PermissionError:
+        pass                # not ours to change
 
 
 class NodeProcess:

@@ -47,6 +47,57 @@ NICE_DESCRIPTION = ("nice of every thread of this node's process and, when "
                     "SCHED_FIFO")
 
 
+#: :func:`write_autogroup_nice`'s tries, and the wait between them (the
+#: kernel's rate limit is HZ / 10)
+AUTOGROUP_TRIES = 4
+AUTOGROUP_RETRY_S = 0.11
+
+
+def _every_thread(apply, tasks: str = "/proc/self/task") -> int:
+    """``apply(tid)`` to this thread first (a thread started meanwhile
+    inherits from the one that starts it), then to every other thread of
+    the process; returns the number of threads applied to.  A thread that
+    ended meanwhile is skipped; any other error is raised."""
+    own = threading.get_native_id()
+    apply(own)
+    done = 1
+    try:
+        tids = os.listdir(tasks)
+    except FileNotFoundError:
+        return done
+    for tid in tids:
+        if int(tid) == own:
+            continue
+        try:
+            apply(int(tid))
+        except ProcessLookupError:
+            continue        # the thread ended meanwhile
+        done += 1
+    return done
+
+
+def write_autogroup_nice(path: str, nice: int) -> bool:
+    """Write ``nice`` to an autogroup file (``/proc/PID/autogroup``); True
+    when the kernel took it, False where it schedules without autogroups
+    (or the file is not there).  Without CAP_SYS_ADMIN the kernel takes
+    one such write per 100 ms machine-wide and answers EAGAIN to the rest:
+    the write is tried again, up to :data:`AUTOGROUP_TRIES` times.  Raises
+    ``PermissionError`` when refused (a nice below the group's needs
+    CAP_SYS_NICE; another user's process)."""
+    for _ in range(AUTOGROUP_TRIES):
+        try:
+            with open(path, "w") as fh:
+                fh.write(str(int(nice)))
+            return True
+        except BlockingIOError:     # EAGAIN: another write in the last 100 ms
+            time.sleep(AUTOGROUP_RETRY_S)
+        except PermissionError:
+            raise
+        except OSError:
+            return False            # no autogroup scheduling here
+    return False
+
+
 def set_nice(nice: int, tasks: str = "/proc/self/task",
              autogroup: str = "/proc/self/autogroup") -> tuple[int, bool]:
     """Set every thread of this process to ``nice`` and, when the process
@@ -57,39 +108,12 @@ def set_nice(nice: int, tasks: str = "/proc/self/task",
     nice = int(nice)
     if not NICE_MIN <= nice <= NICE_MAX:
         raise ValueError(f"nice {nice}: must be in {NICE_MIN}..{NICE_MAX}")
-    # This thread first (on Linux a nice is a thread's, and a thread
-    # started meanwhile inherits it from the one that starts it).
-    own = threading.get_native_id()
-    os.setpriority(os.PRIO_PROCESS, own, nice)
-    done = 1
-    try:
-        tids = os.listdir(tasks)
-    except FileNotFoundError:
-        tids = []
-    for tid in tids:
-        if int(tid) == own:
-            continue
-        try:
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        except ProcessLookupError:
-            continue        # the thread ended meanwhile
-        done += 1
-    group = False
-    # Without CAP_SYS_ADMIN the kernel takes one autogroup write per 100 ms
-    # machine-wide (EAGAIN to the rest): tried again, as
-    # ``processes.lower_priority`` does.
-    for _ in range(4 if os.getsid(0) == os.getpid() else 0):
-        try:
-            with open(autogroup, "w") as fh:
-                fh.write(str(nice))
-            group = True
-            break
-        except BlockingIOError:
-            time.sleep(0.11)
-        except PermissionError:
-            raise
-        except OSError:
-            break           # no autogroup scheduling here
+    # On Linux a nice is a thread's, and a thread started meanwhile
+    # inherits it from the one that starts it.
+    done = _every_thread(
+        lambda tid: os.setpriority(os.PRIO_PROCESS, tid, nice), tasks)
+    group = (os.getsid(0) == os.getpid()
+             and write_autogroup_nice(autogroup, nice))
     return done, group
 
 
@@ -102,23 +126,8 @@ def set_fifo_priority(priority: int, tasks: str = "/proc/self/task") -> int:
         raise ValueError(f"SCHED_FIFO priority {priority}: must be in "
                          f"1..{PRIORITY_MAX}")
     param = os.sched_param(int(priority))
-    # This thread first: a thread started meanwhile inherits the policy.
-    os.sched_setscheduler(0, os.SCHED_FIFO, param)
-    done = 1
-    try:
-        tids = os.listdir(tasks)
-    except FileNotFoundError:
-        return done
-    own = str(threading.get_native_id())
-    for tid in tids:
-        if tid == own:
-            continue
-        try:
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
-        except ProcessLookupError:
-            continue        # the thread ended meanwhile
-        done += 1
-    return done
+    return _every_thread(
+        lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, param), tasks)
 
 
 def declare_realtime_priority(node) -> int:

@@ -862,13 +862,12 @@ def main(argv=None) -> int:
             from ..analysis.plotting import check_dpi_env
             check_dpi_env()
         _check_pause(args)
-        from ..ros.realtime import PRIORITY_MAX
+        from ..ros.realtime import NICE_MAX, NICE_MIN, PRIORITY_MAX
         if not 0 <= args.realtime_priority <= PRIORITY_MAX:
             raise ValueError(f"--realtime-priority {args.realtime_priority}"
                              f": must be in 0..{PRIORITY_MAX}")
         if args.realtime_priority and args.mode != "realtime":
             raise ValueError("--realtime-priority needs --mode realtime")
-        from ..ros.realtime import NICE_MAX, NICE_MIN
         if not NICE_MIN <= args.loop_nice <= NICE_MAX:
             raise ValueError(f"--loop-nice {args.loop_nice}: must be in "
                              f"{NICE_MIN}..{NICE_MAX}")
