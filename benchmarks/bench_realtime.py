@@ -14,8 +14,12 @@ prints the summary's timing figures with the load average around each run:
   nice +10).
 
 ``20hz-fifo`` and ``100hz-fifo`` are those with the control loop on
-SCHED_FIFO (``--realtime-priority 50``).  ``--hog N`` runs N busy loops at
-normal priority beside every run (a machine that also does other work).
+SCHED_FIFO (``--realtime-priority 50``).  ``100hz-null-step`` is the
+default without the guard and with the controller's step made free
+(``benchmarks/null_step/``): the floor of the node path, beside
+``100hz-noguard``, the same without the guard only.  ``--hog N`` runs N
+busy loops at normal priority beside every run (a machine that also does
+other work).
 
 Beside every run, the host's own figures (``host_probe.py``): the CPU time
 the hypervisor stole from the machine during the run and how late a
@@ -27,7 +31,7 @@ Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
         [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer,
-                   100hz-s100,100hz-nice]
+                   100hz-s100,100hz-nice,100hz-noguard,100hz-null-step]
         [--hog N] [--probe-priority 90 | --no-probe]
 """
 
@@ -67,6 +71,15 @@ CONFIGS = {
     # the default with the control loop time-shared at nice -10 (the
     # machine's own management agent's), its session groups too
     "100hz-nice": (["--loop-nice", "-10"], {}),
+    # the default without the carry guard, and the same with the
+    # controller's step made free (null_step/sitecustomize.py: the first
+    # step's result with zero torque, held): the floor of the node path,
+    # what a step that cost nothing would leave of the latency figures
+    "100hz-noguard": (["--no-guard"], {}),
+    "100hz-null-step": (["--no-guard"],
+                        {"CARRY_FOLLOWER_BENCH_NULL_STEP": "1",
+                         "PYTHONPATH": "+" + str(ROOT / "benchmarks"
+                                                 / "null_step")}),
 }
 #: the targets at the default (a 60 s drive, time-shared)
 TARGETS = {"late_cycles": 0, "step_time_p99_us": 2000.0,
@@ -109,7 +122,11 @@ def main(argv=None) -> int:
             extra, env_over = CONFIGS[name]
             env = dict(os.environ)
             env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-            env.update(env_over)
+            for var, value in env_over.items():
+                if value.startswith("+"):   # prepended to a path list
+                    value = os.pathsep.join(
+                        p for p in (value[1:], env.get(var)) if p)
+                env[var] = value
             env["ROS_DOMAIN_ID"] = str(230 - k % 20)
             k += 1
             out = work / f"{name}_{i}.json"
