@@ -33,6 +33,9 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 	@# compile the same modules at once (208 s in a fresh clone, 190 s
 	@# with this step, 187 s for a second run in the same clone).
 	$(PY) -m compileall -q carry_follower install
+	@# The controller node's compiled loops (control/kernels.py) into
+	@# numba's cache, once: a node would otherwise compile them as it starts.
+	$(PY) -c 'from carry_follower.control import kernels; kernels.warm_up()'
 	-@$(PY) -m pytest --collect-only -q -p no:cacheprovider > /dev/null 2>&1
 	@touch $(STAMP)
 

@@ -204,3 +204,26 @@ def test_markers_off(ros):
         assert got == []
     finally:
         p.close()
+
+
+@pytest.mark.parametrize("params, compiled", [
+    ({}, True), ({"compiled_step": False}, False), ({"lockstep": True}, False)])
+def test_the_free_running_controller_steps_with_the_compiled_loops(
+        ros, params, compiled):
+    """``compiled_step`` (control/kernels.py): on by default free-running;
+    off when asked, and in lockstep, which must equal the core bit for
+    bit."""
+    node, lc, _ = _managed(ros, **params)
+    assert lc.change("configure") is True
+    assert node.compiled is compiled
+    assert node.core.predictor.kernels is compiled
+    assert node.core.qp.kernels is compiled
+
+
+def test_without_numba_the_controller_steps_with_numpy(ros, monkeypatch):
+    from carry_follower.control import kernels
+    monkeypatch.setattr(kernels, "numba", None)
+    node, lc, _ = _managed(ros)
+    assert lc.change("configure") is True
+    assert node.compiled is False and not node.core.predictor.kernels
+    assert not node.core.qp.kernels

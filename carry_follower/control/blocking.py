@@ -200,6 +200,26 @@ class BlockedQp:
         st["iter_limit"] = self._max_iter
         self._model.settings = st
 
+    #: ``True``: :meth:`solve` writes the QP's data and reads its result
+    #: with the compiled loops of :mod:`~carry_follower.control.kernels`
+    kernels = False
+
+    def use_kernels(self, on: bool = True) -> None:
+        """Compiled loops for the data and the result (``kernels``); equal
+        to the NumPy code to rounding.  Needs Numba."""
+        if on:
+            from . import kernels
+            if not kernels.available():
+                raise RuntimeError("compiled kernels need numba, which is "
+                                   "not installed")
+            self._k = kernels
+            c = np.ascontiguousarray
+            self._kz64 = c(self._kz, np.int64)
+            self._g2t_c = c(self._g2t, float)
+            self._t_c, self._gb_c = c(self.t, float), c(self._gb, float)
+            self._ev_c, self._ep_c = c(self._ev, float), c(self._ep, float)
+        self.kernels = bool(on)
+
     def reset_warm_start(self) -> None:
         self._model = self._daqp.Model()
         self._setup()
@@ -217,6 +237,9 @@ class BlockedQp:
         free = (self.phi @ np.asarray(z0, float) if free is None
                 else np.asarray(free, float))
         zd = np.asarray(zref, float).reshape(nz)
+        if self.kernels and npos:
+            return self._solve_compiled(free, zd, lower, upper, pos_matrix,
+                                        pos_lower, pos_upper)
         f = self._f
         f[:nu] = self._g2t @ (free - zd)
         kz = self._kz
@@ -278,3 +301,52 @@ class BlockedQp:
             slack=slack.reshape(h, 2), objective=float(fval),
             slack_pos=(self._ep @ np.maximum(x[nu + nsv:], 0.0) if npos
                        else None))
+
+    def _solve_compiled(self, free, zd, lower, upper, pos_matrix, pos_lower,
+                        pos_upper) -> QpSolution:
+        """:meth:`solve` with position rows, its data and result through
+        the compiled loops (``kernels``); the same checks and outcomes."""
+        h = self.horizon
+        nu, nv, npos = self._nu, self.n_var, self.n_pos
+        if pos_matrix is None:
+            raise ValueError("position rows need pos_matrix (G_b)")
+        g = np.ascontiguousarray(pos_matrix, float)
+        if g.shape != (npos, nu):
+            raise ValueError(f"pos_matrix shape {g.shape}, expected "
+                             f"{(npos, nu)}")
+        if not np.isfinite(g).all():
+            raise ValueError("position rows not finite; refusing to "
+                             "update")
+        c = np.ascontiguousarray
+        bad = self._k.blocked_qp_data(
+            c(free, float), c(zd, float), c(lower, float).reshape(-1),
+            c(upper, float).reshape(-1), self._kz64, self._g2t_c, g,
+            c(pos_lower, float), c(pos_upper, float), self._f, self._bl,
+            self._bu, self._a, nu, nv, self._nr, self._r0, _DAQP_INF)
+        if bad:
+            raise ValueError("QP data not finite; refusing to update")
+        t0 = time.perf_counter()
+        self._model.update(A=self._a, f=self._f, bupper=self._bu,
+                           blower=self._bl)
+        x, fval, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        ok = flag == 1
+        x = np.asarray(x, float) if ok else None
+        if ok and not np.isfinite(x).all():
+            ok = False
+        if not ok:
+            self.reset_warm_start()
+            nan = np.full((h, 2), math.nan)
+            return QpSolution(
+                success=False, status=f"daqp exitflag {flag}",
+                status_val=int(flag), iterations=int(info["iterations"]),
+                solve_time_s=dt, u=nan, z=nan.copy(), slack=nan.copy(),
+                objective=math.nan, slack_pos=np.full(npos, math.nan))
+        u, z, slack, slack_pos = self._k.blocked_qp_result(
+            x, self._t_c, self._gb_c, self._ev_c, self._ep_c, free,
+            self._kz64, nu, self._nsv)
+        return QpSolution(
+            success=True, status="solved", status_val=int(flag),
+            iterations=int(info["iterations"]), solve_time_s=dt,
+            u=u.reshape(h, 2), z=z.reshape(h, 2), slack=slack.reshape(h, 2),
+            objective=float(fval), slack_pos=slack_pos)

@@ -358,6 +358,20 @@ class FollowerController:
         self.intent_used += 1
         return cmd
 
+    def use_kernels(self, on: bool = True) -> None:
+        """Run the step's blocked linearization, band rows,
+        relinearization check and blocked QP data as compiled loops
+        (:mod:`~carry_follower.control.kernels`: equal to the NumPy code to
+        rounding, not bit for bit; the free-running controller node's
+        ``compiled_step``).  Needs Numba; compiles them now (or loads them
+        from the cache), not in the next step."""
+        self.predictor.use_kernels(on)
+        if hasattr(self.qp, "use_kernels"):
+            self.qp.use_kernels(on)
+        if on:
+            from .kernels import warm_up
+            warm_up()
+
     def step(self, leader_pose, leader_twist, follower_pose,
              follower_twist, leader_command=None,
              again: bool = False) -> StepResult:
@@ -450,10 +464,9 @@ class FollowerController:
             # iteration within the sample).
             lin = rows.info.linearization
             u_new = sol.u.reshape(-1)
-            pos = self.predictor.positions(fp, ft, u_new, w)
+            pos, err = self.predictor.relinearization_error(lin, fp, ft,
+                                                            u_new, w)
             checked = (sol, pos)
-            err = np.max(np.abs(self.predictor.linearized_positions(lin, u_new)
-                                - pos))
             if err <= c.band_relinearize_tol:
                 break
             u_nom = u_new

@@ -209,6 +209,29 @@ class HorizonPredictor:
         self._len_ub = self._len_u @ t       # (N, 2B)
         self._th_ub = self._th_u @ t
 
+    #: ``True``: :meth:`linearize_blocked` and
+    #: :meth:`relinearization_error` run the compiled loops of
+    #: :mod:`~carry_follower.control.kernels` (:meth:`use_kernels`).
+    kernels = False
+
+    def use_kernels(self, on: bool = True) -> None:
+        """Run the blocked linearization and the relinearization check as
+        compiled loops (``kernels``), equal to the NumPy code to rounding;
+        needs Numba (:func:`~carry_follower.control.kernels.available`)."""
+        if on:
+            from . import kernels
+            if not kernels.available():
+                raise RuntimeError("compiled kernels need numba, which is "
+                                   "not installed")
+            self._kernels_mod = kernels
+            for name in ("_len_z", "_len_w", "_th_z", "_th_w", "_len_u",
+                         "_th_u", "_len_ub", "_th_ub"):
+                if hasattr(self, name):
+                    setattr(self, name, np.ascontiguousarray(
+                        getattr(self, name), float))
+            self._all_rows = np.arange(self.n, dtype=np.int64)
+        self.kernels = bool(on)
+
     def linearize_blocked(self, pose, z0, u_nominal, w, rows=None
                           ) -> Linearization:
         """:meth:`linearize` with the Jacobians per blocked torque, at the
@@ -221,6 +244,18 @@ class HorizonPredictor:
         z0 = np.asarray(z0, float)
         w = np.asarray(w, float)
         un = np.asarray(u_nominal, float).reshape(-1)
+        if self.kernels:
+            at = (self._all_rows if rows is None
+                  else np.asarray(rows, np.int64))
+            lengths, heads, pos, jx, jy, ju = \
+                self._kernels_mod.linearize_blocked(
+                    pose, z0, np.ascontiguousarray(un), w, self._len_z,
+                    self._len_w, self._th_z, self._th_w, self._len_u,
+                    self._th_u, self._len_ub, self._th_ub, at)
+            return Linearization(times=self.times, u_nominal=un,
+                                 positions=pos, headings=heads, jac_x=jx,
+                                 jac_y=jy, lengths=lengths, rows=rows,
+                                 ju_nominal=ju)
         lu = self._len_u @ un
         thu = self._th_u @ un
         lengths = self._len_z * z0[0] + lu + self._len_w * w[0]
@@ -255,6 +290,22 @@ class HorizonPredictor:
         ld = lin.lengths * dth
         return lin.positions + np.stack([np.cumsum(c * dl - s * ld),
                                          np.cumsum(s * dl + c * ld)], axis=1)
+
+    def relinearization_error(self, lin: Linearization, pose, z0, u,
+                              w=(0.0, 0.0)) -> tuple[np.ndarray, float]:
+        """The (nonlinear) positions for torques ``u`` (:meth:`positions`)
+        and their largest coordinate difference from ``lin``'s
+        first-order ones (:meth:`linearized_positions`)."""
+        if self.kernels:
+            return self._kernels_mod.relinearization_check(
+                np.asarray(pose, float), np.asarray(z0, float),
+                np.ascontiguousarray(u, float), np.asarray(w, float),
+                self._len_z, self._len_w, self._th_z, self._th_w,
+                self._len_u, self._th_u, lin.positions, lin.headings,
+                lin.lengths, np.ascontiguousarray(lin.u_nominal))
+        pos = self.positions(pose, z0, u, w)
+        err = np.max(np.abs(self.linearized_positions(lin, u) - pos))
+        return pos, err
 
     def positions(self, pose, z0, u, w=(0.0, 0.0)) -> np.ndarray:
         """The (nonlinear) predicted positions for torques ``u``."""

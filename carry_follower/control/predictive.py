@@ -173,6 +173,17 @@ class PredictiveMode:
         times = lin.times if idx is None else lin.times[idx]
         lead = self._leader(s, times)
         fol = lin.positions if idx is None else lin.positions[idx]
+        if self.blocked and s.hedge is None and self.predictor.kernels:
+            nu, lower, upper, g, pl, pu = self.predictor._kernels_mod.blocked_band_rows(
+                fol, np.ascontiguousarray(lead, float), s.follower_pose,
+                s.leader_pose, float(s.d_min), float(s.d_max),
+                float(self.ctrl.band_geometric_margin), self._rho,
+                lin.jac_x, lin.jac_y, lin.ju_nominal)
+            info = PredictiveInfo(times=times, leader=lead,
+                                  follower_nominal=fol, normals=nu,
+                                  lower=lower, upper=upper, linearization=lin)
+            return ConstraintRows(bounds=self._motor, pos_matrix=g,
+                                  pos_lower=pl, pos_upper=pu, info=info)
         rel = fol - lead
         nu, lower, upper = self._band(
             s, rel, times, lead, fol,

@@ -210,6 +210,14 @@ class FollowerControllerNode(LifecycleNode):
             "this steps the controller when it is heard, not at the next "
             "states (up to a period later; counted in intent_steps) "
             "[m/s]; 0: off", lo=0.0)
+        self.compiled_step = declare_plain(
+            self, "compiled_step", True,
+            "without lockstep: run the step's linearization, band rows, "
+            "relinearization check and blocked QP data as compiled loops "
+            "(numba; equal to the NumPy code to rounding; about a quarter "
+            "off the step's time in the node: docs/rate.md); false, with "
+            "lockstep, or without numba: the NumPy code of the core "
+            "simulator")
         self.autostart = declare_plain(
             self, "autostart", True,
             "configure and activate at start-up (false: wait for the "
@@ -342,6 +350,19 @@ class FollowerControllerNode(LifecycleNode):
         self.marker_conv = MarkerConverter(frame)
         self.core = FollowerController(robot, ctrl,
                                        read_group(self, LeaderParams))
+        #: the step's compiled loops in use (``compiled_step``)
+        self.compiled = False
+        if self.compiled_step and not self.lockstep:
+            try:
+                self.core.use_kernels()
+                self.compiled = True
+                self.get_logger().info(
+                    "compiled_step: the step's array work runs as compiled "
+                    "loops (control/kernels.py)")
+            except Exception as exc:    # numba missing, or it failed
+                self.core.use_kernels(False)
+                self.get_logger().warning(
+                    f"compiled_step: {exc}: the step runs the NumPy code")
         self.inputs = InputConditioner(robot, inputs, ctrl.ts / sim.substeps,
                                        read_group(self, LeaderParams),
                                        ctrl.leader_intent)
