@@ -31,7 +31,8 @@ Asserts nothing::
 
     python benchmarks/bench_realtime.py [--duration 60] [--runs 1]
         [--configs before,after | 20hz,100hz,20hz-fifo,100hz-fifo,100hz-timer,
-                   100hz-s100,100hz-nice,100hz-noguard,100hz-null-step]
+                   100hz-s100,100hz-nice,100hz-noguard,100hz-null-step,
+                   100hz-numpy,100hz-fifo-numpy]
         [--hog N] [--probe-priority 90 | --no-probe]
 """
 
@@ -71,6 +72,11 @@ CONFIGS = {
     # the default with the control loop time-shared at nice -10 (the
     # machine's own management agent's), its session groups too
     "100hz-nice": (["--loop-nice", "-10"], {}),
+    # the default with the controller's step in NumPy only, not the
+    # compiled loops (compiled_step, control/kernels.py)
+    "100hz-numpy": (["--controller-param", "compiled_step:=false"], {}),
+    "100hz-fifo-numpy": (["--realtime-priority", "50", "--controller-param",
+                          "compiled_step:=false"], {}),
     # the default without the carry guard, and the same with the
     # controller's step made free (null_step/sitecustomize.py: the first
     # step's result with zero torque, held): the floor of the node path,

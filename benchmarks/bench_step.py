@@ -21,7 +21,9 @@ short.  The rate table's last columns replay the first steps of its
 drives one per T_s, sleeping between them as the controller node does
 (``--no-paced`` leaves them out): on a machine that shares its CPUs, such
 a step runs several times slower than back to back, and that is the step
-time the node reports.  At the end, the lockstep real-time factor
+time the node reports.  Then the default's step with NumPy and with the
+compiled loops the free-running node runs (``--no-compiled`` leaves it
+out).  At the end, the lockstep real-time factor
 with and without recording (``bench_lockstep.py``), unless ``--no-lockstep``.
 
 Prints figures, asserts nothing (timing is no pass/fail test)::
@@ -241,6 +243,71 @@ def rate_table(args) -> None:
               f"to the same steps' back to back")
 
 
+def compiled_table(args) -> None:
+    """The default (100 Hz, 0.5 s look-ahead, tight band) with the NumPy
+    step and with the compiled loops the free-running node runs
+    (``FollowerController.use_kernels``, ``compiled_step``), on the same
+    states of reverse + s_curve + stop, interleaved pass by pass: back to
+    back, then the first :data:`PACED_STEPS` paced one per T_s."""
+    cfg = load_config(overrides={"controller.d_min": 0.45,
+                                 "controller.d_max": 0.55})
+    states = []
+    for name in ("reverse", "s_curve", "stop"):
+        states += collect_states(cfg, name)
+    ts = cfg.controller.ts
+    print("compiled step: the default, band [0.45, 0.55], drives reverse + "
+          "s_curve + stop, NumPy against compiled loops (compiled_step)")
+    hdr = (f"{'step':9s} {'pass':>4s} {'b2b med':>8s} {'b2b p99':>8s} "
+           f"{'paced med':>9s} {'paced p99':>9s}")
+    print(hdr + "   [us]")
+    print("-" * len(hdr))
+    res = {"numpy": [], "compiled": []}
+
+    def make(kind):
+        ctrl = FollowerController.from_config(cfg)
+        if kind == "compiled":
+            ctrl.use_kernels()
+        return ctrl
+    for p in range(2):
+        for kind in res:
+            ctrl = make(kind)
+            for st in states[:40]:        # warm-up
+                ctrl.step(*st)
+            ctrl = make(kind)
+            gc_was = gc.isenabled()
+            gc.disable()
+            try:
+                b2b = []
+                for st in states:
+                    t0 = ns()
+                    ctrl.step(*st)
+                    b2b.append(ns() - t0)
+                ctrl = make(kind)
+                paced = []
+                due = time.monotonic()
+                for st in states[:PACED_STEPS]:
+                    due += ts
+                    wait = due - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                    t0 = ns()
+                    ctrl.step(*st)
+                    paced.append(ns() - t0)
+            finally:
+                if gc_was:
+                    gc.enable()
+            b, q = np.asarray(b2b) / 1e3, np.asarray(paced) / 1e3
+            res[kind].append((np.median(b), np.median(q)))
+            print(f"{kind:9s} {p + 1:4d} {np.median(b):8.1f} "
+                  f"{np.percentile(b, 99):8.1f} {np.median(q):9.1f} "
+                  f"{np.percentile(q, 99):9.1f}", flush=True)
+    for i, what in enumerate(("back to back", "paced")):
+        r = [c[i] / n[i] for n, c in zip(res["numpy"], res["compiled"])]
+        print(f"compiled / NumPy median, {what}: "
+              + ", ".join(f"{x:.2f}" for x in r) + " (per pass)")
+    print(f"load      {loadavg()} at end of the compiled-step table")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--horizons", type=int, nargs="+", default=HORIZONS)
@@ -266,6 +333,9 @@ def main(argv=None) -> int:
                          "(default: %(default)s)")
     ap.add_argument("--band", type=float, nargs=2, metavar=("DMIN", "DMAX"),
                     help="distance band [m] (default: the config's)")
+    ap.add_argument("--no-compiled", action="store_true",
+                    help="skip the compiled step's table (NumPy against "
+                         "the compiled loops, back to back and paced)")
     ap.add_argument("--no-lockstep", action="store_true",
                     help="skip the lockstep real-time factor")
     ap.add_argument("--lockstep-repeat", type=int, default=1)
@@ -352,6 +422,9 @@ def main(argv=None) -> int:
     if not args.no_rates:
         print()
         rate_table(args)
+    if not args.no_compiled:
+        print()
+        compiled_table(args)
     if not args.no_lockstep:
         here = Path(__file__).resolve().parent
         lock = here / "bench_lockstep.py"
