@@ -17,6 +17,20 @@ os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
 # suite's plotting took a fifth of the parallel pass's CPU).
 # test_plotting checks the default DPI and the variable itself.
 os.environ.setdefault("CARRY_FOLLOWER_PLOT_DPI", "40")
+# The free-running controller nodes on the NumPy step, not the compiled
+# loops (compiled_step): numba's import and the cached loops cost each
+# controller process about 2 s of start-up, and the plumbing tests check
+# the nodes, not the step's speed.  The tests of the compiled step and
+# the realtime quality runs (the band held on wall time) take it back:
+# compiled_env().
+os.environ.setdefault("CARRY_FOLLOWER_COMPILED_STEP", "0")
+
+
+def compiled_env(env: dict) -> dict:
+    """``env`` with the controller's compiled step as users run it."""
+    env = dict(env)
+    env.pop("CARRY_FOLLOWER_COMPILED_STEP", None)
+    return env
 
 # One allocator for every test: unique per test, never shared between the
 # xdist workers of a run, spread by run (see domains.py).
@@ -196,7 +210,7 @@ def realtime_straight_run(workspace, tmp_path_factory):
     import sys
     from carry_follower.ros.processes import node_env
     d = tmp_path_factory.mktemp("realtime_straight")
-    env = node_env(workspace, next_domain_id())
+    env = compiled_env(node_env(workspace, next_domain_id()))
     res = subprocess.run(
         [sys.executable, "-m", "carry_follower.tools.run_scenario",
          "--mode", "realtime", "--scenario", "straight", "--dmin", "0.4",

@@ -20,7 +20,8 @@ from carry_follower.io import markers as mk  # noqa: E402
 from carry_follower.control import status as st  # noqa: E402
 from carry_follower.control.model import deadbeat_brake  # noqa: E402
 from carry_follower.nodes.follower_controller import (  # noqa: E402
-    ACTIVE, FINALIZED, INACTIVE, UNCONFIGURED, FollowerControllerNode)
+    ACTIVE, COMPILED_STEP_ENV, FINALIZED, INACTIVE, UNCONFIGURED,
+    FollowerControllerNode)
 from carry_follower.params import ParameterError  # noqa: E402
 from carry_follower.ros.convert import state_to_odometry  # noqa: E402
 from carry_follower.ros.lifecycle import LifecycleClient  # noqa: E402
@@ -209,10 +210,11 @@ def test_markers_off(ros):
 @pytest.mark.parametrize("params, compiled", [
     ({}, True), ({"compiled_step": False}, False), ({"lockstep": True}, False)])
 def test_the_free_running_controller_steps_with_the_compiled_loops(
-        ros, params, compiled):
+        ros, monkeypatch, params, compiled):
     """``compiled_step`` (control/kernels.py): on by default free-running;
     off when asked, and in lockstep, which must equal the core bit for
     bit."""
+    monkeypatch.delenv(COMPILED_STEP_ENV, raising=False)
     node, lc, _ = _managed(ros, **params)
     assert lc.change("configure") is True
     assert node.compiled is compiled
@@ -220,8 +222,17 @@ def test_the_free_running_controller_steps_with_the_compiled_loops(
     assert node.core.qp.kernels is compiled
 
 
+def test_the_suite_s_variable_turns_the_compiled_loops_off(ros,
+                                                           monkeypatch):
+    monkeypatch.setenv(COMPILED_STEP_ENV, "0")
+    node, lc, _ = _managed(ros)
+    assert lc.change("configure") is True
+    assert node.compiled is False and not node.core.predictor.kernels
+
+
 def test_without_numba_the_controller_steps_with_numpy(ros, monkeypatch):
     from carry_follower.control import kernels
+    monkeypatch.delenv(COMPILED_STEP_ENV, raising=False)
     monkeypatch.setattr(kernels, "numba", None)
     node, lc, _ = _managed(ros)
     assert lc.change("configure") is True

@@ -20,7 +20,7 @@ from carry_follower.params import load_config
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
 
-from conftest import REALTIME_STRAIGHT_S, autogroup_nice
+from conftest import REALTIME_STRAIGHT_S, autogroup_nice, compiled_env
 from domains import next_domain_id
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -184,10 +184,14 @@ def test_realtime_paper_scenarios_hold_the_band(request, tmp_path, ws_env,
         res = run_tool("run_scenario", [
             "--mode", "realtime", "--scenario", scenario, "--dmin", dmin,
             "--dmax", dmax, "--duration", duration, "--summary-json", out,
-            "--quiet", "--log-dir", tmp_path / "logs"], env=ws_env)
+            "--quiet", "--log-dir", tmp_path / "logs"],
+            env=compiled_env(ws_env))
     assert res.returncode == 0, res.stdout + res.stderr
     s = json.loads(out.read_text())
     assert s["mode"] == "realtime"
+    # the controller as users run it: the compiled step
+    log = (out.parent / "logs" / "follower_controller.log").read_text()
+    assert "compiled_step: the step's array work runs as compiled" in log
     assert s["steps"] > 0.8 * duration / 0.05
     assert s["violations"] == 0, s
     assert s["solver_failures"] == 0

@@ -76,6 +76,7 @@ of ``k T_s`` may never come).  Either makes a simulation deterministic.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -116,6 +117,10 @@ BAND_PARAMS = ("controller.d_min", "controller.d_des", "controller.d_max")
 #: without new states the deadline timer steps every DEADLINE_PERIODS T_s.
 PHASE_TOLERANCE = 0.2
 DEADLINE_PERIODS = 1.5
+#: Environment variable: ``0`` turns ``compiled_step`` off in every
+#: controller node that inherits it (the test suite's plumbing tests, which
+#: the numba import's start-up cost would slow).
+COMPILED_STEP_ENV = "CARRY_FOLLOWER_COMPILED_STEP"
 #: How long the stopping node waits for every reliable reader (the plant,
 #: a recorder) to acknowledge its last zero torque [s].
 ZERO_ACK_TIMEOUT_S = 2.0
@@ -216,8 +221,8 @@ class FollowerControllerNode(LifecycleNode):
             "relinearization check and blocked QP data as compiled loops "
             "(numba; equal to the NumPy code to rounding; about a quarter "
             "off the step's time in the node: docs/rate.md); false, with "
-            "lockstep, or without numba: the NumPy code of the core "
-            "simulator")
+            "lockstep, without numba, or with CARRY_FOLLOWER_COMPILED_STEP=0 "
+            "in the environment: the NumPy code of the core simulator")
         self.autostart = declare_plain(
             self, "autostart", True,
             "configure and activate at start-up (false: wait for the "
@@ -352,7 +357,8 @@ class FollowerControllerNode(LifecycleNode):
                                        read_group(self, LeaderParams))
         #: the step's compiled loops in use (``compiled_step``)
         self.compiled = False
-        if self.compiled_step and not self.lockstep:
+        if self.compiled_step and not self.lockstep and \
+                os.environ.get(COMPILED_STEP_ENV, "").strip() != "0":
             try:
                 self.core.use_kernels()
                 self.compiled = True
