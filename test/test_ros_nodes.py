@@ -421,7 +421,10 @@ def test_free_running_simulators_publish_on_one_grid(ros_context, executor):
         for sim in sims:
             a = sim._aligner
             assert a.aligned, (sim.get_name(), a)
-            assert 0 <= a.attempts <= 3, (sim.get_name(), a)
+            # a few moves: one, or more where a loaded machine delays the
+            # firing that applies one (4 once in a fresh-clone run beside
+            # the parallel pass); never the aligner's limit of 50
+            assert 0 <= a.attempts <= 10, (sim.get_name(), a)
             assert sim._timer.timer_period_ns == a.period_ns
         period = sims[0]._aligner.period_ns
         for which, v in stamps.items():
