@@ -251,15 +251,7 @@ class BlockedQp:
         bad = (not np.isfinite(f).all() or np.isnan(lo).any()
                or np.isnan(hi).any())
         if npos:
-            if pos_matrix is None:
-                raise ValueError("position rows need pos_matrix (G_b)")
-            g = np.asarray(pos_matrix, float)
-            if g.shape != (npos, nu):
-                raise ValueError(f"pos_matrix shape {g.shape}, expected "
-                                 f"{(npos, nu)}")
-            if not np.isfinite(g).all():
-                raise ValueError("position rows not finite; refusing to "
-                                 "update")
+            g = self._position_matrix(pos_matrix)
             a = self._a
             a[r0:r0 + npos, :nu] = g
             a[r0 + npos:, :nu] = g
@@ -270,26 +262,9 @@ class BlockedQp:
             np.minimum(gu, _DAQP_INF, out=bu[nv + r0 + npos:])
         if bad:
             raise ValueError("QP data not finite; refusing to update")
-        t0 = time.perf_counter()
-        if npos:
-            self._model.update(A=self._a, f=f, bupper=bu, blower=bl)
-        else:
-            self._model.update(f=f, bupper=bu, blower=bl)
-        x, fval, flag, info = self._model.solve()
-        dt = time.perf_counter() - t0
-        ok = flag == 1
-        x = np.asarray(x, float) if ok else None
-        if ok and not np.isfinite(x).all():
-            ok = False
-        if not ok:
-            self.reset_warm_start()
-            nan = np.full((h, 2), math.nan)
-            return QpSolution(
-                success=False, status=f"daqp exitflag {flag}",
-                status_val=int(flag), iterations=int(info["iterations"]),
-                solve_time_s=dt, u=nan, z=nan.copy(), slack=nan.copy(),
-                objective=math.nan,
-                slack_pos=np.full(npos, math.nan) if npos else None)
+        x, fval, flag, info, dt, failed = self._update_and_solve(bool(npos))
+        if failed is not None:
+            return failed
         ub = x[:nu]
         u = self.t @ ub
         slack = np.zeros(nz)
@@ -302,21 +277,57 @@ class BlockedQp:
             slack_pos=(self._ep @ np.maximum(x[nu + nsv:], 0.0) if npos
                        else None))
 
+    def _position_matrix(self, pos_matrix) -> np.ndarray:
+        """``G_b`` as given to :meth:`solve`, checked: present, of its
+        shape, finite."""
+        if pos_matrix is None:
+            raise ValueError("position rows need pos_matrix (G_b)")
+        g = np.asarray(pos_matrix, float)
+        if g.shape != (self.n_pos, self._nu):
+            raise ValueError(f"pos_matrix shape {g.shape}, expected "
+                             f"{(self.n_pos, self._nu)}")
+        if not np.isfinite(g).all():
+            raise ValueError("position rows not finite; refusing to "
+                             "update")
+        return g
+
+    def _update_and_solve(self, rows: bool):
+        """DAQP's update (the position rows of ``A`` too if ``rows``) and
+        solve on the data as written: ``(x, fval, flag, info, dt,
+        failed)``; ``failed`` is the failed solution to return (warm start
+        reset) when DAQP did not solve or gave a non-finite ``x``, else
+        None."""
+        t0 = time.perf_counter()
+        if rows:
+            self._model.update(A=self._a, f=self._f, bupper=self._bu,
+                               blower=self._bl)
+        else:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+        x, fval, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        ok = flag == 1
+        x = np.asarray(x, float) if ok else None
+        if ok and not np.isfinite(x).all():
+            ok = False
+        if ok:
+            return x, fval, flag, info, dt, None
+        self.reset_warm_start()
+        nan = np.full((self.horizon, 2), math.nan)
+        npos = self.n_pos
+        return None, fval, flag, info, dt, QpSolution(
+            success=False, status=f"daqp exitflag {flag}",
+            status_val=int(flag), iterations=int(info["iterations"]),
+            solve_time_s=dt, u=nan, z=nan.copy(), slack=nan.copy(),
+            objective=math.nan,
+            slack_pos=np.full(npos, math.nan) if npos else None)
+
     def _solve_compiled(self, free, zd, lower, upper, pos_matrix, pos_lower,
                         pos_upper) -> QpSolution:
         """:meth:`solve` with position rows, its data and result through
         the compiled loops (``kernels``); the same checks and outcomes."""
         h = self.horizon
-        nu, nv, npos = self._nu, self.n_var, self.n_pos
-        if pos_matrix is None:
-            raise ValueError("position rows need pos_matrix (G_b)")
-        g = np.ascontiguousarray(pos_matrix, float)
-        if g.shape != (npos, nu):
-            raise ValueError(f"pos_matrix shape {g.shape}, expected "
-                             f"{(npos, nu)}")
-        if not np.isfinite(g).all():
-            raise ValueError("position rows not finite; refusing to "
-                             "update")
+        nu, nv = self._nu, self.n_var
+        g = np.ascontiguousarray(self._position_matrix(pos_matrix))
         c = np.ascontiguousarray
         bad = self._k.blocked_qp_data(
             c(free, float), c(zd, float), c(lower, float).reshape(-1),
@@ -325,23 +336,9 @@ class BlockedQp:
             self._bu, self._a, nu, nv, self._nr, self._r0, _DAQP_INF)
         if bad:
             raise ValueError("QP data not finite; refusing to update")
-        t0 = time.perf_counter()
-        self._model.update(A=self._a, f=self._f, bupper=self._bu,
-                           blower=self._bl)
-        x, fval, flag, info = self._model.solve()
-        dt = time.perf_counter() - t0
-        ok = flag == 1
-        x = np.asarray(x, float) if ok else None
-        if ok and not np.isfinite(x).all():
-            ok = False
-        if not ok:
-            self.reset_warm_start()
-            nan = np.full((h, 2), math.nan)
-            return QpSolution(
-                success=False, status=f"daqp exitflag {flag}",
-                status_val=int(flag), iterations=int(info["iterations"]),
-                solve_time_s=dt, u=nan, z=nan.copy(), slack=nan.copy(),
-                objective=math.nan, slack_pos=np.full(npos, math.nan))
+        x, fval, flag, info, dt, failed = self._update_and_solve(True)
+        if failed is not None:
+            return failed
         u, z, slack, slack_pos = self._k.blocked_qp_result(
             x, self._t_c, self._gb_c, self._ev_c, self._ep_c, free,
             self._kz64, nu, self._nsv)

@@ -52,6 +52,19 @@ def _jit(fn):
 
 
 @_jit
+def _lengths_headings(pose, z0, w, len_z, len_w, th_z, th_w, lus, thus):
+    """The segments' lengths and headings from their torque parts ``lus``
+    and ``thus`` (``len_u @ u``, ``th_u @ u``)."""
+    n = lus.shape[0]
+    lengths = np.empty(n)
+    heads = np.empty(n)
+    for i in range(n):
+        lengths[i] = len_z[i] * z0[0] + lus[i] + len_w[i] * w[0]
+        heads[i] = pose[2] + th_z[i] * z0[1] + thus[i] + th_w[i] * w[1]
+    return lengths, heads
+
+
+@_jit
 def linearize_blocked(pose, z0, un, w, len_z, len_w, th_z, th_w, len_u,
                       th_u, len_ub, th_ub, rows):
     """:meth:`HorizonPredictor.linearize_blocked` at the instants ``rows``
@@ -60,8 +73,6 @@ def linearize_blocked(pose, z0, un, w, len_z, len_w, th_z, th_w, len_u,
     n = len_u.shape[0]
     nb = len_ub.shape[1]
     nr = rows.shape[0]
-    lengths = np.empty(n)
-    heads = np.empty(n)
     pos = np.empty((n, 2))
     jx = np.empty((nr, nb))
     jy = np.empty((nr, nb))
@@ -70,15 +81,15 @@ def linearize_blocked(pose, z0, un, w, len_z, len_w, th_z, th_w, len_u,
     acc_y = np.zeros(nb)
     lus = np.dot(len_u, un)
     thus = np.dot(th_u, un)
+    lengths, heads = _lengths_headings(pose, z0, w, len_z, len_w, th_z, th_w,
+                                       lus, thus)
     px, py, ux, uy = pose[0], pose[1], 0.0, 0.0
     k = 0
     for i in range(n):
         lu = lus[i]
         thu = thus[i]
-        li = len_z[i] * z0[0] + lu + len_w[i] * w[0]
-        hi = pose[2] + th_z[i] * z0[1] + thu + th_w[i] * w[1]
-        lengths[i] = li
-        heads[i] = hi
+        li = lengths[i]
+        hi = heads[i]
         c = math.cos(hi)
         s = math.sin(hi)
         lc = li * c
@@ -150,19 +161,17 @@ def relinearization_check(pose, z0, u, w, len_z, len_w, th_z, th_w, len_u,
     n = len_u.shape[0]
     pos = np.empty((n, 2))
     du = u - u_nominal
-    lus = np.dot(len_u, u)
-    thus = np.dot(th_u, u)
+    lengths, heads = _lengths_headings(pose, z0, w, len_z, len_w, th_z, th_w,
+                                       np.dot(len_u, u), np.dot(th_u, u))
     dls = np.dot(len_u, du)
     dths = np.dot(th_u, du)
     px, py, qx, qy = pose[0], pose[1], 0.0, 0.0
     err = 0.0
     for i in range(n):
-        lu = lus[i]
-        thu = thus[i]
         dl = dls[i]
         dth = dths[i]
-        li = len_z[i] * z0[0] + lu + len_w[i] * w[0]
-        hi = pose[2] + th_z[i] * z0[1] + thu + th_w[i] * w[1]
+        li = lengths[i]
+        hi = heads[i]
         px += li * math.cos(hi)
         py += li * math.sin(hi)
         pos[i, 0] = px
