@@ -9,7 +9,7 @@ import pytest
 
 from carry_follower.control import kernels
 from carry_follower.control.controller import FollowerController
-from carry_follower.params import load_config
+from carry_follower.params import load_config, overlay
 from carry_follower.simulation.scenarios import load_scenario
 from carry_follower.simulation.sim import simulate
 
@@ -26,13 +26,21 @@ def drive():
     return cfg, states
 
 
-def test_the_compiled_step_equals_the_numpy_step_along_a_drive(drive):
+@pytest.mark.parametrize("name", [None, "hedge", "20hz"])
+def test_the_compiled_step_equals_the_numpy_step_along_a_drive(drive, name):
+    """The default; with the hedge (its band rows stay NumPy, the rest is
+    compiled); the 20 Hz follower (no blocking: the relinearization check
+    alone is compiled)."""
     cfg, states = drive
+    if name is not None:
+        cfg = load_config(overrides=overlay(name))
     plain = FollowerController.from_config(cfg)
     fast = FollowerController.from_config(cfg)
     fast.use_kernels()
     assert fast.predictor.kernels and not plain.predictor.kernels
-    assert fast.qp.kernels and not plain.qp.kernels
+    blocked = fast.blocks is not None
+    assert getattr(fast.qp, "kernels", False) is blocked
+    assert (name == "20hz") is not blocked
     for st in states:
         a, b = plain.step(*st), fast.step(*st)
         assert a.source == b.source and a.linearizations == b.linearizations
@@ -40,20 +48,22 @@ def test_the_compiled_step_equals_the_numpy_step_along_a_drive(drive):
         np.testing.assert_allclose(b.u_pred, a.u_pred, rtol=0, atol=1e-9)
         np.testing.assert_allclose(b.z_pred, a.z_pred, rtol=0, atol=1e-9)
         np.testing.assert_allclose(b.slack, a.slack, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(b.slack_pos, a.slack_pos, rtol=0,
-                                   atol=1e-9)
+        if a.slack_pos is not None:
+            np.testing.assert_allclose(b.slack_pos, a.slack_pos, rtol=0,
+                                       atol=1e-9)
         assert b.iterations == a.iterations
         info_a, info_b = a.constraint_info, b.constraint_info
-        for name in ("normals", "lower", "upper", "follower_nominal"):
-            np.testing.assert_allclose(getattr(info_b, name),
-                                       getattr(info_a, name),
+        for field in ("normals", "lower", "upper", "follower_nominal"):
+            np.testing.assert_allclose(getattr(info_b, field),
+                                       getattr(info_a, field),
                                        rtol=0, atol=1e-12)
         lin_a, lin_b = info_a.linearization, info_b.linearization
-        for name in ("positions", "headings", "lengths", "jac_x", "jac_y",
-                     "ju_nominal"):
-            np.testing.assert_allclose(getattr(lin_b, name),
-                                       getattr(lin_a, name),
-                                       rtol=0, atol=1e-12)
+        for field in ("positions", "headings", "lengths", "jac_x", "jac_y",
+                      "ju_nominal"):
+            if getattr(lin_a, field) is not None:
+                np.testing.assert_allclose(getattr(lin_b, field),
+                                           getattr(lin_a, field),
+                                           rtol=0, atol=1e-12)
     # both ran the same drive: not two copies of one computation
     assert len(states) > 500
 
