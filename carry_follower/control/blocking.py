@@ -209,9 +209,7 @@ class BlockedQp:
         to the NumPy code to rounding.  Needs Numba."""
         if on:
             from . import kernels
-            if not kernels.available():
-                raise RuntimeError("compiled kernels need numba, which is "
-                                   "not installed")
+            kernels.require()
             self._k = kernels
             c = np.ascontiguousarray
             self._kz64 = c(self._kz, np.int64)
@@ -329,8 +327,9 @@ class BlockedQp:
         nu, nv = self._nu, self.n_var
         g = np.ascontiguousarray(self._position_matrix(pos_matrix))
         c = np.ascontiguousarray
+        free = c(free, float)
         bad = self._k.blocked_qp_data(
-            c(free, float), c(zd, float), c(lower, float).reshape(-1),
+            free, c(zd, float), c(lower, float).reshape(-1),
             c(upper, float).reshape(-1), self._kz64, self._g2t_c, g,
             c(pos_lower, float), c(pos_upper, float), self._f, self._bl,
             self._bu, self._a, nu, nv, self._nr, self._r0, _DAQP_INF)

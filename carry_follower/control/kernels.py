@@ -15,7 +15,8 @@ loops that `Numba
 They compute what :mod:`~carry_follower.control.prediction` and
 :mod:`~carry_follower.control.predictive` compute with NumPy, in another
 order of summation: equal to rounding (``test/test_kernels.py`` holds
-them to 1e-12 along a drive), not bit for bit.  So the core simulator,
+the torques to 1e-9 and the rows to 1e-12 along a drive), not bit for
+bit.  So the core simulator,
 lockstep runs and every figure of the package use the NumPy code, and
 only the free-running controller node uses these
 (``follower_controller``'s ``compiled_step``); without Numba installed
@@ -43,6 +44,14 @@ except ImportError:  # pragma: no cover - exercised where numba is absent
 def available() -> bool:
     """Whether Numba is installed (the compiled functions can be used)."""
     return numba is not None
+
+
+def require() -> None:
+    """For a caller about to use the compiled functions: ``RuntimeError``
+    when Numba is not installed."""
+    if not available():
+        raise RuntimeError("compiled kernels need numba, which is not "
+                           "installed")
 
 
 def _jit(fn):
@@ -115,7 +124,8 @@ def linearize_blocked(pose, z0, un, w, len_z, len_w, th_z, th_w, len_u,
 
 
 @_jit
-def blocked_band_rows(fol, lead, f_pose, l_pose, lo, hi, margin, rho, jx, jy, ju):
+def blocked_band_rows(fol, lead, f_pose, l_pose, lo, hi, margin, rho, jx,
+                      jy, ju):
     """The blocked position rows of :meth:`PredictiveBand._rows_at` without
     a hedge: ``(normals, lower, upper, g, pos_lower, pos_upper)``."""
     nr, nb = jx.shape
@@ -199,8 +209,6 @@ def blocked_qp_data(free, zd, lower, upper, kz, g2t, g, gl, gu, f, bl, bu,
     bad = False
     for i in range(nu):
         f[i] = fu[i]
-        if not math.isfinite(fu[i]):
-            bad = True
     for i in range(f.shape[0]):
         if not math.isfinite(f[i]):
             bad = True
@@ -253,7 +261,8 @@ def warm_up() -> None:
     lengths, heads, pos, jx, jy, ju = linearize_blocked(
         f(3), f(2), f(m), f(2), f(n), f(n), f(n), f(n), f((n, m)), f((n, m)),
         f((n, nb)), f((n, nb)), rows)
-    blocked_band_rows(pos, pos + 1.0, f(3), f(3), 0.4, 0.6, 0.0, f(n), jx, jy, ju)
+    blocked_band_rows(pos, pos + 1.0, f(3), f(3), 0.4, 0.6, 0.0, f(n), jx, jy,
+                      ju)
     relinearization_check(f(3), f(2), f(m), f(2), f(n), f(n), f(n), f(n),
                           f((n, m)), f((n, m)), pos, heads, lengths, f(m))
     kz = np.arange(2, dtype=np.int64)

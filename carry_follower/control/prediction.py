@@ -220,9 +220,7 @@ class HorizonPredictor:
         needs Numba (:func:`~carry_follower.control.kernels.available`)."""
         if on:
             from . import kernels
-            if not kernels.available():
-                raise RuntimeError("compiled kernels need numba, which is "
-                                   "not installed")
+            kernels.require()
             self._kernels_mod = kernels
             for name in ("_len_z", "_len_w", "_th_z", "_th_w", "_len_u",
                          "_th_u", "_len_ub", "_th_ub"):

@@ -174,7 +174,8 @@ class PredictiveMode:
         lead = self._leader(s, times)
         fol = lin.positions if idx is None else lin.positions[idx]
         if self.blocked and s.hedge is None and self.predictor.kernels:
-            nu, lower, upper, g, pl, pu = self.predictor._kernels_mod.blocked_band_rows(
+            k = self.predictor._kernels_mod
+            nu, lower, upper, g, pl, pu = k.blocked_band_rows(
                 fol, np.ascontiguousarray(lead, float), s.follower_pose,
                 s.leader_pose, float(s.d_min), float(s.d_max),
                 float(self.ctrl.band_geometric_margin), self._rho,
