@@ -99,6 +99,7 @@ TARGETS = {"late_cycles": 0, "step_time_p99_us": 2000.0,
            "odom_to_torque_p99_ms": 3.0}
 KEYS = ("steps", "violations", "d_min", "d_max", "controller_cpu_percent", "step_time_median_us", "step_time_p99_us",
         "odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
+        "odom_to_trigger_p50_ms", "odom_to_trigger_p99_ms",
         "state_age_leader_p99_ms", "state_age_follower_p99_ms",
         "cycle_latency_p50_ms", "cycle_latency_p99_ms",
         "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
@@ -214,11 +215,17 @@ def main(argv=None) -> int:
     # the default's targets, run by run (time-shared, 60 s)
     print("targets: " + ", ".join(f"{k} <= {v:g}" for k, v in
                                   TARGETS.items()))
+    met = {}
     for name, i, s, _, _ in rows:
         missed = [f"{k} {s.get(k)}" for k, v in TARGETS.items()
                   if not s.get(k, float("inf")) <= v]
+        met.setdefault(name, []).append(not missed)
         print(f"  {name} run {i}: "
               + ("met" if not missed else "missed: " + ", ".join(missed)))
+    if args.runs > 1:
+        # one run says little: the spread between runs is the machine's
+        print("  met in " + ", ".join(f"{sum(m)} of {len(m)} {name} runs"
+                                      for name, m in met.items()))
     return 0
 
 

@@ -193,6 +193,8 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
     from carry_follower.analysis.metrics import LATENCY_KEYS
     assert set(LATENCY_KEYS) <= set(s)
     assert s["odom_to_torque_p50_ms"] > 0.0 and s["cycle_latency_p50_ms"] > 0
+    # a step is due when its states have come, after they were stamped
+    assert s["odom_to_trigger_p50_ms"] > 0.0
     assert s["late_cycles"] >= 0 and s["skipped_cycles"] >= 0
     assert "odom_to_torque_p99_ms" in res.stdout
 
@@ -470,6 +472,12 @@ def test_latency_summary_from_status_records():
         np.percentile(eng_f, 99))
     assert s["cycle_latency_max_ms"] == pytest.approx(30.0)
     assert s["cycle_latency_p50_ms"] == 0.0
+    # odometry->trigger is each step's odometry->torque less its cycle
+    cyc = np.array([0.001 * (k == 10) * 30 for k in range(3, 20)]) * 1e3
+    assert s["odom_to_trigger_p99_ms"] == pytest.approx(
+        np.percentile(o2t - cyc, 99))
+    assert s["odom_to_trigger_p50_ms"] == pytest.approx(
+        np.median(o2t - cyc))
     assert (s["late_cycles"], s["skipped_cycles"]) == (1, 2)
 
 

@@ -66,6 +66,7 @@ TIMING_KEYS = ("step_time_median_us", "step_time_p99_us")
 #: The realtime latency budget (see :func:`latency_summary`); all 0 in
 #: lockstep, where nothing takes simulated time.
 LATENCY_KEYS = ("odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
+                "odom_to_trigger_p50_ms", "odom_to_trigger_p99_ms",
                 "state_age_leader_p99_ms", "state_age_follower_p99_ms",
                 "cycle_latency_p50_ms", "cycle_latency_p99_ms",
                 "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
@@ -79,7 +80,13 @@ def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
     ``state_age_*`` is the age of the newest state of each robot a step
     used, at the instant its torque was published; odometry->torque
     latency is the older of the two.  ``cycle_latency`` runs from the
-    instant the timer was due to the torque publish.  ``late_cycles`` and
+    instant the step was due (the states' arrival, or the deadline
+    timer's firing) to the torque publish; the rest of each step's
+    odometry->torque latency, odometry->trigger, is the time from the
+    older state's stamp to that instant: the simulator's or driver's
+    publish, the transport and the wait for the controller's process, so
+    a miss of the odometry->torque budget is told to lie before the step
+    or in it.  ``late_cycles`` and
     ``skipped_cycles`` are the watchdog's running counters: the summary
     gives their increase over those steps (including the first).
     """
@@ -93,6 +100,7 @@ def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
     age_f = np.asarray(state_age_follower_s, float)[sel] * 1e3
     o2t = np.maximum(age_l, age_f)
     cyc = np.asarray(cycle_latency_s, float)[sel] * 1e3
+    trig = o2t - cyc
 
     def grown(counter):
         c = np.asarray(counter, float)
@@ -101,6 +109,8 @@ def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
     return {
         "odom_to_torque_p50_ms": float(np.percentile(o2t, 50)),
         "odom_to_torque_p99_ms": float(np.percentile(o2t, 99)),
+        "odom_to_trigger_p50_ms": float(np.percentile(trig, 50)),
+        "odom_to_trigger_p99_ms": float(np.percentile(trig, 99)),
         "state_age_leader_p99_ms": float(np.percentile(age_l, 99)),
         "state_age_follower_p99_ms": float(np.percentile(age_f, 99)),
         "cycle_latency_p50_ms": float(np.percentile(cyc, 50)),
