@@ -28,6 +28,9 @@ the hypervisor stole from the machine during the run and how late a
 1 kHz reference sleeper on SCHED_FIFO woke (``--probe-priority``; 0 runs
 it time-shared, ``--no-probe`` not at all).  A FIFO sleeper's wake-ups
 more than a few ms late are stalls no scheduling of the nodes can avoid.
+The probe runs from before the nodes start to after they stop;
+``probe_window_*`` are its stalls during the drive alone (start-up, when
+every node's process loads at once, has its own).
 
 Asserts nothing::
 
@@ -47,6 +50,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import host_probe
@@ -105,7 +109,42 @@ KEYS = ("steps", "violations", "d_min", "d_max", "controller_cpu_percent", "step
         "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
 #: the host's figures over each run (host_probe.py)
 HOST_KEYS = ("host_steal_percent", "probe_p99_ms", "probe_max_ms",
-             "probe_over_3ms", "probe_over_5ms")
+             "probe_over_3ms", "probe_over_5ms", "probe_window_max_ms",
+             "probe_window_over_5ms")
+
+
+#: run_scenario's lines at the start and the end of the drive (stderr)
+DRIVE_START = "realtime: driving the leader"
+DRIVE_END = "realtime: the controller used"
+
+
+@dataclass
+class Timed:
+    """A finished run_scenario: its exit code, output, and the drive's
+    window on this machine's ``time.monotonic`` (None if not seen)."""
+    returncode: int
+    stderr: str
+    drive: tuple[float, float] | None
+
+
+def run_timed(cmd: list[str], **kwargs) -> Timed:
+    """Run ``cmd`` (run_scenario), reading its stderr as it comes, to date
+    the lines that open and close the drive."""
+    lines, start, end = [], None, None
+    with subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True,
+                          **kwargs) as proc:
+        for line in proc.stderr:
+            now = time.monotonic()
+            lines.append(line)
+            if start is None and line.startswith(DRIVE_START):
+                start = now
+            elif start is not None and end is None and \
+                    line.startswith(DRIVE_END):
+                end = now
+    return Timed(proc.returncode, "".join(lines),
+                 (start, end) if start is not None and end is not None
+                 else None)
 
 
 def loadavg() -> str:
@@ -160,14 +199,13 @@ def main(argv=None) -> int:
                  "--json", str(host_out)],
                 stdout=subprocess.DEVNULL)
             try:
-                res = subprocess.run(
+                res = run_timed(
                     [sys.executable, "-m",
                      "carry_follower.tools.run_scenario",
                      "--mode", "realtime", "--scenario", args.scenario,
                      "--duration", str(args.duration), "--dmin", "0.45",
                      "--dmax", "0.55", "--quiet", "--summary-json",
-                     str(out), *extra], env=env, cwd=ROOT,
-                    capture_output=True, text=True)
+                     str(out), *extra], env=env, cwd=ROOT)
             finally:
                 for h in hogs:
                     h.kill()
@@ -186,7 +224,12 @@ def main(argv=None) -> int:
                 host_probe.steal_seconds() - steal0) / (
                 wall * (os.cpu_count() or 1))
             if host_out.is_file():
-                s.update(json.loads(host_out.read_text()))
+                host = json.loads(host_out.read_text())
+                s.update({k: v for k, v in host.items()
+                          if k not in ("probe_stalls", "probe_start")})
+                # the stalls of the drive itself, not of the start-up
+                if res.drive is not None:
+                    s.update(host_probe.window_figures(host, *res.drive))
             rows.append((name, i + 1, s, l0, l1))
             print(f"{name} run {i + 1} done, loadavg {l0} -> {l1}",
                   file=sys.stderr, flush=True)

@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -32,6 +33,11 @@ from carry_follower.ros.realtime import set_fifo_priority
 
 #: wake-up lateness thresholds counted [s]
 THRESHOLDS = (0.001, 0.003, 0.005, 0.010)
+#: wake-ups later than this are kept with their instant (``probe_stalls``),
+#: so a caller can tell the stalls of one window of the run [s]
+STALL_S = 0.003
+#: the most stalls kept
+MAX_STALLS = 10000
 
 
 def steal_seconds() -> float:
@@ -71,6 +77,7 @@ def probe(duration: float, period: float = 0.001) -> dict:
     t0 = time.monotonic()
     end = t0 + duration
     late = []
+    stalls = []     # [instant due (time.monotonic), lateness ms]
     due = t0 + period
     while due < end and not stop:
         wait = due - time.monotonic()
@@ -78,6 +85,8 @@ def probe(duration: float, period: float = 0.001) -> dict:
             time.sleep(wait)
         now = time.monotonic()
         late.append(now - due)
+        if now - due > STALL_S and len(stalls) < MAX_STALLS:
+            stalls.append([due, 1e3 * (now - due)])
         due += period
         if now > due:  # a stall longer than a period: one sample for it
             due = now + period
@@ -94,10 +103,32 @@ def probe(duration: float, period: float = 0.001) -> dict:
         "probe_p999_ms": 1e3 * late[min(n - 1, int(0.999 * n))],
         "probe_max_ms": 1e3 * late[-1],
         "host_steal_percent": 100.0 * steal / (wall * (os.cpu_count() or 1)),
+        "probe_stalls": stalls,
+        "probe_start": t0,
     }
     for thr in THRESHOLDS:
         out[f"probe_over_{thr * 1e3:g}ms"] = sum(x > thr for x in late)
     return out
+
+
+def window_figures(res: dict, start: float, end: float) -> dict:
+    """The probe's stalls (wake-ups later than :data:`STALL_S`) due within
+    ``[start, end]`` (``time.monotonic`` instants, this machine's): their
+    largest lateness [ms] (0 without one) and how many were later than
+    3 and 5 ms."""
+    if end < start:
+        raise ValueError(f"window [{start}, {end}]: ends before it starts")
+    inside = [ms for due, ms in res.get("probe_stalls", ())
+              if start <= due <= end]
+    return {"probe_window_max_ms": max(inside, default=0.0),
+            "probe_window_over_3ms": sum(ms > 3.0 for ms in inside),
+            "probe_window_over_5ms": sum(ms > 5.0 for ms in inside)}
+
+
+def busy_loops(n: int) -> list:
+    """``n`` busy loops at normal priority, as processes (kill them)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(n)]
 
 
 def main(argv=None) -> int:
@@ -108,21 +139,39 @@ def main(argv=None) -> int:
                     help="SCHED_FIFO priority (0: time-shared)")
     ap.add_argument("--json", metavar="OUT",
                     help="write the figures to this file as well")
+    ap.add_argument("--busy", type=int, default=0, metavar="N",
+                    help="N busy loops beside the sleeper: a virtual "
+                         "machine that may not use all its CPUs at once "
+                         "is stopped whole when they do")
     args = ap.parse_args(argv)
+    if args.busy < 0:
+        ap.error(f"--busy {args.busy}: must be >= 0")
+    hogs = busy_loops(args.busy)    # before the priority: not inherited
     policy = set_priority(args.priority)
-    res = probe(args.duration)
+    try:
+        res = probe(args.duration)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
     res["probe_policy"] = policy
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh)
-    print(f"host_probe: {args.duration:g} s, 1 kHz sleeper, {policy}; "
-          f"steal {res['host_steal_percent']:.2f} % of the CPUs")
+    print(f"host_probe: {args.duration:g} s, 1 kHz sleeper, {policy}"
+          + (f", {args.busy} busy loop(s) beside" if args.busy else "")
+          + f"; steal {res['host_steal_percent']:.2f} % of the CPUs")
     print(f"  wake-up lateness p50 / p99 / p99.9 / max: "
           f"{res['probe_p50_ms']:.3f} / {res['probe_p99_ms']:.3f} / "
           f"{res['probe_p999_ms']:.3f} / {res['probe_max_ms']:.2f} ms")
     print("  wake-ups later than " + ", ".join(
         f"{t * 1e3:g} ms: {res[f'probe_over_{t * 1e3:g}ms']}"
         for t in THRESHOLDS) + f" (of {res['probe_wakeups']})")
+    worst = sorted(res["probe_stalls"], key=lambda x: -x[1])[:10]
+    if worst:
+        print("  the largest stalls: " + ", ".join(
+            f"{ms:.1f} ms at {due - res['probe_start']:.1f} s"
+            for due, ms in worst))
     return 0
 
 
