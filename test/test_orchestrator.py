@@ -279,6 +279,8 @@ def test_analyze_bag_equals_the_runs_own_summary(lockstep_bag, tmp_path):
             run["intent_steps"]) == (run["steps"] - 1, 1, 0)
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     assert "bag_distance.png" in pngs and "bag_path.png" in pngs
+    # no time passed during a lockstep step: no latency budget to draw
+    assert not any(p.endswith("_latency.png") for p in pngs), pngs
 
 
 def test_analyze_bag_compares_several_bags(lockstep_bag, tmp_path):

@@ -293,3 +293,40 @@ def test_one_render_gives_the_pixels_of_savefig(tmp_path, baseline_run,
     for a, b in zip(ours, theirs):
         ia, ib = mpimg.imread(a), mpimg.imread(b)
         assert ia.shape == ib.shape and np.array_equal(ia, ib), a.name
+
+
+def _with_latency(arrays, ages_s):
+    """``arrays`` with a realtime run's latency records: the first 5
+    steps waiting for the leader, then engaged; ``ages_s`` per step."""
+    n = len(arrays["t"])
+    out = dict(arrays)
+    out["readiness"] = np.where(np.arange(n) < 5, 1.0, 2.0)
+    out["state_age_leader_s"] = np.asarray(ages_s, float)
+    out["state_age_follower_s"] = 0.5 * np.asarray(ages_s, float)
+    out["cycle_latency_s"] = 0.4 * np.asarray(ages_s, float)
+    out["late_cycles"] = np.cumsum(np.arange(n) % 50 == 49).astype(float)
+    return out
+
+
+def test_latency_figure_of_a_realtime_run_only(tmp_path, baseline_run):
+    """The latency budget is drawn when time passed during the steps (a
+    realtime run), and left out where it did not (lockstep: all ages 0)
+    or the records are not there (the core simulator's trace)."""
+    from carry_follower.analysis.plotting import LATENCY_FIGURE
+    arrays, summary = baseline_run
+    n = len(arrays["t"])
+    rng = np.random.default_rng(1)
+    ages = 0.002 + 0.001 * rng.random(n)
+    paths = plot_trace(_with_latency(arrays, ages), summary, tmp_path,
+                       prefix="rt_")
+    assert [p.name for p in paths] == [
+        f"rt_{f}.png" for f in FIGURES + (LATENCY_FIGURE,)]
+    assert_png(paths[-1])
+    lock = plot_trace(_with_latency(arrays, np.zeros(n)), summary,
+                      tmp_path / "lockstep")
+    assert [p.stem for p in lock] == list(FIGURES)
+    # never engaged: nothing to draw either
+    never = _with_latency(arrays, ages)
+    never["readiness"] = np.ones(n)
+    assert [p.stem for p in plot_trace(never, summary, tmp_path / "n")] \
+        == list(FIGURES)

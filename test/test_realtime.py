@@ -199,6 +199,22 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
     assert "odom_to_torque_p99_ms" in res.stdout
 
 
+@pytest.mark.slow
+def test_a_realtime_bag_draws_its_latency_budget(request, tmp_path):
+    """analyze_bag's figures of a recorded realtime drive include the
+    latency budget, whose figures are the summary's."""
+    res, d = request.getfixturevalue("realtime_straight_run")
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = tmp_path / "a.json"
+    r = run_tool("analyze_bag", [d / "rt.mcap", "--plots", tmp_path / "p",
+                                 "--summary-json", out])
+    assert r.returncode == 0, r.stdout + r.stderr
+    pngs = [p.name for p in (tmp_path / "p").glob("*_latency.png")]
+    assert len(pngs) == 1, r.stdout
+    a = json.loads(out.read_text())
+    assert 0.0 < a["odom_to_trigger_p50_ms"] < a["odom_to_torque_p50_ms"]
+
+
 # -- the Fast DDS profile ---------------------------------------------------------
 
 def _process_dds(pid: int) -> tuple[list[str], list[str]]:

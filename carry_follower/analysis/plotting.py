@@ -100,10 +100,13 @@ LIMIT_COLOR = "tab:red"
 DES_COLOR = "tab:green"
 VIOLATION_COLOR = "crimson"
 
-__all__ = ["plot_trace", "plot_comparison", "FIGURES"]
+__all__ = ["plot_trace", "plot_comparison", "FIGURES", "LATENCY_FIGURE"]
 
 #: Names of the figures :func:`plot_trace` writes when every key is there.
 FIGURES = ("path", "distance", "velocity", "torque", "solver")
+#: The figure a realtime run adds (its status records carry the latency
+#: budget; in lockstep every figure of it is 0, and it is left out).
+LATENCY_FIGURE = "latency"
 
 
 # --------------------------------------------------------------------------
@@ -551,12 +554,81 @@ def _plot_solver(arrays, summary, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def _plot_latency(arrays, summary, path: Path) -> Path | None:
+    """The latency budget of a realtime run, step by step from the first
+    engaged one: each step's odometry->torque (the older state's age when
+    its torque left) and its part before the step's trigger
+    (odometry->trigger), the late periods marked; below, their
+    distribution with the p50 and p99."""
+    t = _float(_get(arrays, "t"))
+    ages = [_float(_get(arrays, k)) for k in ("state_age_leader_s",
+                                              "state_age_follower_s")]
+    cyc = _float(_get(arrays, "cycle_latency_s"))
+    ready = _float(_get(arrays, "readiness"))
+    if t is None or any(_pair(t, y) is None for y in (*ages, cyc, ready)):
+        return None
+    sel = ready == 2
+    if not sel.any():
+        return None
+    sel[:int(np.argmax(sel))] = False
+    o2t = np.maximum(ages[0], ages[1])[sel] * 1e3
+    trig = o2t - cyc[sel] * 1e3
+    t = t[sel]
+    if not np.any(o2t > 0):
+        return None         # lockstep: no time passes during a step
+    fig, axes = _new_figure(9.0, 6.4, rows=2, sharex=False)
+    ax = axes[0]
+    for y, lab, c in ((o2t, "odometry -> torque", "tab:red"),
+                      (trig, "odometry -> trigger (before the step)",
+                       "tab:blue")):
+        ax.plot(t, y, color=c, lw=0.7, label=f"{lab}: p50 "
+                f"{np.percentile(y, 50):.2f}, p99 {np.percentile(y, 99):.2f}"
+                f", max {y.max():.2f} ms")
+    late = _float(_get(arrays, "late_cycles"))
+    if _pair(_float(_get(arrays, "t")), late) is not None:
+        grew = np.diff(late[sel], prepend=late[sel][0]) > 0
+        if grew.any():
+            ax.plot(t[grew], o2t[grew], ls="", marker="x", ms=6,
+                    color=VIOLATION_COLOR,
+                    label=f"late period: {int(grew.sum())}")
+    if np.all(trig > 0):
+        ax.set_yscale("log")
+        ax.set_ylim(trig.min() / 1.5, o2t.max() * 6.0)
+    else:
+        ax.set_ylim(bottom=min(0.0, float(trig.min())),
+                    top=float(o2t.max()) * 1.4)
+    ax.set_ylabel("latency [ms]")
+    ax.set_xlabel("time t [s]")
+    _set_xlim(ax, t[0], t[-1])
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    ax = axes[1]
+    hi = float(np.percentile(o2t, 99.9)) * 1.3
+    bins = np.linspace(min(0.0, float(trig.min())), max(hi, 1e-3), 80)
+    for y, lab, c in ((o2t, "odometry -> torque", "tab:red"),
+                      (trig, "odometry -> trigger", "tab:blue")):
+        ax.hist(np.clip(y, bins[0], bins[-1]), bins=bins, color=c,
+                alpha=0.5, label=lab)
+        for q, ls in ((50, ":"), (99, "--")):
+            ax.axvline(np.percentile(y, q), color=c, ls=ls, lw=1.0)
+    ax.set_yscale("log")
+    ax.set_xlabel("latency [ms] (dotted: p50, dashed: p99; the last bin "
+                  "holds everything beyond)")
+    ax.set_ylabel("steps")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    fig.suptitle(f"Latency budget, {int(sel.sum())} engaged steps\n"
+                 f"{_describe(summary)}")
+    return _save(fig, path)
+
+
 _PLOTTERS = {
     "path": _plot_path,
     "distance": _plot_distance,
     "velocity": _plot_velocity,
     "torque": _plot_torque,
     "solver": _plot_solver,
+    LATENCY_FIGURE: _plot_latency,
 }
 
 
@@ -564,7 +636,9 @@ def plot_trace(arrays: Mapping[str, Any], summary: Mapping[str, Any],
                outdir, prefix: str = "") -> list[Path]:
     """Write the PNGs of one run into ``outdir``; return their paths.
 
-    Figures whose input keys are missing from ``arrays`` are skipped.
+    Figures whose input keys are missing from ``arrays`` are skipped, as
+    is the latency budget (:data:`LATENCY_FIGURE`) of a run in which no
+    time passed during a step (the core simulator, lockstep).
     ``summary`` supplies ``band``, ``d_des``, ``scenario`` and
     ``constraint_mode`` for limits and titles, and optionally
     ``torque_limits`` ``[u_min, u_max]``.
