@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +22,8 @@ pytestmark = pytest.mark.ros
 from conftest import autogroup_nice, autogroups_enabled, wait_for  # noqa: E402
 from test_ros_nodes import Harness  # noqa: E402
 from test_orchestrator import run_tool  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
 def _diag_messages(h):
@@ -158,6 +162,11 @@ def test_run_scenario_drives_only_once_engaged(request, tmp_path, ws_env,
     assert res.returncode == 0, res.stdout + res.stderr
     assert "controller engaged" in res.stderr
     assert ("Fast DDS profile" in res.stderr) == profile
+    # the lines bench_realtime dates the drive by, each at a line's start
+    import bench_realtime
+    lines = res.stderr.splitlines()
+    for said in (bench_realtime.DRIVE_START, bench_realtime.DRIVE_END):
+        assert any(x.startswith(said) for x in lines), (said, res.stderr)
     # said where the CPU latency request can do nothing, and only there
     from carry_follower.ros.realtime import cpuidle_driver
     assert ("no cpuidle driver" in res.stderr) == \
