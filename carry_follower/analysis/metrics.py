@@ -72,6 +72,25 @@ LATENCY_KEYS = ("odom_to_torque_p50_ms", "odom_to_torque_p99_ms",
                 "cycle_latency_max_ms", "late_cycles", "skipped_cycles")
 
 
+def latency_series(readiness, state_age_leader_s, state_age_follower_s,
+                   cycle_latency_s) -> dict[str, np.ndarray] | None:
+    """The latency budget step by step, over the steps that had both
+    robots' states (readiness 2; None without one): ``engaged``, the mask
+    of those steps, and their ``age_leader``, ``age_follower``,
+    ``odom_to_torque``, ``odom_to_trigger`` and ``cycle`` [ms] (see
+    :func:`latency_summary`)."""
+    engaged = np.asarray(readiness, float) == 2
+    if not engaged.any():
+        return None
+    age_l = np.asarray(state_age_leader_s, float)[engaged] * 1e3
+    age_f = np.asarray(state_age_follower_s, float)[engaged] * 1e3
+    o2t = np.maximum(age_l, age_f)
+    cyc = np.asarray(cycle_latency_s, float)[engaged] * 1e3
+    return {"engaged": engaged, "age_leader": age_l, "age_follower": age_f,
+            "odom_to_torque": o2t, "odom_to_trigger": o2t - cyc,
+            "cycle": cyc}
+
+
 def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
                     cycle_latency_s, late_cycles, skipped_cycles) -> dict:
     """The latency budget from the controller's status records, over the
@@ -90,17 +109,14 @@ def latency_summary(readiness, state_age_leader_s, state_age_follower_s,
     ``skipped_cycles`` are the watchdog's running counters: the summary
     gives their increase over those steps (including the first).
     """
-    ready = np.asarray(readiness, float) == 2
-    if not ready.any():
+    ser = latency_series(readiness, state_age_leader_s,
+                         state_age_follower_s, cycle_latency_s)
+    if ser is None:
         return {}
-    first = int(np.argmax(ready))
-    sel = ready.copy()
-    sel[:first] = False
-    age_l = np.asarray(state_age_leader_s, float)[sel] * 1e3
-    age_f = np.asarray(state_age_follower_s, float)[sel] * 1e3
-    o2t = np.maximum(age_l, age_f)
-    cyc = np.asarray(cycle_latency_s, float)[sel] * 1e3
-    trig = o2t - cyc
+    first = int(np.argmax(ser["engaged"]))
+    age_l, age_f = ser["age_leader"], ser["age_follower"]
+    o2t, trig, cyc = (ser["odom_to_torque"], ser["odom_to_trigger"],
+                      ser["cycle"])
 
     def grown(counter):
         c = np.asarray(counter, float)

@@ -47,6 +47,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Annulus, Circle, Patch  # noqa: E402
 
+from .metrics import latency_series  # noqa: E402
+
 #: The figures' resolution [dots per inch] unless the environment's
 #: ``CARRY_FOLLOWER_PLOT_DPI`` sets one in :data:`DPI_RANGE` (lower for
 #: quick looks and cheap test runs, higher for print).
@@ -560,20 +562,18 @@ def _plot_latency(arrays, summary, path: Path) -> Path | None:
     its torque left) and its part before the step's trigger
     (odometry->trigger), the late periods marked; below, their
     distribution with the p50 and p99."""
-    t = _float(_get(arrays, "t"))
-    ages = [_float(_get(arrays, k)) for k in ("state_age_leader_s",
-                                              "state_age_follower_s")]
-    cyc = _float(_get(arrays, "cycle_latency_s"))
-    ready = _float(_get(arrays, "readiness"))
-    if t is None or any(_pair(t, y) is None for y in (*ages, cyc, ready)):
+    t_all = _float(_get(arrays, "t"))
+    cols = [_float(_get(arrays, k)) for k in (
+        "readiness", "state_age_leader_s", "state_age_follower_s",
+        "cycle_latency_s")]
+    if t_all is None or any(_pair(t_all, y) is None for y in cols):
         return None
-    sel = ready == 2
-    if not sel.any():
+    ser = latency_series(*cols)
+    if ser is None:
         return None
-    sel[:int(np.argmax(sel))] = False
-    o2t = np.maximum(ages[0], ages[1])[sel] * 1e3
-    trig = o2t - cyc[sel] * 1e3
-    t = t[sel]
+    sel = ser["engaged"]
+    o2t, trig = ser["odom_to_torque"], ser["odom_to_trigger"]
+    t = t_all[sel]
     if not np.any(o2t > 0):
         return None         # lockstep: no time passes during a step
     fig, axes = _new_figure(9.0, 6.4, rows=2, sharex=False)
@@ -585,7 +585,7 @@ def _plot_latency(arrays, summary, path: Path) -> Path | None:
                 f"{np.percentile(y, 50):.2f}, p99 {np.percentile(y, 99):.2f}"
                 f", max {y.max():.2f} ms")
     late = _float(_get(arrays, "late_cycles"))
-    if _pair(_float(_get(arrays, "t")), late) is not None:
+    if _pair(t_all, late) is not None:
         grew = np.diff(late[sel], prepend=late[sel][0]) > 0
         if grew.any():
             ax.plot(t[grew], o2t[grew], ls="", marker="x", ms=6,
