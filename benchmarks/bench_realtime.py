@@ -184,9 +184,7 @@ def main(argv=None) -> int:
             k += 1
             out = work / f"{name}_{i}.json"
             l0 = loadavg()
-            hogs = [subprocess.Popen([sys.executable, "-c",
-                                      "while True: pass"])
-                    for _ in range(args.hog)]
+            hogs = host_probe.busy_loops(args.hog)
             host_out = work / f"{name}_{i}_host.json"
             steal0 = host_probe.steal_seconds()
             t0 = time.monotonic()
@@ -207,9 +205,7 @@ def main(argv=None) -> int:
                      "--dmax", "0.55", "--quiet", "--summary-json",
                      str(out), *extra], env=env, cwd=ROOT)
             finally:
-                for h in hogs:
-                    h.kill()
-                    h.wait()
+                host_probe.kill_all(hogs)
                 if probe is not None:
                     probe.terminate()
                     probe.wait()

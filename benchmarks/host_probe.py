@@ -126,9 +126,17 @@ def window_figures(res: dict, start: float, end: float) -> dict:
 
 
 def busy_loops(n: int) -> list:
-    """``n`` busy loops at normal priority, as processes (kill them)."""
+    """``n`` busy loops at normal priority, as processes (end them with
+    :func:`kill_all`)."""
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"])
             for _ in range(n)]
+
+
+def kill_all(procs) -> None:
+    """Kill and reap ``procs`` (:func:`busy_loops`)."""
+    for p in procs:
+        p.kill()
+        p.wait()
 
 
 def main(argv=None) -> int:
@@ -151,9 +159,7 @@ def main(argv=None) -> int:
     try:
         res = probe(args.duration)
     finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
+        kill_all(hogs)
     res["probe_policy"] = policy
     if args.json:
         with open(args.json, "w") as fh:
