@@ -14,7 +14,12 @@ interrupts, the kernel, or the virtual CPU not running at all.  Time-shared
 ``bench_realtime.py`` runs it beside every realtime drive.  Alone::
 
     python benchmarks/host_probe.py [--duration 30] [--priority 90]
-        [--json OUT]
+        [--json OUT] [--busy N]
+
+``--busy N`` runs N busy loops beside the sleeper: on a virtual machine
+whose host lets it use fewer CPUs than it has at once, as many busy loops
+as CPUs stop the whole machine now and then (100 ms at a time on the
+machine of docs/rate.md), fewer do not.
 
 Prints figures, asserts nothing.
 """
