@@ -234,6 +234,50 @@ def test_nice_leaves_a_shared_session_s_group_alone():
     assert got["autogroup"] == mine
 
 
+#: Runs in a child: a thread before (as Fast DDS's receive threads are
+#: started before run_scenario lowers its watcher), the watcher's
+#: lowering, a thread after; prints every thread's nice and the group's.
+_WATCH_CHILD = """
+import json, os, threading
+from carry_follower.tools.run_scenario import watch_at_lower_priority
+stop = threading.Event()
+threading.Thread(target=stop.wait).start()
+base = os.getpriority(os.PRIO_PROCESS, 0)
+n, group = watch_at_lower_priority(7)
+threading.Thread(target=stop.wait).start()
+out = [os.getpriority(os.PRIO_PROCESS, int(t))
+       for t in os.listdir("/proc/self/task")]
+with open("/proc/self/autogroup") as fh:
+    ag = fh.read().split()
+print(json.dumps({"base": base, "set": n, "group": group, "threads": out,
+                  "autogroup": ag}))
+stop.set()
+"""
+
+
+@pytest.mark.parametrize("session", [True, False])
+def test_run_scenario_s_watcher_lowers_every_thread(session):
+    """``run_scenario --nice``: every thread of the watching process, the
+    ones started before among them (``os.nice`` lowered the calling
+    thread alone), and the session's group where it leads its session."""
+    res = subprocess.run([sys.executable, "-c", _WATCH_CHILD],
+                         capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, start_new_session=session)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
+    want = min(19, got["base"] + 7)
+    assert got["set"] == 2
+    assert got["threads"] == [want] * 3
+    if session and autogroups_enabled():
+        assert got["group"] is True
+        assert got["autogroup"][-2:] == ["nice", str(want)]
+    else:
+        assert got["group"] is False
+        if not session:
+            assert got["autogroup"] == \
+                Path("/proc/self/autogroup").read_text().split()
+
+
 def test_nice_below_zero_refused_without_cap_sys_nice():
     got = _nice_child(-4, prefix=NO_SYS_NICE)
     assert got == {"refused": "Permission denied"} or \

@@ -209,6 +209,23 @@ def process_cpu_s(pid: int) -> float | None:
         return None
 
 
+def watch_at_lower_priority(by: int) -> tuple[int, bool]:
+    """Run this process (which only watches: progress and summary) ``by``
+    nice levels lower: every thread, Fast DDS's receive threads among them
+    (a nice is a thread's: ``os.nice`` set the main thread alone, and the
+    receive threads woke at nice 0 for every state), and, when this process
+    leads its session, the session's autogroup, which is what weighs
+    against the nodes' own sessions where Linux schedules by autogroup.
+    Returns ``(threads set, autogroup set)``; a refusal leaves it as it
+    was."""
+    from ..ros.realtime import NICE_MAX, set_nice
+    try:
+        nice = min(NICE_MAX, os.getpriority(os.PRIO_PROCESS, 0) + int(by))
+        return set_nice(nice)
+    except (OSError, ValueError):
+        return 0, False
+
+
 def _finish(data: RunData, args, scenario_name: str, mode: str,
             cfg: Config, extra: dict | None = None) -> dict:
     summary = data.summary()
@@ -589,10 +606,7 @@ def run_realtime(args, cfg: Config, scenario: Scenario | None,
                 *source_remap], env, log_dir, nice=args.nice))
         if args.nice:
             # This process only watches (progress, summary).
-            try:
-                os.nice(args.nice)
-            except OSError:
-                pass
+            watch_at_lower_priority(args.nice)
         print("realtime: waiting for the nodes to come up and connect",
               file=sys.stderr)
 
