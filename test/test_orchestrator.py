@@ -757,12 +757,18 @@ def test_a_node_writes_its_stacks_on_request_and_runs_on(tmp_path, ws_env):
             time.sleep(0.05)   # built and spinning: its timer is aligned
         assert p.alive, p.tail()
         p.proc.send_signal(DUMP_SIGNAL)
+        # faulthandler writes the stacks a line at a time: a read between
+        # the first thread's header and the main thread's frames once saw
+        # half the dump.  Wait for the main thread's frame itself.
+        def dump():
+            text = p.tail(400)
+            at = text.find("most recent call first")
+            return "" if at < 0 else text[at:]
         deadline = time.monotonic() + 10
-        while "most recent call first" not in p.tail(400) \
-                and time.monotonic() < deadline:
+        while "_spin" not in dump() and time.monotonic() < deadline:
             time.sleep(0.05)
         assert "most recent call first" in p.tail(400)
-        assert "_spin" in p.tail(400)        # the main thread, spinning
+        assert "_spin" in dump()             # the main thread, spinning
         time.sleep(0.3)
         assert p.alive
     finally:
