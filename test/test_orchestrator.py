@@ -698,6 +698,10 @@ sys.exit(run_node(Stuck, "stuck_teardown"))
 """
 
 
+# Its bounds are on wall time (3.5 s designed against stop_all's 5 s): in
+# the parallel pass, beside a loaded pair of cores, the held case once
+# exited 5.07 s after its SIGINT.  So it runs in the wall-clock pass.
+@pytest.mark.wallclock
 @pytest.mark.parametrize("how, code", [("wait", 0), ("hold", 1)])
 def test_a_teardown_that_never_returns_is_bounded(tmp_path, domain_id, how,
                                                    code):
